@@ -1,0 +1,205 @@
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{Linear, Module, Optimizer};
+use curio_core::{
+    check_positive, check_range, Checked, Classifier, ClassifierState, ClusterMemory, CurioError,
+    ParamError, Result, TrainingSet,
+};
+use ndarray::{Array2, ArrayView2};
+use rand::seq::SliceRandom;
+use rand::{Rng, RngCore};
+use serde::{Deserialize, Serialize};
+
+use crate::{tensor_err, SgdMomentum, SgdMomentumConfig};
+
+/// Parameters of [`LinearHead`] (defaults: the authors' values, SPEC section 5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LinearHeadParams {
+    /// SGD learning rate.
+    pub lr: f64,
+    /// SGD momentum.
+    pub momentum: f64,
+    /// L2 weight decay.
+    pub weight_decay: f64,
+    /// Passes over the training set per increment.
+    pub epochs: usize,
+    /// Mini-batch size.
+    pub batch_size: usize,
+}
+
+impl Default for LinearHeadParams {
+    fn default() -> Self {
+        Self {
+            lr: 0.01,
+            momentum: 0.9,
+            weight_decay: 5e-4,
+            epochs: 25,
+            batch_size: 64,
+        }
+    }
+}
+
+impl Checked for LinearHeadParams {
+    type Output = LinearHead;
+    fn check(&self) -> Result<LinearHead, ParamError> {
+        let c = "linear";
+        check_positive(c, "lr", self.lr)?;
+        check_range(c, "momentum", self.momentum, 0.0, 0.999_999)?;
+        check_range(c, "weight_decay", self.weight_decay, 0.0, f64::MAX)?;
+        if self.epochs == 0 {
+            return Err(ParamError::new(c, "epochs", 0, "an integer >= 1"));
+        }
+        if self.batch_size == 0 {
+            return Err(ParamError::new(c, "batch_size", 0, "an integer >= 1"));
+        }
+        Ok(LinearHead {
+            params: self.clone(),
+            layer: None,
+        })
+    }
+}
+
+/// A linear softmax head over the classes seen so far, in candle.
+#[derive(Debug, Clone)]
+pub struct LinearHead {
+    params: LinearHeadParams,
+    layer: Option<Linear>,
+}
+
+impl LinearHead {
+    /// The fitted layer, if any.
+    pub fn layer(&self) -> Option<&Linear> {
+        self.layer.as_ref()
+    }
+
+    fn train(&self, data: &TrainingSet, rng: &mut dyn RngCore) -> candle_core::Result<Linear> {
+        let dev = Device::Cpu;
+        let (n, d) = data.x.dim();
+        let c = data.n_classes;
+        // PyTorch's default init for nn.Linear: U(-1/sqrt(d), 1/sqrt(d)) for weight and bias.
+        let bound = 1.0 / (d as f32).sqrt();
+        let w: Vec<f32> = (0..c * d).map(|_| rng.gen_range(-bound..bound)).collect();
+        let b: Vec<f32> = (0..c).map(|_| rng.gen_range(-bound..bound)).collect();
+        let w = Var::from_vec(w, (c, d), &dev)?;
+        let b = Var::from_vec(b, c, &dev)?;
+        let layer = Linear::new(w.as_tensor().clone(), Some(b.as_tensor().clone()));
+        let p = &self.params;
+        let mut opt = SgdMomentum::new(
+            vec![w.clone(), b.clone()],
+            SgdMomentumConfig {
+                lr: p.lr,
+                momentum: p.momentum,
+                weight_decay: p.weight_decay,
+            },
+        )?;
+        let x = Tensor::from_slice(data.x.as_slice().expect("standard layout"), (n, d), &dev)?;
+        let y: Vec<u32> = data.y.iter().map(|&v| v as u32).collect();
+        let y = Tensor::from_vec(y, n, &dev)?;
+        let mut order: Vec<u32> = (0..n as u32).collect();
+        for _ in 0..p.epochs {
+            order.shuffle(rng);
+            let idx = Tensor::from_slice(&order, n, &dev)?;
+            let (xe, ye) = (x.index_select(&idx, 0)?, y.index_select(&idx, 0)?);
+            let mut start = 0;
+            while start < n {
+                let len = p.batch_size.min(n - start);
+                let logits = layer.forward(&xe.narrow(0, start, len)?)?;
+                let loss = candle_nn::loss::cross_entropy(&logits, &ye.narrow(0, start, len)?)?;
+                opt.backward_step(&loss)?;
+                start += len;
+            }
+        }
+        Ok(Linear::new(
+            w.as_tensor().detach(),
+            Some(b.as_tensor().detach()),
+        ))
+    }
+}
+
+impl Classifier for LinearHead {
+    fn name(&self) -> &str {
+        "linear"
+    }
+
+    fn fit(
+        &mut self,
+        data: &TrainingSet,
+        _memory: &ClusterMemory,
+        rng: &mut dyn RngCore,
+    ) -> Result<()> {
+        if data.x.nrows() == 0 {
+            return Err(CurioError::Empty(
+                "no training vectors for the linear head".into(),
+            ));
+        }
+        let data = if data.x.is_standard_layout() {
+            data.clone()
+        } else {
+            TrainingSet {
+                x: data.x.as_standard_layout().to_owned(),
+                ..data.clone()
+            }
+        };
+        self.layer = Some(self.train(&data, rng).map_err(tensor_err)?);
+        Ok(())
+    }
+
+    fn predict_proba(&self, x: ArrayView2<'_, f32>) -> Result<Array2<f32>> {
+        let layer = self
+            .layer
+            .as_ref()
+            .ok_or_else(|| CurioError::Empty("linear head not fitted".into()))?;
+        let run = || -> candle_core::Result<Array2<f32>> {
+            let x = x.as_standard_layout();
+            let t = Tensor::from_slice(
+                x.as_slice().expect("standard layout"),
+                x.dim(),
+                &Device::Cpu,
+            )?;
+            let p = candle_nn::ops::softmax_last_dim(&layer.forward(&t)?)?;
+            let c = p.dim(1)?;
+            let v = p.flatten_all()?.to_vec1::<f32>()?;
+            Ok(Array2::from_shape_vec((x.nrows(), c), v).expect("n x c"))
+        };
+        run().map_err(tensor_err)
+    }
+
+    fn state(&self) -> ClassifierState {
+        let mut s = ClassifierState::default();
+        if let Some(l) = &self.layer {
+            for (name, t) in [("weight", l.weight()), ("bias", l.bias().expect("bias"))] {
+                let v = t
+                    .flatten_all()
+                    .and_then(|f| f.to_vec1::<f32>())
+                    .expect("f32 tensor");
+                s.tensors.insert(name.into(), (t.dims().to_vec(), v));
+            }
+        }
+        s
+    }
+
+    fn load_state(&mut self, state: &ClassifierState) -> Result<()> {
+        let get = |name: &str| -> Result<Tensor> {
+            let (shape, v) = state
+                .tensors
+                .get(name)
+                .ok_or_else(|| CurioError::State(format!("linear head state lacks `{name}`")))?;
+            Tensor::from_slice(v, shape.as_slice(), &Device::Cpu).map_err(tensor_err)
+        };
+        if state.tensors.is_empty() {
+            self.layer = None;
+            return Ok(());
+        }
+        let (w, b) = (get("weight")?, get("bias")?);
+        if w.rank() != 2 || b.dims() != [w.dims()[0]] {
+            return Err(CurioError::State(format!(
+                "linear head: weight {:?} and bias {:?} do not fit together",
+                w.dims(),
+                b.dims()
+            )));
+        }
+        let _ = DType::F32;
+        self.layer = Some(Linear::new(w, Some(b)));
+        Ok(())
+    }
+}

@@ -1,0 +1,31 @@
+//! The core of Curio: the five role traits of curiosity-driven continual learning, the types they
+//! exchange, and the typed errors they return.
+//!
+//! The roles follow the pipeline of SPEC section 1: a [`FeatureExtractor`] turns images into
+//! vectors, a [`QueryStrategy`] picks which unlabeled instances to ask about, a [`Clusterer`] keeps
+//! per-class cluster statistics ([`ClusterMemory`]) instead of raw features, a
+//! [`RehearsalGenerator`] draws pseudo-exemplars from those statistics, and a [`Classifier`] is
+//! retrained on them. Implementations live in their own crates and depend only on this one.
+#![deny(missing_docs)]
+
+mod error;
+mod memory;
+mod params;
+mod rng;
+mod roles;
+
+pub use error::{CurioError, ParamError, Result};
+pub use memory::{ClassClusters, Cluster, ClusterMemory};
+pub use params::{check_finite, check_positive, check_range, Checked};
+pub use rng::{seeded_rng, CurioRng};
+pub use roles::{
+    random_selection, Candidate, Classifier, ClassifierState, Clusterer, FeatureExtractor,
+    LearnerView, Preprocessing, QueryStrategy, RehearsalGenerator, Selection, TrainingSet,
+};
+
+/// A class as the data set names it (a category index). The learner maps these to its own
+/// dense indices in the order classes were first learned.
+pub type Label = usize;
+
+pub use ndarray;
+pub use rand;

@@ -1,0 +1,213 @@
+use std::collections::BTreeMap;
+use std::fmt::Debug;
+
+use ndarray::{Array2, ArrayView2};
+use rand::seq::index::sample;
+use rand::RngCore;
+use serde::{Deserialize, Serialize};
+
+use crate::{ClassClusters, ClusterMemory, Result};
+
+/// How images were turned into the backbone's input; recorded with every feature file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Preprocessing {
+    /// Square side of the input fed to the network after resizing and cropping.
+    pub input_size: usize,
+    /// Resize the shorter side to this before a centre crop of `input_size` (None: resize straight
+    /// to `input_size`).
+    pub resize_shorter: Option<usize>,
+    /// Per-channel value subtracted after scaling to the range of `scale`.
+    pub mean: [f32; 3],
+    /// Per-channel divisor applied after subtracting `mean`.
+    pub std: [f32; 3],
+    /// Pixels (0..=255) are multiplied by this first.
+    pub scale: f32,
+}
+
+/// Role 1: turns decoded RGB images into feature vectors (one row per image).
+pub trait FeatureExtractor: Send + Sync {
+    /// A stable name, e.g. `efficientnet-lite0`.
+    fn name(&self) -> &str;
+    /// Width of the vectors it returns.
+    fn dim(&self) -> usize;
+    /// The preprocessing it applies.
+    fn preprocessing(&self) -> &Preprocessing;
+    /// Features for a batch of images.
+    fn extract(&self, images: &[image::RgbImage]) -> Result<Array2<f32>>;
+}
+
+/// Role 2: keeps one class's clusters up to date as new vectors of that class arrive.
+pub trait Clusterer: Send + Sync + Debug {
+    /// A stable name, e.g. `agg-var`.
+    fn name(&self) -> &str;
+
+    /// Absorb `features` (rows, in order) into `class`, continuing from its existing clusters.
+    fn update(
+        &self,
+        class: &mut ClassClusters,
+        features: ArrayView2<'_, f32>,
+        rng: &mut dyn RngCore,
+    ) -> Result<()>;
+
+    /// Shrink `memory` to at most `max_clusters` clusters in all (SPEC section 3, memory budget).
+    fn reduce(
+        &self,
+        memory: &mut ClusterMemory,
+        max_clusters: usize,
+        rng: &mut dyn RngCore,
+    ) -> Result<()> {
+        let _ = (memory, max_clusters, rng);
+        Err(crate::CurioError::Unsupported {
+            component: self.name().to_string(),
+            operation: "a cluster memory budget".into(),
+        })
+    }
+}
+
+/// Role 3: draws pseudo-exemplars of one class from its clusters.
+pub trait RehearsalGenerator: Send + Sync + Debug {
+    /// A stable name, e.g. `gaussian`.
+    fn name(&self) -> &str;
+    /// Pseudo-exemplars (rows) for `class`; `dim` columns even when empty.
+    fn generate(&self, class: &ClassClusters, dim: usize, rng: &mut dyn RngCore) -> Array2<f32>;
+}
+
+/// Training data for a classifier: rows of `x` with class indices `y` (indices into the
+/// [`ClusterMemory`] class order).
+#[derive(Debug, Clone)]
+pub struct TrainingSet {
+    /// Feature rows.
+    pub x: Array2<f32>,
+    /// Class index of each row.
+    pub y: Vec<usize>,
+    /// Number of classes (outputs).
+    pub n_classes: usize,
+}
+
+/// Tensors of a classifier, by name, for saving a learner.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ClassifierState {
+    /// Name → (shape, row-major values).
+    pub tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+}
+
+/// Role 4: maps feature vectors to class probabilities; rebuilt every increment.
+pub trait Classifier: Send + Sync + Debug {
+    /// A stable name, e.g. `linear`.
+    fn name(&self) -> &str;
+    /// Retrain from scratch on `data`; `memory` is the clusters after this increment.
+    fn fit(
+        &mut self,
+        data: &TrainingSet,
+        memory: &ClusterMemory,
+        rng: &mut dyn RngCore,
+    ) -> Result<()>;
+    /// Class probabilities, one row per input row, one column per class of the last `fit`.
+    fn predict_proba(&self, x: ArrayView2<'_, f32>) -> Result<Array2<f32>>;
+    /// The fitted parameters.
+    fn state(&self) -> ClassifierState;
+    /// Restore parameters saved by [`Classifier::state`].
+    fn load_state(&mut self, state: &ClassifierState) -> Result<()>;
+}
+
+/// What a query strategy may see of the learner.
+pub trait LearnerView {
+    /// The clusters of every learned class.
+    fn memory(&self) -> &ClusterMemory;
+    /// Current classifier probabilities (columns in memory class order).
+    fn predict_proba(&self, x: ArrayView2<'_, f32>) -> Result<Array2<f32>>;
+    /// The clustering threshold in force (used by distance-based curiosity), if any.
+    fn threshold(&self) -> Option<f64>;
+}
+
+/// One unlabeled instance offered to a query strategy: all of its images' features.
+#[derive(Debug, Clone, Copy)]
+pub struct Candidate<'a> {
+    /// The caller's id of the instance.
+    pub id: usize,
+    /// One row per image.
+    pub features: ArrayView2<'a, f32>,
+}
+
+/// A strategy's choice among the candidates.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Selection {
+    /// Positions (into the candidate slice) of the instances to ask about, best first.
+    pub chosen: Vec<usize>,
+    /// True when the scores carried no information and the choice was random (SPEC section 6).
+    pub fallback: bool,
+    /// The score of every candidate, when there was one.
+    pub scores: Option<Vec<f64>>,
+}
+
+/// Role 5: decides which `k` of the candidates to ask a person about.
+pub trait QueryStrategy: Send + Sync + Debug {
+    /// A stable name, e.g. `curiosity`.
+    fn name(&self) -> &str;
+
+    /// One score per candidate, higher = ask first; `None` when the learner's state carries no
+    /// information for this strategy (then [`QueryStrategy::select`] falls back to random).
+    fn scores(
+        &self,
+        learner: &dyn LearnerView,
+        candidates: &[Candidate<'_>],
+    ) -> Result<Option<Vec<f64>>>;
+
+    /// Choose `k` candidates. The default takes the `k` highest scores (ties to the earlier
+    /// candidate), or `k` at random when there are no scores. Strategies that choose a set
+    /// jointly override this.
+    fn select(
+        &self,
+        learner: &dyn LearnerView,
+        candidates: &[Candidate<'_>],
+        k: usize,
+        rng: &mut dyn RngCore,
+    ) -> Result<Selection> {
+        let k = k.min(candidates.len());
+        match self.scores(learner, candidates)? {
+            Some(scores) => Ok(Selection {
+                chosen: top_k(&scores, k),
+                fallback: false,
+                scores: Some(scores),
+            }),
+            None => Ok(random_selection(candidates.len(), k, rng)),
+        }
+    }
+}
+
+/// Indices of the `k` largest scores, best first; NaN sorts last, ties keep the earlier index.
+pub(crate) fn top_k(scores: &[f64], k: usize) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..scores.len()).collect();
+    order.sort_by(|&a, &b| {
+        let (x, y) = (scores[a], scores[b]);
+        match (x.is_nan(), y.is_nan()) {
+            (true, true) => a.cmp(&b),
+            (true, false) => std::cmp::Ordering::Greater,
+            (false, true) => std::cmp::Ordering::Less,
+            _ => y.partial_cmp(&x).unwrap().then(a.cmp(&b)),
+        }
+    });
+    order.truncate(k);
+    order
+}
+
+/// `k` of `n` uniformly at random, flagged as a fallback.
+pub fn random_selection(n: usize, k: usize, rng: &mut dyn RngCore) -> Selection {
+    let chosen = sample(rng, n, k.min(n)).into_vec();
+    Selection {
+        chosen,
+        fallback: true,
+        scores: None,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::top_k;
+
+    #[test]
+    fn top_k_orders_and_breaks_ties() {
+        assert_eq!(top_k(&[1.0, 3.0, 3.0, f64::NAN, 2.0], 3), vec![1, 2, 4]);
+        assert_eq!(top_k(&[f64::NAN, 0.0], 2), vec![1, 0]);
+    }
+}
