@@ -1,0 +1,166 @@
+//! Convolution + batch norm (folded at load time) + optional ReLU6/ReLU, the building block of
+//! every backbone here.
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::VarBuilder;
+
+use crate::ops::{DepthwiseConv, Pad};
+
+/// How padding is chosen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Padding {
+    /// TensorFlow SAME (EfficientNet-Lite).
+    TfSame,
+    /// `k / 2` on every side (PyTorch).
+    Symmetric,
+}
+
+/// The activation after batch norm.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Act {
+    /// None (linear bottleneck).
+    None,
+    /// min(max(x, 0), 6).
+    Relu6,
+    /// max(x, 0).
+    Relu,
+}
+
+/// A convolution with its batch norm folded in: `w' = w * g / sqrt(v + eps)`,
+/// `b' = beta - mean * g / sqrt(v + eps)`.
+#[derive(Debug, Clone)]
+pub struct ConvBn {
+    weight: Tensor,
+    bias: Tensor,
+    cin: usize,
+    cout: usize,
+    k: usize,
+    stride: usize,
+    depthwise: Option<DepthwiseConv>,
+    padding: Padding,
+    act: Act,
+}
+
+/// Shape and behaviour of one [`ConvBn`].
+#[derive(Debug, Clone, Copy)]
+pub struct ConvSpec {
+    /// Input channels.
+    pub cin: usize,
+    /// Output channels.
+    pub cout: usize,
+    /// Kernel side.
+    pub k: usize,
+    /// Stride.
+    pub stride: usize,
+    /// Depthwise (groups = channels) instead of dense.
+    pub depthwise: bool,
+    /// Padding rule.
+    pub padding: Padding,
+    /// Activation.
+    pub act: Act,
+    /// Batch-norm epsilon.
+    pub eps: f64,
+}
+
+impl ConvBn {
+    /// Load `conv.weight` and `bn.{weight,bias,running_mean,running_var}`; a missing tensor or a
+    /// wrong shape is an error naming it.
+    pub fn load(conv: VarBuilder, bn: VarBuilder, s: ConvSpec) -> Result<Self> {
+        let cin_g = if s.depthwise { 1 } else { s.cin };
+        let w = conv.get((s.cout, cin_g, s.k, s.k), "weight")?;
+        let gamma = bn.get(s.cout, "weight")?;
+        let beta = bn.get(s.cout, "bias")?;
+        let mean = bn.get(s.cout, "running_mean")?;
+        let var = bn.get(s.cout, "running_var")?;
+        let scale = (gamma / (var + s.eps)?.sqrt()?)?;
+        let weight = w.broadcast_mul(&scale.reshape((s.cout, 1, 1, 1))?)?;
+        let bias = (beta - (mean * &scale)?)?;
+        let depthwise = if s.depthwise {
+            if s.cin != s.cout {
+                candle_core::bail!(
+                    "depthwise conv needs cin == cout, got {} and {}",
+                    s.cin,
+                    s.cout
+                );
+            }
+            Some(DepthwiseConv {
+                channels: s.cout,
+                k: s.k,
+                stride: s.stride,
+                pad: Pad::symmetric(0),
+                weight: weight.flatten_all()?.to_vec1()?,
+                bias: bias.to_vec1()?,
+                relu6: s.act == Act::Relu6,
+            })
+        } else {
+            None
+        };
+        Ok(Self {
+            weight,
+            bias,
+            cin: s.cin,
+            cout: s.cout,
+            k: s.k,
+            stride: s.stride,
+            depthwise,
+            padding: s.padding,
+            act: s.act,
+        })
+    }
+
+    fn pad_for(&self, h: usize, w: usize) -> Pad {
+        match self.padding {
+            Padding::TfSame => Pad::tf_same(h, w, self.k, self.stride),
+            Padding::Symmetric => Pad::symmetric(self.k / 2),
+        }
+    }
+
+    fn activate(&self, x: Tensor) -> Result<Tensor> {
+        match self.act {
+            Act::None => Ok(x),
+            Act::Relu6 => x.clamp(0f32, 6f32),
+            Act::Relu => x.relu(),
+        }
+    }
+}
+
+impl Module for ConvBn {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, c, h, w) = x.dims4()?;
+        if c != self.cin {
+            candle_core::bail!("conv expects {} input channels, got {c}", self.cin);
+        }
+        if let Some(dw) = &self.depthwise {
+            let mut op = dw.clone();
+            op.pad = self.pad_for(h, w);
+            let y = x.contiguous()?.apply_op1_no_bwd(&op)?;
+            return if self.act == Act::Relu6 {
+                Ok(y)
+            } else {
+                self.activate(y)
+            };
+        }
+        let bias = self.bias.reshape((1, self.cout, 1))?;
+        if self.k == 1 && self.stride == 1 {
+            // A 1x1 convolution is one matrix product per image.
+            let w2 = self.weight.reshape((self.cout, self.cin))?;
+            let y = w2
+                .broadcast_matmul(&x.reshape((n, c, h * w))?)?
+                .broadcast_add(&bias)?;
+            return self.activate(y.reshape((n, self.cout, h, w))?);
+        }
+        let p = self.pad_for(h, w);
+        let xp = x
+            .pad_with_zeros(2, p.top, p.bottom)?
+            .pad_with_zeros(3, p.left, p.right)?;
+        let y = xp.conv2d(&self.weight, 0, self.stride, 1, 1)?;
+        let (_, _, oh, ow) = y.dims4()?;
+        let y = y.reshape((n, self.cout, oh * ow))?.broadcast_add(&bias)?;
+        self.activate(y.reshape((n, self.cout, oh, ow))?)
+    }
+}
+
+/// Global average pool over H and W: (N, C, H, W) -> (N, C).
+pub fn global_avg_pool(x: &Tensor) -> Result<Tensor> {
+    x.flatten_from(2)?.mean(D::Minus1)
+}

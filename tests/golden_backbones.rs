@@ -1,0 +1,100 @@
+//! The real backbones against the independent NumPy reference in `../shared/golden/`.
+
+use candle_core::{Device, Tensor};
+use curio_backbone::{Backbone, BackboneKind};
+use curio_core::FeatureExtractor;
+use curio_tests::{read_f32, shared_path, test_weights};
+
+fn backbone(kind: BackboneKind) -> Backbone {
+    let w = test_weights(kind.name());
+    Backbone::load(kind, &w, kind.preprocessing(128, None)).unwrap()
+}
+
+fn cosine(a: &[f32], b: &[f32]) -> f64 {
+    let dot: f64 = a.iter().zip(b).map(|(x, y)| *x as f64 * *y as f64).sum();
+    let na: f64 = a.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
+    let nb: f64 = b.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
+    dot / (na * nb)
+}
+
+fn check(kind: BackboneKind) {
+    let Some(dir) = shared_path("golden") else {
+        return;
+    };
+    let net = backbone(kind);
+    for img in ["chelsea", "coffee"] {
+        let input = read_f32(&dir.join(format!("{img}-{}-input.f32", kind.name())));
+        let want = read_f32(&dir.join(format!("{img}-{}-features.f32", kind.name())));
+        let x = Tensor::from_vec(input, (1, 3, 128, 128), &Device::Cpu).unwrap();
+        let got: Vec<f32> = net
+            .features_tensor(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(got.len(), want.len());
+        let max = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        println!("{} {img}: max abs diff {max:.2e}", kind.name());
+        assert!(max < 1e-4, "{} {img}: max abs diff {max}", kind.name());
+        // End to end from the PNG.
+        let png = image::open(dir.join(format!("{img}-128.png")))
+            .unwrap()
+            .to_rgb8();
+        let f = net.extract(&[png]).unwrap();
+        let c = cosine(f.as_slice().unwrap(), &want);
+        println!("{} {img}: cosine from PNG {c:.5}", kind.name());
+        assert!(c >= 0.99, "{} {img}: cosine {c}", kind.name());
+    }
+}
+
+#[test]
+fn efficientnet_lite0_matches_reference_features() {
+    check(BackboneKind::EfficientnetLite0);
+}
+
+#[test]
+fn mobilenet_v2_matches_reference_features() {
+    check(BackboneKind::MobilenetV2);
+}
+
+#[test]
+fn efficientnet_lite0_head_recognises_the_images() {
+    let Some(dir) = shared_path("golden") else {
+        return;
+    };
+    let net = backbone(BackboneKind::EfficientnetLite0);
+    let top5 = |img: &str| -> Vec<usize> {
+        let input = read_f32(&dir.join(format!("{img}-efficientnet-lite0-input.f32")));
+        let x = Tensor::from_vec(input, (1, 3, 128, 128), &Device::Cpu).unwrap();
+        let logits: Vec<f32> = net
+            .imagenet_logits(&net.features_tensor(&x).unwrap())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let mut idx: Vec<usize> = (0..logits.len()).collect();
+        idx.sort_by(|&a, &b| logits[b].partial_cmp(&logits[a]).unwrap());
+        idx.truncate(5);
+        idx
+    };
+    let chelsea = top5("chelsea");
+    let coffee = top5("coffee");
+    let expected: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("expected.json")).unwrap()).unwrap();
+    println!("chelsea {chelsea:?}  coffee {coffee:?}");
+    assert_eq!(chelsea[0], 285);
+    assert!(coffee.contains(&967));
+    let want: Vec<usize> = expected["chelsea/efficientnet-lite0"]["top5"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as usize)
+        .collect();
+    assert_eq!(chelsea, want);
+}
