@@ -167,3 +167,85 @@ mod tests {
         assert!(e.contains("train-images-idx3-ubyte"), "{e}");
     }
 }
+
+pub(crate) fn images_header(path: &Path, data: &[u8]) -> Result<(usize, usize, usize), DataError> {
+    let d = header(path, data, 0x0000_0803, 3)?;
+    Ok((d[0], d[1], d[2]))
+}
+
+/// How an MNIST-style set becomes instances: fixed groups of same-class images.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MnistSplit {
+    /// Images per instance: consecutive training images of one class, in file order.
+    pub group_size: usize,
+    /// Training instances per class.
+    pub instances_per_class: usize,
+    /// Test images per class, the first in file order of the `t10k` files.
+    pub test_per_class: usize,
+    /// Class names (default: the digit).
+    pub class_names: Option<Vec<String>>,
+}
+
+impl Default for MnistSplit {
+    fn default() -> Self {
+        Self { group_size: 10, instances_per_class: 20, test_per_class: 100, class_names: None }
+    }
+}
+
+/// Index an MNIST-style directory as instances of `group_size` same-class images.
+pub fn index(name: &str, dir: &Path, split: &MnistSplit) -> Result<crate::DatasetIndex, DataError> {
+    use crate::index::{Instance, Item, Source};
+    if split.group_size == 0 || split.instances_per_class == 0 {
+        return Err(DataError::malformed(dir, "group_size and instances_per_class must be >= 1"));
+    }
+    let train = load(dir, Split::Train)?;
+    let test = load(dir, Split::Test)?;
+    let n_classes = train.labels.iter().copied().max().map_or(0, |m| m as usize + 1);
+    let classes = match &split.class_names {
+        Some(names) if names.len() == n_classes => names.clone(),
+        Some(names) => {
+            return Err(DataError::malformed(dir, format!("{} class names given for {n_classes} classes", names.len())))
+        }
+        None => (0..n_classes).map(|c| c.to_string()).collect(),
+    };
+    let ifile = |s: &str| find(dir, &format!("{s}-images-idx3-ubyte"));
+    let (trf, tef) = (ifile("train")?, ifile("t10k")?);
+    let mut idx = crate::DatasetIndex {
+        name: name.to_string(),
+        root: dir.to_path_buf(),
+        classes,
+        items: Vec::new(),
+        train: Vec::new(),
+        test: Vec::new(),
+        split: format!(
+            "instances are fixed groups of {} consecutive same-class training images ({} per class); test: the first {} t10k images of each class",
+            split.group_size, split.instances_per_class, split.test_per_class
+        ),
+    };
+    let mut groups: Vec<Vec<usize>> = vec![Vec::new(); n_classes];
+    let mut done = vec![0usize; n_classes];
+    for (i, &l) in train.labels.iter().enumerate() {
+        let l = l as usize;
+        if done[l] >= split.instances_per_class {
+            continue;
+        }
+        groups[l].push(idx.items.len());
+        idx.items.push(Item { source: Source::Idx { file: trf.clone(), index: i }, label: l });
+        if groups[l].len() == split.group_size {
+            let n = done[l];
+            idx.train.push(Instance { name: format!("{}#{n}", idx.classes[l]), label: l, items: std::mem::take(&mut groups[l]) });
+            done[l] += 1;
+        }
+    }
+    let mut taken = vec![0usize; n_classes];
+    for (i, &l) in test.labels.iter().enumerate() {
+        let l = l as usize;
+        if l < n_classes && taken[l] < split.test_per_class {
+            taken[l] += 1;
+            idx.test.push(idx.items.len());
+            idx.items.push(Item { source: Source::Idx { file: tef.clone(), index: i }, label: l });
+        }
+    }
+    Ok(idx)
+}

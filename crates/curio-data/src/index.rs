@@ -1,0 +1,142 @@
+//! The data set index: every image with its class and instance, and the train/test split.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::DataError;
+
+/// Where one image comes from.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Source {
+    /// An image file.
+    File(PathBuf),
+    /// Image `index` of an IDX file already loaded by the data set.
+    Idx {
+        /// The IDX images file.
+        file: PathBuf,
+        /// Position in it.
+        index: usize,
+    },
+}
+
+impl Source {
+    /// A printable name: the path, or `file#index`.
+    pub fn describe(&self) -> String {
+        match self {
+            Source::File(p) => p.display().to_string(),
+            Source::Idx { file, index } => format!("{}#{index}", file.display()),
+        }
+    }
+}
+
+/// One image.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Item {
+    /// Where it comes from.
+    pub source: Source,
+    /// Its class.
+    pub label: usize,
+}
+
+/// One object instance of the training pool: the unit a learner is asked about.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Instance {
+    /// A readable id, e.g. `s1/o12` or `cow/cow4#0`.
+    pub name: String,
+    /// Its class.
+    pub label: usize,
+    /// Its images (indices into [`DatasetIndex::items`]).
+    pub items: Vec<usize>,
+}
+
+/// A data set as Curio's protocols see it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DatasetIndex {
+    /// Data set name, e.g. `core50`.
+    pub name: String,
+    /// Root directory it was read from.
+    pub root: PathBuf,
+    /// Class names; a label is an index here.
+    pub classes: Vec<String>,
+    /// Every image used (training instances and test set).
+    pub items: Vec<Item>,
+    /// Training instances.
+    pub train: Vec<Instance>,
+    /// Test images (indices into `items`).
+    pub test: Vec<usize>,
+    /// How the split was made, in words (recorded with results).
+    pub split: String,
+}
+
+impl DatasetIndex {
+    /// Decode image `i` as RGB (grey images are expanded to three channels).
+    pub fn load_image(&self, i: usize, idx_cache: &IdxCache) -> Result<image::RgbImage, DataError> {
+        match &self.items[i].source {
+            Source::File(p) => {
+                let img = image::open(p).map_err(|e| DataError::malformed(p, format!("cannot decode image: {e}")))?;
+                Ok(img.to_rgb8())
+            }
+            Source::Idx { file, index } => idx_cache.image(file, *index),
+        }
+    }
+}
+
+/// IDX files loaded once and shared by every image that points into them.
+#[derive(Debug, Default)]
+pub struct IdxCache {
+    files: std::sync::Mutex<Vec<(PathBuf, std::sync::Arc<(usize, usize, Vec<u8>)>)>>,
+}
+
+impl IdxCache {
+    fn image(&self, file: &Path, index: usize) -> Result<image::RgbImage, DataError> {
+        let entry = {
+            let mut files = self.files.lock().expect("idx cache lock");
+            match files.iter().find(|(p, _)| p == file) {
+                Some((_, e)) => e.clone(),
+                None => {
+                    let raw = crate::mnist::read_idx_file(file)?;
+                    let d = crate::mnist::images_header(file, &raw)?;
+                    let e = std::sync::Arc::new((d.1, d.2, raw[16..].to_vec()));
+                    files.push((file.to_path_buf(), e.clone()));
+                    e
+                }
+            }
+        };
+        let (rows, cols, ref px) = *entry;
+        let n = rows * cols;
+        let grey = px
+            .get(index * n..(index + 1) * n)
+            .ok_or_else(|| DataError::malformed(file, format!("no image #{index}")))?;
+        let mut img = image::RgbImage::new(cols as u32, rows as u32);
+        for (p, &g) in img.pixels_mut().zip(grey) {
+            *p = image::Rgb([g, g, g]);
+        }
+        Ok(img)
+    }
+}
+
+/// Sorted image files (`png`, `jpg`, `jpeg`) directly inside `dir`.
+pub fn image_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
+    let mut out: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| DataError::io(dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.is_file()
+                && p.extension().and_then(|e| e.to_str()).is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
+        })
+        .collect();
+    out.sort();
+    Ok(out)
+}
+
+/// Sorted sub-directories of `dir`.
+pub fn sub_dirs(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
+    let mut out: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| DataError::io(dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir())
+        .collect();
+    out.sort();
+    Ok(out)
+}

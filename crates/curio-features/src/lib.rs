@@ -1,0 +1,409 @@
+//! Curio's feature pipeline: a data set index and a feature extractor in, a feature file out.
+//!
+//! A feature file is safetensors (`features` f32 N x D, `labels` u32, `instance` i64 with -1 for
+//! test images) plus a JSON sidecar (`*.json`, readable from NumPy or anything else) with the
+//! metadata (backbone, weight hash, preprocessing, image size, version), the source path of every
+//! row and the instance names. Extraction runs in chunks: each finished chunk is written
+//! atomically beside the output, so an interrupted run resumes from the last completed chunk and
+//! the final file is byte-identical to an uninterrupted run. Images are decoded on a second thread
+//! while the backbone runs on the previous batch.
+#![deny(missing_docs)]
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::sync_channel;
+use std::time::Instant;
+
+use curio_core::{FeatureExtractor, Preprocessing};
+use curio_data::{DatasetIndex, IdxCache};
+use ndarray::{Array2, ArrayView2};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use thiserror::Error;
+
+/// Version of the feature file format.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// Errors of the pipeline; each names the file involved.
+#[derive(Debug, Error)]
+pub enum FeatureError {
+    /// Reading or writing a file failed.
+    #[error("{path}: {message}")]
+    File {
+        /// The file.
+        path: PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+    /// An image could not be decoded (and skipping was not asked for).
+    #[error("unreadable image {path}: {message} (pass --skip-unreadable to skip and list such images)")]
+    Image {
+        /// The image.
+        path: String,
+        /// The decoder's message.
+        message: String,
+    },
+    /// The extractor failed.
+    #[error("feature extraction failed: {0}")]
+    Extractor(#[from] curio_core::CurioError),
+    /// Extraction was stopped by the test hook after some chunks.
+    #[error("extraction stopped after {0} chunks (resume by running again)")]
+    Stopped(usize),
+}
+
+fn file_err(path: &Path, e: impl std::fmt::Display) -> FeatureError {
+    FeatureError::File { path: path.to_path_buf(), message: e.to_string() }
+}
+
+/// Everything recorded about how a feature file was made.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FeatureMeta {
+    /// Format version ([`FORMAT_VERSION`]).
+    pub version: u32,
+    /// Curio's version.
+    pub curio_version: String,
+    /// Backbone name.
+    pub backbone: String,
+    /// sha256 of the weight file.
+    pub weight_sha256: String,
+    /// Preprocessing applied.
+    pub preprocessing: Preprocessing,
+    /// Input side fed to the network.
+    pub image_size: usize,
+    /// Feature width.
+    pub dim: usize,
+    /// Data set name.
+    pub dataset: String,
+    /// How the data set was split.
+    pub split: String,
+    /// Class names.
+    pub classes: Vec<String>,
+    /// Instance names (row `instance` values index this).
+    pub instances: Vec<String>,
+    /// Source of every row.
+    pub sources: Vec<String>,
+    /// Images skipped as unreadable.
+    pub skipped: Vec<String>,
+}
+
+/// Features of a data set, row per image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FeatureFile {
+    /// Metadata and sources.
+    pub meta: FeatureMeta,
+    /// N x D features.
+    pub features: Array2<f32>,
+    /// Class of each row.
+    pub labels: Vec<u32>,
+    /// Training instance of each row, -1 for a test image.
+    pub instance: Vec<i64>,
+}
+
+impl FeatureFile {
+    /// Rows of training instance `i`.
+    pub fn instance_rows(&self, i: usize) -> Vec<usize> {
+        (0..self.instance.len()).filter(|&r| self.instance[r] == i as i64).collect()
+    }
+
+    /// Rows of the test set.
+    pub fn test_rows(&self) -> Vec<usize> {
+        (0..self.instance.len()).filter(|&r| self.instance[r] < 0).collect()
+    }
+
+    /// Features of the given rows.
+    pub fn rows(&self, rows: &[usize]) -> Array2<f32> {
+        self.features.select(ndarray::Axis(0), rows)
+    }
+}
+
+/// How to run an extraction.
+#[derive(Debug, Clone)]
+pub struct ExtractOptions {
+    /// Images per forward pass.
+    pub batch_size: usize,
+    /// Images per checkpointed chunk.
+    pub chunk_size: usize,
+    /// Skip (and list) unreadable images instead of failing.
+    pub skip_unreadable: bool,
+    /// Show a progress bar.
+    pub progress: bool,
+    /// Test hook: stop with [`FeatureError::Stopped`] after this many newly computed chunks.
+    pub stop_after_chunks: Option<usize>,
+}
+
+impl Default for ExtractOptions {
+    fn default() -> Self {
+        Self { batch_size: 32, chunk_size: 256, skip_unreadable: false, progress: true, stop_after_chunks: None }
+    }
+}
+
+/// What is being extracted, for the cache key and the metadata.
+pub struct Job<'a> {
+    /// The data set.
+    pub index: &'a DatasetIndex,
+    /// The backbone (or any extractor).
+    pub extractor: &'a dyn FeatureExtractor,
+    /// sha256 of its weights.
+    pub weight_sha256: &'a str,
+}
+
+impl Job<'_> {
+    /// A key that changes whenever the images, the backbone, its weights or preprocessing change.
+    pub fn key(&self) -> String {
+        let mut h = Sha256::new();
+        h.update(self.extractor.name());
+        h.update(self.weight_sha256);
+        h.update(serde_json::to_string(self.extractor.preprocessing()).unwrap_or_default());
+        h.update(serde_json::to_string(&self.index.items).unwrap_or_default());
+        h.update(serde_json::to_string(&self.index.train).unwrap_or_default());
+        h.update(FORMAT_VERSION.to_le_bytes());
+        let d = h.finalize();
+        format!("{}-{}-{}", self.index.name, self.extractor.name(), d.iter().take(8).map(|b| format!("{b:02x}")).collect::<String>())
+    }
+
+    /// The cached feature file of this job in `cache`.
+    pub fn cache_path(&self, cache: &Path) -> PathBuf {
+        cache.join("features").join(format!("{}.safetensors", self.key()))
+    }
+}
+
+fn bytes_f32(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), FeatureError> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
+    let mut tmp = tempfile::Builder::new().prefix(".tmp").tempfile_in(dir).map_err(|e| file_err(dir, e))?;
+    tmp.write_all(bytes).map_err(|e| file_err(path, e))?;
+    tmp.as_file().sync_all().map_err(|e| file_err(path, e))?;
+    tmp.persist(path).map_err(|e| file_err(path, e.error))?;
+    Ok(())
+}
+
+/// One chunk's result: kept flags and the features of the kept images.
+struct Chunk {
+    kept: Vec<u8>,
+    features: Vec<f32>,
+}
+
+fn write_chunk(path: &Path, c: &Chunk, dim: usize) -> Result<(), FeatureError> {
+    let n = c.kept.iter().filter(|&&k| k == 1).count();
+    let fb = bytes_f32(&c.features);
+    let tensors = vec![
+        ("features".to_string(), TensorView::new(Dtype::F32, vec![n, dim], &fb).map_err(|e| file_err(path, e))?),
+        ("kept".to_string(), TensorView::new(Dtype::U8, vec![c.kept.len()], &c.kept).map_err(|e| file_err(path, e))?),
+    ];
+    let bytes = safetensors::tensor::serialize(tensors, None).map_err(|e| file_err(path, e))?;
+    write_atomic(path, &bytes)
+}
+
+fn read_chunk(path: &Path) -> Result<Chunk, FeatureError> {
+    let bytes = std::fs::read(path).map_err(|e| file_err(path, e))?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| file_err(path, e))?;
+    let f = st.tensor("features").map_err(|e| file_err(path, e))?;
+    let k = st.tensor("kept").map_err(|e| file_err(path, e))?;
+    let features = f.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    Ok(Chunk { kept: k.data().to_vec(), features })
+}
+
+/// Extract (or resume extracting) `job` into `out`, returning the feature file.
+pub fn extract(job: &Job<'_>, out: &Path, opts: &ExtractOptions) -> Result<FeatureFile, FeatureError> {
+    let index = job.index;
+    let dim = job.extractor.dim();
+    let n = index.items.len();
+    let chunk = opts.chunk_size.max(1);
+    let n_chunks = n.div_ceil(chunk);
+    let partial = out.with_extension("partial");
+    let stamp = partial.join("job");
+    let key = job.key();
+    if std::fs::read_to_string(&stamp).ok().as_deref() != Some(key.as_str()) {
+        let _ = std::fs::remove_dir_all(&partial);
+        std::fs::create_dir_all(&partial).map_err(|e| file_err(&partial, e))?;
+        write_atomic(&stamp, key.as_bytes())?;
+    }
+    let chunk_path = |c: usize| partial.join(format!("chunk-{c:06}.safetensors"));
+    let todo: Vec<usize> = (0..n_chunks).filter(|&c| !chunk_path(c).is_file()).collect();
+    let cached = n_chunks - todo.len();
+    let bar = if opts.progress { indicatif::ProgressBar::new(n as u64) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} images  {per_sec}  eta {eta}")
+            .expect("template")
+            .progress_chars("=> "),
+    );
+    bar.set_message(format!("extract {}", job.extractor.name()));
+    bar.inc(((n_chunks - todo.len()) * chunk).min(n) as u64);
+    let start = Instant::now();
+    let mut computed = 0usize;
+    let idx_cache = IdxCache::default();
+    let (tx, rx) = sync_channel::<(usize, Vec<Result<image::RgbImage, String>>)>(1);
+    let result: Result<(), FeatureError> = std::thread::scope(|s| {
+        let todo_ref = &todo;
+        let idx_cache = &idx_cache;
+        s.spawn(move || {
+            for &c in todo_ref {
+                let range = c * chunk..((c + 1) * chunk).min(n);
+                let imgs = range.map(|i| index.load_image(i, idx_cache).map_err(|e| e.to_string())).collect();
+                if tx.send((c, imgs)).is_err() {
+                    return;
+                }
+            }
+        });
+        for (c, imgs) in rx.iter() {
+            let mut kept = Vec::with_capacity(imgs.len());
+            let mut good = Vec::new();
+            for (j, r) in imgs.into_iter().enumerate() {
+                match r {
+                    Ok(img) => {
+                        kept.push(1u8);
+                        good.push(img);
+                    }
+                    Err(msg) if opts.skip_unreadable => {
+                        let _ = msg;
+                        kept.push(0u8);
+                    }
+                    Err(msg) => {
+                        let src = index.items[c * chunk + j].source.describe();
+                        return Err(FeatureError::Image { path: src, message: msg });
+                    }
+                }
+            }
+            let mut features = Vec::with_capacity(good.len() * dim);
+            for batch in good.chunks(opts.batch_size.max(1)) {
+                let f = job.extractor.extract(batch)?;
+                features.extend(f.iter());
+                bar.inc(batch.len() as u64);
+            }
+            bar.inc((kept.len() - good.len()) as u64);
+            write_chunk(&chunk_path(c), &Chunk { kept, features }, dim)?;
+            computed += 1;
+            if opts.stop_after_chunks.is_some_and(|k| computed >= k) && computed < todo.len() {
+                return Err(FeatureError::Stopped(computed));
+            }
+        }
+        Ok(())
+    });
+    bar.finish_and_clear();
+    result?;
+    let file = assemble(job, n_chunks, &chunk_path, dim)?;
+    save(&file, out)?;
+    let _ = std::fs::remove_dir_all(&partial);
+    let secs = start.elapsed().as_secs_f64();
+    let fresh = n.saturating_sub(cached * chunk);
+    if opts.progress {
+        eprintln!(
+            "extracted {} images with {} ({} from earlier chunks) in {:.1}s, {:.1} images/s -> {}",
+            file.features.nrows(),
+            job.extractor.name(),
+            (cached * chunk).min(n),
+            secs,
+            fresh as f64 / secs.max(1e-9),
+            out.display()
+        );
+    }
+    Ok(file)
+}
+
+fn assemble(job: &Job<'_>, n_chunks: usize, chunk_path: &dyn Fn(usize) -> PathBuf, dim: usize) -> Result<FeatureFile, FeatureError> {
+    let index = job.index;
+    let mut instance_of = vec![-1i64; index.items.len()];
+    for (k, inst) in index.train.iter().enumerate() {
+        for &i in &inst.items {
+            instance_of[i] = k as i64;
+        }
+    }
+    let mut features = Vec::new();
+    let (mut labels, mut instance, mut sources, mut skipped) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut item = 0usize;
+    for c in 0..n_chunks {
+        let ch = read_chunk(&chunk_path(c))?;
+        features.extend(ch.features);
+        for k in ch.kept {
+            let it = &index.items[item];
+            if k == 1 {
+                labels.push(it.label as u32);
+                instance.push(instance_of[item]);
+                sources.push(it.source.describe());
+            } else {
+                skipped.push(it.source.describe());
+            }
+            item += 1;
+        }
+    }
+    let pre = job.extractor.preprocessing().clone();
+    let meta = FeatureMeta {
+        version: FORMAT_VERSION,
+        curio_version: env!("CARGO_PKG_VERSION").into(),
+        backbone: job.extractor.name().into(),
+        weight_sha256: job.weight_sha256.into(),
+        image_size: pre.input_size,
+        preprocessing: pre,
+        dim,
+        dataset: index.name.clone(),
+        split: index.split.clone(),
+        classes: index.classes.clone(),
+        instances: index.train.iter().map(|i| i.name.clone()).collect(),
+        sources,
+        skipped,
+    };
+    let rows = labels.len();
+    let features = Array2::from_shape_vec((rows, dim), features).map_err(|e| FeatureError::File { path: chunk_path(0), message: e.to_string() })?;
+    Ok(FeatureFile { meta, features, labels, instance })
+}
+
+fn sidecar(path: &Path) -> PathBuf {
+    path.with_extension("json")
+}
+
+/// Write a feature file (safetensors + JSON sidecar), each atomically.
+pub fn save(file: &FeatureFile, path: &Path) -> Result<(), FeatureError> {
+    let fb = bytes_f32(file.features.as_standard_layout().as_slice().expect("contiguous"));
+    let lb: Vec<u8> = file.labels.iter().flat_map(|x| x.to_le_bytes()).collect();
+    let ib: Vec<u8> = file.instance.iter().flat_map(|x| x.to_le_bytes()).collect();
+    let n = file.labels.len();
+    let meta = HashMap::from([("curio".to_string(), format!("{{\"version\":{},\"sidecar\":\"json\"}}", file.meta.version))]);
+    let tensors = vec![
+        ("features".to_string(), TensorView::new(Dtype::F32, vec![n, file.meta.dim], &fb).map_err(|e| file_err(path, e))?),
+        ("labels".to_string(), TensorView::new(Dtype::U32, vec![n], &lb).map_err(|e| file_err(path, e))?),
+        ("instance".to_string(), TensorView::new(Dtype::I64, vec![n], &ib).map_err(|e| file_err(path, e))?),
+    ];
+    let bytes = safetensors::tensor::serialize(tensors, Some(meta)).map_err(|e| file_err(path, e))?;
+    write_atomic(&sidecar(path), serde_json::to_string_pretty(&file.meta).expect("meta json").as_bytes())?;
+    write_atomic(path, &bytes)
+}
+
+/// Read a feature file written by [`save`].
+pub fn load(path: &Path) -> Result<FeatureFile, FeatureError> {
+    let bytes = std::fs::read(path).map_err(|e| file_err(path, e))?;
+    let side = sidecar(path);
+    let meta: FeatureMeta = serde_json::from_str(&std::fs::read_to_string(&side).map_err(|e| file_err(&side, e))?)
+        .map_err(|e| file_err(&side, e))?;
+    if meta.version != FORMAT_VERSION {
+        return Err(file_err(path, format!("feature file version {}, this build reads {FORMAT_VERSION}", meta.version)));
+    }
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| file_err(path, e))?;
+    let get = |name: &str| st.tensor(name).map_err(|e| file_err(path, format!("tensor `{name}`: {e}")));
+    let f = get("features")?;
+    let features: Vec<f32> = f.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    let labels = get("labels")?.data().chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    let instance = get("instance")?.data().chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect();
+    let shape = f.shape().to_vec();
+    let features = Array2::from_shape_vec((shape[0], shape[1]), features).map_err(|e| file_err(path, e))?;
+    Ok(FeatureFile { meta, features, labels, instance })
+}
+
+/// Load the cached features of `job` from `cache`, extracting them first if absent.
+pub fn cached(job: &Job<'_>, cache: &Path, opts: &ExtractOptions) -> Result<(FeatureFile, PathBuf), FeatureError> {
+    let path = job.cache_path(cache);
+    if path.is_file() && sidecar(&path).is_file() {
+        return Ok((load(&path)?, path));
+    }
+    Ok((extract(job, &path, opts)?, path))
+}
+
+/// A view helper: the features of `rows` as a matrix.
+pub fn select(features: ArrayView2<'_, f32>, rows: &[usize]) -> Array2<f32> {
+    features.select(ndarray::Axis(0), rows)
+}

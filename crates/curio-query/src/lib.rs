@@ -1,0 +1,27 @@
+//! Query strategies for Curio (SPEC section 6): which of the m unlabeled candidates to ask about.
+//!
+//! - [`Curiosity`]: the paper's `A_j = m_j / Σ_i p_j^i`, with p (the probability of an image
+//!   belonging to its most probable cluster) chosen by [`Probability`]; computed in log space.
+//! - [`Uncertainty`]: classifier-based scores: least confidence (the paper's softmax baseline,
+//!   or its literal "highest average" reading), entropy, margin.
+//! - [`RandomQuery`]: uniform.
+//!
+//! Before any class is learned (and, for the classifier scores, while fewer than two are), the
+//! scores carry no information: the strategies return no scores and selection falls back to
+//! random, flagged in the [`curio_core::Selection`].
+#![deny(missing_docs)]
+
+mod curiosity;
+mod uncertainty;
+
+pub use curiosity::{cluster_log_probabilities, Curiosity, CuriosityParams, Probability};
+pub use uncertainty::{RandomParams, RandomQuery, Uncertainty, UncertaintyKind, UncertaintyParams};
+
+/// `ln Σ exp(v)`, stable.
+pub fn log_sum_exp(v: impl IntoIterator<Item = f64> + Clone) -> f64 {
+    let m = v.clone().into_iter().fold(f64::NEG_INFINITY, f64::max);
+    if !m.is_finite() {
+        return m;
+    }
+    m + v.into_iter().map(|x| (x - m).exp()).sum::<f64>().ln()
+}
