@@ -9,6 +9,7 @@
 #![deny(missing_docs)]
 
 pub mod core50;
+pub mod fetch;
 pub mod folder;
 mod index;
 pub mod mnist;

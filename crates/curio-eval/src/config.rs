@@ -1,0 +1,158 @@
+//! The evaluation config (TOML): data set, backbone, learner, protocol and strategies.
+
+use std::path::{Path, PathBuf};
+
+use curio_data::DatasetSpec;
+use curio_registry::{Component, LearnerConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::EvalError;
+
+/// The backbone and its input.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BackboneConfig {
+    /// `efficientnet-lite0`, `mobilenet-v2` or `resnet18`.
+    pub name: String,
+    /// Square input side fed to the network.
+    #[serde(default = "default_size")]
+    pub input_size: usize,
+    /// Resize the shorter side to this and centre-crop `input_size` (the authors' 256/224).
+    #[serde(default)]
+    pub resize_shorter: Option<usize>,
+    /// A weight file (required for resnet18; the others are fetched into the cache if absent).
+    #[serde(default)]
+    pub weights: Option<PathBuf>,
+    /// Images per forward pass.
+    #[serde(default = "default_batch")]
+    pub batch_size: usize,
+}
+
+fn default_size() -> usize {
+    128
+}
+fn default_batch() -> usize {
+    32
+}
+
+/// The curiosity-driven protocol (SPEC section 7).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProtocolConfig {
+    /// Candidates shown per increment (m).
+    #[serde(default = "default_candidates")]
+    pub candidates: usize,
+    /// Candidates asked about per increment (k of m); the rest return to the pool.
+    #[serde(default = "one")]
+    pub ask: usize,
+    /// Increments per run.
+    pub increments: usize,
+    /// Report (and average) the first N increments; all when absent.
+    #[serde(default)]
+    pub report_first: Option<usize>,
+    /// One run per seed and strategy.
+    pub seeds: Vec<u64>,
+}
+
+fn default_candidates() -> usize {
+    5
+}
+fn one() -> usize {
+    1
+}
+
+/// A strategy to compare, with an optional display name.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StrategyConfig {
+    /// Display name (default: the section's label).
+    #[serde(default)]
+    pub name: Option<String>,
+    /// The component.
+    #[serde(flatten)]
+    pub component: Component,
+}
+
+impl StrategyConfig {
+    /// The display name.
+    pub fn display(&self) -> String {
+        self.name.clone().unwrap_or_else(|| self.component.label())
+    }
+}
+
+/// Clustering threshold calibration: choose D so that Agg-Var keeps this many clusters per vector.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationConfig {
+    /// Target clusters / vectors.
+    pub memory_ratio: f64,
+    /// Training instances used to calibrate (the first N of the pool, in index order).
+    #[serde(default = "default_cal")]
+    pub instances: usize,
+}
+
+fn default_cal() -> usize {
+    40
+}
+
+/// A whole evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalConfig {
+    /// A name for the report.
+    pub name: String,
+    /// The data set.
+    pub dataset: DatasetSpec,
+    /// The backbone.
+    pub backbone: BackboneConfig,
+    /// The learner.
+    pub learner: LearnerConfig,
+    /// Optional threshold calibration (overrides `learner.clusterer.threshold`).
+    #[serde(default)]
+    pub calibrate: Option<CalibrationConfig>,
+    /// The protocol.
+    pub protocol: ProtocolConfig,
+    /// Strategies to compare.
+    pub strategies: Vec<StrategyConfig>,
+}
+
+impl EvalConfig {
+    /// Parse TOML text; `origin` names the file in errors.
+    pub fn parse(text: &str, origin: &Path) -> Result<Self, EvalError> {
+        let cfg: EvalConfig = toml::from_str(text).map_err(|e| EvalError::Config { path: origin.to_path_buf(), message: e.to_string() })?;
+        cfg.validate(origin)?;
+        Ok(cfg)
+    }
+
+    /// Read and parse a config file.
+    pub fn load(path: &Path) -> Result<Self, EvalError> {
+        let text = std::fs::read_to_string(path).map_err(|e| EvalError::Config { path: path.to_path_buf(), message: e.to_string() })?;
+        Self::parse(&text, path)
+    }
+
+    fn validate(&self, origin: &Path) -> Result<(), EvalError> {
+        let bad = |m: String| Err(EvalError::Config { path: origin.to_path_buf(), message: m });
+        let p = &self.protocol;
+        if p.candidates == 0 {
+            return bad("protocol.candidates must be >= 1".into());
+        }
+        if p.ask == 0 || p.ask > p.candidates {
+            return bad(format!("protocol.ask = {} must be in 1..=candidates ({})", p.ask, p.candidates));
+        }
+        if p.increments == 0 {
+            return bad("protocol.increments must be >= 1".into());
+        }
+        if p.seeds.is_empty() {
+            return bad("protocol.seeds is empty".into());
+        }
+        if self.strategies.is_empty() {
+            return bad("no [[strategies]] given".into());
+        }
+        let mut names: Vec<String> = self.strategies.iter().map(|s| s.display()).collect();
+        names.sort();
+        names.dedup();
+        if names.len() != self.strategies.len() {
+            return bad("two strategies have the same name; give them distinct `name`s".into());
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,286 @@
+//! Curio's component registry: the one place that knows every implementation.
+//!
+//! A component is configured as a TOML table `{ kind = "...", <its parameters> }`. The
+//! [`Registry`] maps each kind to a constructor that deserialises the parameters (unknown fields
+//! rejected), checks them and returns the trait object. Third-party crates add their own kinds
+//! with [`Registry::register_query`] (and its siblings) and are then usable from config files with
+//! no change to Curio's crates.
+#![deny(missing_docs)]
+
+use std::collections::BTreeMap;
+
+use curio_core::{Checked, Classifier, Clusterer, QueryStrategy, RehearsalGenerator};
+use curio_learner::Learner;
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+/// A component section: its kind and its parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Component {
+    /// The registered kind, e.g. `agg-var`.
+    pub kind: String,
+    /// Everything else in the table.
+    #[serde(flatten)]
+    pub params: toml::Table,
+}
+
+impl Component {
+    /// A section of `kind` with no parameters.
+    pub fn kind(kind: &str) -> Self {
+        Self { kind: kind.into(), params: toml::Table::new() }
+    }
+
+    /// The same section with `key = value` set.
+    pub fn with(mut self, key: &str, value: impl Into<toml::Value>) -> Self {
+        self.params.insert(key.into(), value.into());
+        self
+    }
+
+    /// A short label: the kind plus its parameters, e.g. `curiosity(probability=distance)`.
+    pub fn label(&self) -> String {
+        if self.params.is_empty() {
+            return self.kind.clone();
+        }
+        let p: Vec<String> = self.params.iter().map(|(k, v)| format!("{k}={}", v.to_string().trim_matches('"'))).collect();
+        format!("{}({})", self.kind, p.join(","))
+    }
+}
+
+/// Errors building a component.
+#[derive(Debug, Error)]
+pub enum RegistryError {
+    /// No such kind for this role.
+    #[error("unknown {role} kind `{kind}`; known: {known}")]
+    UnknownKind {
+        /// The role, e.g. `query strategy`.
+        role: &'static str,
+        /// The kind asked for.
+        kind: String,
+        /// The registered kinds.
+        known: String,
+    },
+    /// The parameters did not deserialise (unknown field, wrong type).
+    #[error("{role} `{kind}`: {message}")]
+    Params {
+        /// The role.
+        role: &'static str,
+        /// The kind.
+        kind: String,
+        /// The deserialiser's message, naming the field.
+        message: String,
+    },
+    /// A parameter was out of range.
+    #[error(transparent)]
+    Invalid(#[from] curio_core::ParamError),
+}
+
+/// Deserialise `section.params` into `P` (unknown fields rejected by `P`) and check it.
+pub fn parse_params<P: DeserializeOwned + Checked>(role: &'static str, section: &Component) -> Result<P::Output, RegistryError> {
+    let p: P = toml::Value::Table(section.params.clone())
+        .try_into()
+        .map_err(|e: toml::de::Error| RegistryError::Params { role, kind: section.kind.clone(), message: e.message().to_string() })?;
+    Ok(p.check()?)
+}
+
+/// A constructor of one role.
+pub type Ctor<T> = Box<dyn Fn(&Component) -> Result<Box<T>, RegistryError> + Send + Sync>;
+
+struct Table<T: ?Sized> {
+    role: &'static str,
+    ctors: BTreeMap<String, Ctor<T>>,
+}
+
+impl<T: ?Sized> Table<T> {
+    fn new(role: &'static str) -> Self {
+        Self { role, ctors: BTreeMap::new() }
+    }
+    fn build(&self, c: &Component) -> Result<Box<T>, RegistryError> {
+        let f = self.ctors.get(&c.kind).ok_or_else(|| RegistryError::UnknownKind {
+            role: self.role,
+            kind: c.kind.clone(),
+            known: self.ctors.keys().cloned().collect::<Vec<_>>().join(", "),
+        })?;
+        f(c)
+    }
+}
+
+/// Constructors by kind for every role.
+pub struct Registry {
+    clusterers: Table<dyn Clusterer>,
+    rehearsal: Table<dyn RehearsalGenerator>,
+    classifiers: Table<dyn Classifier>,
+    queries: Table<dyn QueryStrategy>,
+}
+
+macro_rules! simple {
+    ($role:expr, $p:ty) => {
+        Box::new(|c: &Component| Ok(Box::new(parse_params::<$p>($role, c)?) as Box<_>))
+    };
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SoftmaxParams {
+    #[serde(default = "lowest")]
+    pick: String,
+}
+
+fn lowest() -> String {
+    "lowest".into()
+}
+
+impl Checked for SoftmaxParams {
+    type Output = curio_query::Uncertainty;
+    fn check(&self) -> Result<Self::Output, curio_core::ParamError> {
+        use curio_query::UncertaintyKind::*;
+        match self.pick.as_str() {
+            "lowest" => Ok(curio_query::Uncertainty::new(LeastConfident)),
+            "highest" => Ok(curio_query::Uncertainty::new(MostConfident)),
+            other => Err(curio_core::ParamError::new("softmax", "pick", other, "\"lowest\" (least confident) or \"highest\"")),
+        }
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct NoParams {}
+
+struct Fixed(curio_query::UncertaintyKind);
+
+impl Registry {
+    /// A registry with every component of Curio's own crates.
+    pub fn with_builtins() -> Self {
+        let mut r = Self::empty();
+        r.clusterers.ctors.insert("agg-var".into(), simple!("clusterer", curio_cluster::AggVarParams));
+        r.clusterers.ctors.insert("k-means".into(), simple!("clusterer", curio_cluster::KMeansParams));
+        r.clusterers.ctors.insert("class-mean".into(), simple!("clusterer", curio_cluster::ClassMeanParams));
+        r.rehearsal.ctors.insert("gaussian".into(), simple!("rehearsal", curio_rehearsal::GaussianParams));
+        r.rehearsal.ctors.insert("centroid".into(), simple!("rehearsal", curio_rehearsal::CentroidParams));
+        r.rehearsal.ctors.insert("none".into(), simple!("rehearsal", curio_rehearsal::NoRehearsalParams));
+        r.classifiers.ctors.insert("linear".into(), simple!("classifier", curio_classifier::LinearHeadParams));
+        r.classifiers.ctors.insert("nearest-centroid".into(), simple!("classifier", curio_classifier::NearestCentroidParams));
+        r.queries.ctors.insert("curiosity".into(), simple!("query strategy", curio_query::CuriosityParams));
+        r.queries.ctors.insert("softmax".into(), simple!("query strategy", SoftmaxParams));
+        r.queries.ctors.insert("random".into(), simple!("query strategy", curio_query::RandomParams));
+        for (kind, k) in [("entropy", curio_query::UncertaintyKind::Entropy), ("margin", curio_query::UncertaintyKind::Margin)] {
+            let f = Fixed(k).0;
+            r.queries.ctors.insert(
+                kind.into(),
+                Box::new(move |c: &Component| {
+                    parse_params_none("query strategy", c)?;
+                    Ok(Box::new(curio_query::Uncertainty::new(f)) as Box<dyn QueryStrategy>)
+                }),
+            );
+        }
+        r
+    }
+
+    /// A registry with nothing registered.
+    pub fn empty() -> Self {
+        Self {
+            clusterers: Table::new("clusterer"),
+            rehearsal: Table::new("rehearsal generator"),
+            classifiers: Table::new("classifier"),
+            queries: Table::new("query strategy"),
+        }
+    }
+
+    /// Register a query strategy kind.
+    pub fn register_query(&mut self, kind: &str, ctor: Ctor<dyn QueryStrategy>) {
+        self.queries.ctors.insert(kind.into(), ctor);
+    }
+    /// Register a clusterer kind.
+    pub fn register_clusterer(&mut self, kind: &str, ctor: Ctor<dyn Clusterer>) {
+        self.clusterers.ctors.insert(kind.into(), ctor);
+    }
+    /// Register a rehearsal generator kind.
+    pub fn register_rehearsal(&mut self, kind: &str, ctor: Ctor<dyn RehearsalGenerator>) {
+        self.rehearsal.ctors.insert(kind.into(), ctor);
+    }
+    /// Register a classifier kind.
+    pub fn register_classifier(&mut self, kind: &str, ctor: Ctor<dyn Classifier>) {
+        self.classifiers.ctors.insert(kind.into(), ctor);
+    }
+
+    /// Build a clusterer.
+    pub fn clusterer(&self, c: &Component) -> Result<Box<dyn Clusterer>, RegistryError> {
+        self.clusterers.build(c)
+    }
+    /// Build a rehearsal generator.
+    pub fn rehearsal(&self, c: &Component) -> Result<Box<dyn RehearsalGenerator>, RegistryError> {
+        self.rehearsal.build(c)
+    }
+    /// Build a classifier.
+    pub fn classifier(&self, c: &Component) -> Result<Box<dyn Classifier>, RegistryError> {
+        self.classifiers.build(c)
+    }
+    /// Build a query strategy.
+    pub fn query(&self, c: &Component) -> Result<Box<dyn QueryStrategy>, RegistryError> {
+        self.queries.build(c)
+    }
+
+    /// Build a learner from its config.
+    pub fn learner(&self, cfg: &LearnerConfig) -> Result<Learner, RegistryError> {
+        let threshold = cfg.clusterer.params.get("threshold").and_then(|v| v.as_float().or(v.as_integer().map(|i| i as f64)));
+        Ok(Learner::new(self.clusterer(&cfg.clusterer)?, self.rehearsal(&cfg.rehearsal)?, self.classifier(&cfg.classifier)?)
+            .with_max_clusters(cfg.max_clusters)
+            .with_threshold(threshold))
+    }
+}
+
+fn parse_params_none(role: &'static str, c: &Component) -> Result<(), RegistryError> {
+    let _: NoParams = toml::Value::Table(c.params.clone())
+        .try_into()
+        .map_err(|e: toml::de::Error| RegistryError::Params { role, kind: c.kind.clone(), message: e.message().to_string() })?;
+    Ok(())
+}
+
+/// The learner's three components and its memory budget.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LearnerConfig {
+    /// The clusterer section.
+    pub clusterer: Component,
+    /// The rehearsal section.
+    pub rehearsal: Component,
+    /// The classifier section.
+    pub classifier: Component,
+    /// Cap on the total number of clusters.
+    #[serde(default)]
+    pub max_clusters: Option<usize>,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            clusterer: Component::kind("agg-var").with("threshold", 17.5),
+            rehearsal: Component::kind("gaussian"),
+            classifier: Component::kind("linear"),
+            max_clusters: None,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn builds_every_builtin_and_names_bad_input() {
+        let r = Registry::with_builtins();
+        for k in ["curiosity", "softmax", "random", "entropy", "margin"] {
+            assert!(r.query(&Component::kind(k)).is_ok(), "{k}");
+        }
+        let e = r.query(&Component::kind("oracle")).err().unwrap().to_string();
+        assert!(e.contains("oracle") && e.contains("curiosity"), "{e}");
+        let e = r.query(&Component::kind("curiosity").with("tua", 1.0)).err().unwrap().to_string();
+        assert!(e.contains("tua"), "{e}");
+        let e = r.clusterer(&Component::kind("agg-var").with("threshold", -2.0)).err().unwrap().to_string();
+        assert!(e.contains("threshold") && e.contains("-2"), "{e}");
+        let e = r.query(&Component::kind("softmax").with("pick", "middle")).err().unwrap().to_string();
+        assert!(e.contains("pick") && e.contains("middle"), "{e}");
+        let l = r.learner(&LearnerConfig::default()).unwrap();
+        assert_eq!(l.describe(), "agg-var/gaussian/linear");
+    }
+}
