@@ -37,7 +37,11 @@ fn learner_bench() -> Result<()> {
     let t = Instant::now();
     agg.update(&mut class, x.view(), &mut seeded_rng(0, 0))?;
     let s = t.elapsed().as_secs_f64();
-    println!("agg-var: 10,000 x 512 vectors of one class -> {} clusters in {:.3} s (target < 1 s)", class.clusters.len(), s);
+    println!(
+        "agg-var: 10,000 x 512 vectors of one class -> {} clusters in {:.3} s (target < 1 s)",
+        class.clusters.len(),
+        s
+    );
 
     let registry = curio_registry::Registry::with_builtins();
     let mut learner = registry.learner(&LearnerConfig {
@@ -48,11 +52,16 @@ fn learner_bench() -> Result<()> {
     })?;
     // Memory of 10 classes x 2,000 represented vectors, then one increment with a small new instance.
     let mut rng = seeded_rng(0, 1);
-    let mut memory = curio_core::ClusterMemory { dim: 512, classes: Vec::new() };
+    let mut memory = curio_core::ClusterMemory {
+        dim: 512,
+        classes: Vec::new(),
+    };
     for c in 0..10 {
         let mut cc = ClassClusters::new(c);
         for _ in 0..200 {
-            let mean: Vec<f64> = (0..512).map(|_| normal(&mut rng) as f64 + c as f64).collect();
+            let mean: Vec<f64> = (0..512)
+                .map(|_| normal(&mut rng) as f64 + c as f64)
+                .collect();
             let mut k = Cluster::from_stats(10, mean, &vec![0.01; 512]);
             k.count = 10;
             cc.clusters.push(k);
@@ -73,7 +82,9 @@ fn extract_bench(cache: &Path, root: &Path) -> Result<()> {
     use curio_core::FeatureExtractor;
     let index = curio_data::folder::load("eth80", root, &Default::default())?;
     let cacheidx = curio_data::IdxCache::default();
-    let imgs: Vec<_> = (0..320).map(|i| index.load_image(i, &cacheidx)).collect::<Result<_, _>>()?;
+    let imgs: Vec<_> = (0..320)
+        .map(|i| index.load_image(i, &cacheidx))
+        .collect::<Result<_, _>>()?;
     println!("threads: {}", candle_core::utils::get_num_threads());
     for kind in [BackboneKind::EfficientnetLite0, BackboneKind::MobilenetV2] {
         let w = curio_weights::fetch(kind.name(), cache, &Default::default())?;
@@ -84,16 +95,36 @@ fn extract_bench(cache: &Path, root: &Path) -> Result<()> {
             net.extract(b)?;
         }
         let s = t.elapsed().as_secs_f64();
-        println!("{}: {:.1} images/s at 128x128, batch 32 (target >= 150)", kind.name(), imgs.len() as f64 / s);
+        println!(
+            "{}: {:.1} images/s at 128x128, batch 32 (target >= 150)",
+            kind.name(),
+            imgs.len() as f64 / s
+        );
     }
     let kind = BackboneKind::EfficientnetLite0;
     let w = curio_weights::fetch(kind.name(), cache, &Default::default())?;
     let net = Backbone::load(kind, &w, kind.preprocessing(128, None))?;
     let tmp = std::env::temp_dir().join(format!("curio-bench-{}", std::process::id()));
-    let job = curio_features::Job { index: &index, extractor: &net, weight_sha256: "bench" };
+    let job = curio_features::Job {
+        index: &index,
+        extractor: &net,
+        weight_sha256: "bench",
+    };
     let t = Instant::now();
-    curio_features::extract(&job, &tmp.join("eth80.safetensors"), &curio_features::ExtractOptions { progress: false, ..Default::default() })?;
-    println!("all of ETH-80 ({} images) with {}: {:.1} s including decoding and writing", index.items.len(), kind.name(), t.elapsed().as_secs_f64());
+    curio_features::extract(
+        &job,
+        &tmp.join("eth80.safetensors"),
+        &curio_features::ExtractOptions {
+            progress: false,
+            ..Default::default()
+        },
+    )?;
+    println!(
+        "all of ETH-80 ({} images) with {}: {:.1} s including decoding and writing",
+        index.items.len(),
+        kind.name(),
+        t.elapsed().as_secs_f64()
+    );
     let _ = std::fs::remove_dir_all(&tmp);
     Ok(())
 }
@@ -105,14 +136,18 @@ fn protocol_bench() -> Result<()> {
     let centres = Array2::from_shape_fn((classes, dim), |_| 2.0 * normal(&mut rng));
     let make = |label: usize, n: usize, rng: &mut curio_core::CurioRng| -> Array2<f32> {
         let offset: Vec<f32> = (0..dim).map(|_| normal(rng)).collect();
-        Array2::from_shape_fn((n, dim), |(_, d)| centres[[label, d]] + offset[d] + 0.5 * normal(rng))
+        Array2::from_shape_fn((n, dim), |(_, d)| {
+            centres[[label, d]] + offset[d] + 0.5 * normal(rng)
+        })
     };
     let instances: Vec<Array2<f32>> = (0..400).map(|i| make(i % classes, per, &mut rng)).collect();
     let labels: Vec<usize> = (0..400).map(|i| i % classes).collect();
     let tests: Vec<Array2<f32>> = (0..150).map(|i| make(i % classes, per, &mut rng)).collect();
     let views: Vec<_> = tests.iter().map(|t| t.view()).collect();
     let test_x = ndarray::concatenate(ndarray::Axis(0), &views)?;
-    let test_y: Vec<usize> = (0..150).flat_map(|i| std::iter::repeat(i % classes).take(per)).collect();
+    let test_y: Vec<usize> = (0..150)
+        .flat_map(|i| std::iter::repeat(i % classes).take(per))
+        .collect();
     let prep = curio_eval::Prepared {
         names: (0..400).map(|i| format!("i{i}")).collect(),
         instances,
@@ -122,7 +157,13 @@ fn protocol_bench() -> Result<()> {
         n_classes: classes,
         features: None,
     };
-    let (d, ratio) = curio_cluster::calibrate_threshold(&prep.instances[..10].iter().map(|x| x.view()).collect::<Vec<_>>(), 0.1)?;
+    let (d, ratio) = curio_cluster::calibrate_threshold(
+        &prep.instances[..10]
+            .iter()
+            .map(|x| x.view())
+            .collect::<Vec<_>>(),
+        0.1,
+    )?;
     println!("synthetic CORe50-size features; Agg-Var D = {d:.3} (memory ratio {ratio:.3})");
     let learner = LearnerConfig {
         clusterer: Component::kind("agg-var").with("threshold", d),
@@ -131,21 +172,49 @@ fn protocol_bench() -> Result<()> {
         max_clusters: None,
     };
     let registry = crate::registry();
-    let strategies = [Component::kind("curiosity"), Component::kind("softmax"), Component::kind("random")];
-    let protocol = curio_eval::ProtocolConfig { candidates: 5, ask: 1, increments: 50, report_first: None, seeds: vec![0, 1, 2, 3, 4] };
+    let strategies = [
+        Component::kind("curiosity"),
+        Component::kind("softmax"),
+        Component::kind("random"),
+    ];
+    let protocol = curio_eval::ProtocolConfig {
+        candidates: 5,
+        ask: 1,
+        increments: 50,
+        report_first: None,
+        seeds: vec![0, 1, 2, 3, 4],
+    };
     let cfg = curio_eval::EvalConfig {
         name: "bench".into(),
-        dataset: curio_data::DatasetSpec::Folder { root: "synthetic".into(), split: Default::default() },
-        backbone: curio_eval::config::BackboneConfig { name: "none".into(), input_size: 128, resize_shorter: None, weights: None, batch_size: 32 },
+        dataset: curio_data::DatasetSpec::Folder {
+            root: "synthetic".into(),
+            split: Default::default(),
+        },
+        backbone: curio_eval::config::BackboneConfig {
+            name: "none".into(),
+            input_size: 128,
+            resize_shorter: None,
+            weights: None,
+            batch_size: 32,
+        },
         learner: learner.clone(),
         calibrate: None,
         protocol: protocol.clone(),
-        strategies: strategies.iter().map(|c| curio_eval::StrategyConfig { name: None, component: c.clone() }).collect(),
+        strategies: strategies
+            .iter()
+            .map(|c| curio_eval::StrategyConfig {
+                name: None,
+                component: c.clone(),
+            })
+            .collect(),
     };
     let out = std::env::temp_dir().join(format!("curio-bench-protocol-{}", std::process::id()));
     let t = Instant::now();
     curio_eval::evaluate(&cfg, &prep, &out, &registry, &Default::default())?;
-    println!("full protocol, 3 strategies x 5 seeds x 50 increments: {:.1} s (target < 60 s)", t.elapsed().as_secs_f64());
+    println!(
+        "full protocol, 3 strategies x 5 seeds x 50 increments: {:.1} s (target < 60 s)",
+        t.elapsed().as_secs_f64()
+    );
     let _ = std::fs::remove_dir_all(&out);
     // Cost growth: one curiosity run to 400 increments, timing each increment.
     let strat = registry.query(&Component::kind("curiosity"))?;
@@ -159,14 +228,24 @@ fn protocol_bench() -> Result<()> {
         let m = 5.min(pool.len());
         let picks = rand::seq::index::sample(&mut prng, pool.len(), m).into_vec();
         let ids: Vec<usize> = picks.iter().map(|&p| pool[p]).collect();
-        let cands: Vec<curio_core::Candidate> = ids.iter().map(|&i| curio_core::Candidate { id: i, features: prep.instances[i].view() }).collect();
+        let cands: Vec<curio_core::Candidate> = ids
+            .iter()
+            .map(|&i| curio_core::Candidate {
+                id: i,
+                features: prep.instances[i].view(),
+            })
+            .collect();
         let sel = strat.select(&l, &cands, 1, &mut arng)?;
         let i = ids[sel.chosen[0]];
         l.learn(prep.instances[i].view(), prep.labels[i], &mut lrng)?;
         pool.retain(|&p| p != i);
         let _acc = l.accuracy(prep.test_x.view(), &prep.test_y)?;
         if [10, 50, 200, 400].contains(&inc) {
-            println!("increment {inc}: {:.2} s ({} clusters)", t.elapsed().as_secs_f64(), l.memory().n_clusters());
+            println!(
+                "increment {inc}: {:.2} s ({} clusters)",
+                t.elapsed().as_secs_f64(),
+                l.memory().n_clusters()
+            );
         }
     }
     Ok(())

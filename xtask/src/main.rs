@@ -59,18 +59,43 @@ pub fn registry() -> curio_registry::Registry {
     r
 }
 
-fn eval(cache: &Path, config: &Path, out: &Path, root: Option<PathBuf>) -> Result<curio_eval::Results> {
+fn eval(
+    cache: &Path,
+    config: &Path,
+    out: &Path,
+    root: Option<PathBuf>,
+) -> Result<curio_eval::Results> {
     let mut cfg = curio_eval::EvalConfig::load(config)?;
     if let Some(r) = root {
         cfg.dataset.set_root(r);
     }
-    eprintln!("evaluation `{}`: {} strategies x {} seeds, {} increments", cfg.name, cfg.strategies.len(), cfg.protocol.seeds.len(), cfg.protocol.increments);
+    eprintln!(
+        "evaluation `{}`: {} strategies x {} seeds, {} increments",
+        cfg.name,
+        cfg.strategies.len(),
+        cfg.protocol.seeds.len(),
+        cfg.protocol.increments
+    );
     let prep = curio_eval::prepare(&cfg, cache, true)?;
-    eprintln!("{} training instances, {} test images, {} classes", prep.instances.len(), prep.test_y.len(), prep.n_classes);
-    let opts = curio_eval::EvalOptions { verbose: true, ..Default::default() };
+    eprintln!(
+        "{} training instances, {} test images, {} classes",
+        prep.instances.len(),
+        prep.test_y.len(),
+        prep.n_classes
+    );
+    let opts = curio_eval::EvalOptions {
+        verbose: true,
+        ..Default::default()
+    };
     let res = curio_eval::evaluate(&cfg, &prep, out, &registry(), &opts)?;
     println!("\n{}", curio_eval::report::table(&res));
-    for f in ["report.md", "results.json", "results.csv", "fig3.png", "fig3.svg"] {
+    for f in [
+        "report.md",
+        "results.json",
+        "results.csv",
+        "fig3.png",
+        "fig3.svg",
+    ] {
         println!("{}", out.join(f).display());
     }
     Ok(res)
@@ -84,7 +109,8 @@ fn main() -> Result<()> {
         Cmd::Main { out } => {
             eprintln!("setup: weights into {}", cache.display());
             for n in ["efficientnet-lite0", "mobilenet-v2"] {
-                let p = curio_weights::fetch(n, &cache, &Default::default()).with_context(|| format!("fetching {n}"))?;
+                let p = curio_weights::fetch(n, &cache, &Default::default())
+                    .with_context(|| format!("fetching {n}"))?;
                 eprintln!("  {n}: {}", p.display());
             }
             let data = curio_data::fetch::fashion_mnist(&cache)?;

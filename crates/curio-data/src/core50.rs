@@ -11,8 +11,18 @@ use crate::index::{image_files, DatasetIndex, Instance, Item, Source};
 use crate::DataError;
 
 /// The ten CORe50 categories, in label order.
-pub const CATEGORIES: [&str; 10] =
-    ["plug adapter", "mobile phone", "scissors", "light bulb", "can", "glass", "ball", "marker", "cup", "remote control"];
+pub const CATEGORIES: [&str; 10] = [
+    "plug adapter",
+    "mobile phone",
+    "scissors",
+    "light bulb",
+    "can",
+    "glass",
+    "ball",
+    "marker",
+    "cup",
+    "remote control",
+];
 
 /// Which sessions and frames to use.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -28,7 +38,11 @@ pub struct Core50Split {
 
 impl Default for Core50Split {
     fn default() -> Self {
-        Self { test_sessions: vec![3, 7, 10], test_stride: 1, train_stride: 1 }
+        Self {
+            test_sessions: vec![3, 7, 10],
+            test_stride: 1,
+            train_stride: 1,
+        }
     }
 }
 
@@ -39,7 +53,10 @@ fn images_dir(root: &Path) -> Result<PathBuf, DataError> {
             return Ok(p);
         }
     }
-    Err(DataError::malformed(root, "expected CORe50's core50_128x128/sS/oO/C_SS_OO_FFF.png layout (no sS directories found)"))
+    Err(DataError::malformed(
+        root,
+        "expected CORe50's core50_128x128/sS/oO/C_SS_OO_FFF.png layout (no sS directories found)",
+    ))
 }
 
 /// Index a CORe50 tree.
@@ -72,18 +89,34 @@ pub fn load(root: &Path, split: &Core50Split) -> Result<DatasetIndex, DataError>
                 continue;
             }
             let label = (o - 1) / 5;
-            let stride = if test { split.test_stride } else { split.train_stride };
+            let stride = if test {
+                split.test_stride
+            } else {
+                split.train_stride
+            };
             let files = image_files(&odir)?;
             for f in &files {
-                let ok = f.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with(&format!("C_{s:02}_{o:02}_")));
+                let ok = f
+                    .file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.starts_with(&format!("C_{s:02}_{o:02}_")));
                 if !ok {
-                    return Err(DataError::malformed(f, format!("expected a frame named C_{s:02}_{o:02}_FFF.png in {}", odir.display())));
+                    return Err(DataError::malformed(
+                        f,
+                        format!(
+                            "expected a frame named C_{s:02}_{o:02}_FFF.png in {}",
+                            odir.display()
+                        ),
+                    ));
                 }
             }
             let mut items = Vec::new();
             for f in files.into_iter().step_by(stride) {
                 items.push(idx.items.len());
-                idx.items.push(Item { source: Source::File(f), label });
+                idx.items.push(Item {
+                    source: Source::File(f),
+                    label,
+                });
             }
             if items.is_empty() {
                 continue;
@@ -91,12 +124,19 @@ pub fn load(root: &Path, split: &Core50Split) -> Result<DatasetIndex, DataError>
             if test {
                 idx.test.extend(items);
             } else {
-                idx.train.push(Instance { name: format!("s{s}/o{o}"), label, items });
+                idx.train.push(Instance {
+                    name: format!("s{s}/o{o}"),
+                    label,
+                    items,
+                });
             }
         }
     }
     if idx.items.is_empty() {
-        return Err(DataError::malformed(&dir, "no CORe50 frames found under sS/oO/"));
+        return Err(DataError::malformed(
+            &dir,
+            "no CORe50 frames found under sS/oO/",
+        ));
     }
     Ok(idx)
 }

@@ -10,19 +10,38 @@ use crate::DataError;
 pub const FASHION_MNIST_SYSTEM_DIR: &str = "/usr/share/datasets/fashion-mnist";
 
 /// Fashion-MNIST's class names, in label order.
-pub const FASHION_MNIST_CLASSES: [&str; 10] =
-    ["t-shirt/top", "trouser", "pullover", "dress", "coat", "sandal", "shirt", "sneaker", "bag", "ankle boot"];
+pub const FASHION_MNIST_CLASSES: [&str; 10] = [
+    "t-shirt/top",
+    "trouser",
+    "pullover",
+    "dress",
+    "coat",
+    "sandal",
+    "shirt",
+    "sneaker",
+    "bag",
+    "ankle boot",
+];
 
 fn has_idx(dir: &Path) -> bool {
-    dir.join("train-images-idx3-ubyte.gz").is_file() && dir.join("t10k-labels-idx1-ubyte.gz").is_file()
+    dir.join("train-images-idx3-ubyte.gz").is_file()
+        && dir.join("t10k-labels-idx1-ubyte.gz").is_file()
 }
 
 fn run(cmd: &mut Command, what: &str, at: &Path) -> Result<(), DataError> {
-    let out = cmd.output().map_err(|e| DataError::malformed(at, format!("cannot run {what}: {e}")))?;
+    let out = cmd
+        .output()
+        .map_err(|e| DataError::malformed(at, format!("cannot run {what}: {e}")))?;
     if out.status.success() {
         Ok(())
     } else {
-        Err(DataError::malformed(at, format!("{what} failed: {}", String::from_utf8_lossy(&out.stderr).trim())))
+        Err(DataError::malformed(
+            at,
+            format!(
+                "{what} failed: {}",
+                String::from_utf8_lossy(&out.stderr).trim()
+            ),
+        ))
     }
 }
 
@@ -41,10 +60,22 @@ pub fn fashion_mnist(cache: &Path) -> Result<PathBuf, DataError> {
     }
     let dl = cache.join("datasets").join(".download");
     std::fs::create_dir_all(&dl).map_err(|e| DataError::io(&dl, e))?;
-    let get = || run(Command::new("apt-get").args(["download", "dataset-fashion-mnist"]).current_dir(&dl), "apt-get download dataset-fashion-mnist", &dl);
+    let get = || {
+        run(
+            Command::new("apt-get")
+                .args(["download", "dataset-fashion-mnist"])
+                .current_dir(&dl),
+            "apt-get download dataset-fashion-mnist",
+            &dl,
+        )
+    };
     if get().is_err() {
         // Fresh machines have empty package lists.
-        run(Command::new("apt-get").args(["update", "-qq"]), "apt-get update", &dl)?;
+        run(
+            Command::new("apt-get").args(["update", "-qq"]),
+            "apt-get update",
+            &dl,
+        )?;
         get()?;
     }
     let deb = std::fs::read_dir(&dl)
@@ -54,13 +85,20 @@ pub fn fashion_mnist(cache: &Path) -> Result<PathBuf, DataError> {
         .ok_or_else(|| DataError::malformed(&dl, "apt-get download left no .deb here"))?;
     let tmp = cache.join("datasets").join(".unpack");
     let _ = std::fs::remove_dir_all(&tmp);
-    run(Command::new("dpkg-deb").arg("-x").arg(&deb).arg(&tmp), "dpkg-deb -x", &deb)?;
+    run(
+        Command::new("dpkg-deb").arg("-x").arg(&deb).arg(&tmp),
+        "dpkg-deb -x",
+        &deb,
+    )?;
     let _ = std::fs::remove_dir_all(&root);
     std::fs::rename(&tmp, &root).map_err(|e| DataError::io(&root, e))?;
     let _ = std::fs::remove_dir_all(&dl);
     if has_idx(&dir) {
         Ok(dir)
     } else {
-        Err(DataError::malformed(&dir, "the unpacked package has no Fashion-MNIST IDX files here"))
+        Err(DataError::malformed(
+            &dir,
+            "the unpacked package has no Fashion-MNIST IDX files here",
+        ))
     }
 }

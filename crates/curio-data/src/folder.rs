@@ -21,24 +21,39 @@ pub struct FolderSplit {
 
 impl Default for FolderSplit {
     fn default() -> Self {
-        Self { test_every: 4, instances_per_object: 3 }
+        Self {
+            test_every: 4,
+            instances_per_object: 3,
+        }
     }
 }
 
 /// Index `root` as `CATEGORY/INSTANCE/*` with `split`.
 pub fn load(name: &str, root: &Path, split: &FolderSplit) -> Result<DatasetIndex, DataError> {
     if split.test_every < 2 {
-        return Err(DataError::malformed(root, format!("split.test_every must be >= 2, got {}", split.test_every)));
+        return Err(DataError::malformed(
+            root,
+            format!("split.test_every must be >= 2, got {}", split.test_every),
+        ));
     }
     if split.instances_per_object == 0 {
-        return Err(DataError::malformed(root, "split.instances_per_object must be >= 1"));
+        return Err(DataError::malformed(
+            root,
+            "split.instances_per_object must be >= 1",
+        ));
     }
     if !root.is_dir() {
-        return Err(DataError::malformed(root, "expected a directory of CATEGORY/INSTANCE/*.png|jpg"));
+        return Err(DataError::malformed(
+            root,
+            "expected a directory of CATEGORY/INSTANCE/*.png|jpg",
+        ));
     }
     let cats = sub_dirs(root)?;
     if cats.is_empty() {
-        return Err(DataError::malformed(root, "expected CATEGORY sub-directories, found none"));
+        return Err(DataError::malformed(
+            root,
+            "expected CATEGORY sub-directories, found none",
+        ));
     }
     let mut idx = DatasetIndex {
         name: name.to_string(),
@@ -58,18 +73,31 @@ pub fn load(name: &str, root: &Path, split: &FolderSplit) -> Result<DatasetIndex
         idx.classes.push(cname.clone());
         let objects = sub_dirs(&cat)?;
         if objects.is_empty() {
-            return Err(DataError::malformed(&cat, "expected INSTANCE sub-directories with images, found none"));
+            return Err(DataError::malformed(
+                &cat,
+                "expected INSTANCE sub-directories with images, found none",
+            ));
         }
         for obj in objects {
             let files = image_files(&obj)?;
             if files.len() < split.test_every {
-                return Err(DataError::malformed(&obj, format!("expected at least {} images, found {}", split.test_every, files.len())));
+                return Err(DataError::malformed(
+                    &obj,
+                    format!(
+                        "expected at least {} images, found {}",
+                        split.test_every,
+                        files.len()
+                    ),
+                ));
             }
             let oname = obj.file_name().unwrap().to_string_lossy().into_owned();
             let mut rest = Vec::new();
             for (i, f) in files.into_iter().enumerate() {
                 let item = idx.items.len();
-                idx.items.push(Item { source: Source::File(f), label });
+                idx.items.push(Item {
+                    source: Source::File(f),
+                    label,
+                });
                 if i % split.test_every == 0 {
                     idx.test.push(item);
                 } else {
@@ -79,7 +107,11 @@ pub fn load(name: &str, root: &Path, split: &FolderSplit) -> Result<DatasetIndex
             let k = split.instances_per_object.min(rest.len());
             for part in 0..k {
                 let (a, b) = (part * rest.len() / k, (part + 1) * rest.len() / k);
-                idx.train.push(Instance { name: format!("{cname}/{oname}#{part}"), label, items: rest[a..b].to_vec() });
+                idx.train.push(Instance {
+                    name: format!("{cname}/{oname}#{part}"),
+                    label,
+                    items: rest[a..b].to_vec(),
+                });
             }
         }
     }
@@ -97,16 +129,28 @@ mod tests {
             let d = dir.path().join(c).join(o);
             std::fs::create_dir_all(&d).unwrap();
             for v in 0..9 {
-                image::RgbImage::new(2, 2).save(d.join(format!("{o}-{v:03}.png"))).unwrap();
+                image::RgbImage::new(2, 2)
+                    .save(d.join(format!("{o}-{v:03}.png")))
+                    .unwrap();
             }
         }
-        let idx = load("t", dir.path(), &FolderSplit { test_every: 3, instances_per_object: 2 }).unwrap();
+        let idx = load(
+            "t",
+            dir.path(),
+            &FolderSplit {
+                test_every: 3,
+                instances_per_object: 2,
+            },
+        )
+        .unwrap();
         assert_eq!(idx.classes, vec!["cup", "dog"]);
         assert_eq!(idx.test.len(), 9);
         assert_eq!(idx.train.len(), 6);
         assert!(idx.train.iter().all(|i| i.items.len() == 3));
         assert_eq!(idx.train[5].label, 1);
-        let e = load("t", &dir.path().join("nope"), &FolderSplit::default()).unwrap_err().to_string();
+        let e = load("t", &dir.path().join("nope"), &FolderSplit::default())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("nope") && e.contains("CATEGORY"), "{e}");
     }
 }

@@ -74,7 +74,8 @@ impl DatasetIndex {
     pub fn load_image(&self, i: usize, idx_cache: &IdxCache) -> Result<image::RgbImage, DataError> {
         match &self.items[i].source {
             Source::File(p) => {
-                let img = image::open(p).map_err(|e| DataError::malformed(p, format!("cannot decode image: {e}")))?;
+                let img = image::open(p)
+                    .map_err(|e| DataError::malformed(p, format!("cannot decode image: {e}")))?;
                 Ok(img.to_rgb8())
             }
             Source::Idx { file, index } => idx_cache.image(file, *index),
@@ -123,7 +124,9 @@ pub fn image_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
             p.is_file()
-                && p.extension().and_then(|e| e.to_str()).is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
+                && p.extension().and_then(|e| e.to_str()).is_some_and(|e| {
+                    matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg")
+                })
         })
         .collect();
     out.sort();

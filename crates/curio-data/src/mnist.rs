@@ -189,7 +189,12 @@ pub struct MnistSplit {
 
 impl Default for MnistSplit {
     fn default() -> Self {
-        Self { group_size: 10, instances_per_class: 20, test_per_class: 100, class_names: None }
+        Self {
+            group_size: 10,
+            instances_per_class: 20,
+            test_per_class: 100,
+            class_names: None,
+        }
     }
 }
 
@@ -197,15 +202,26 @@ impl Default for MnistSplit {
 pub fn index(name: &str, dir: &Path, split: &MnistSplit) -> Result<crate::DatasetIndex, DataError> {
     use crate::index::{Instance, Item, Source};
     if split.group_size == 0 || split.instances_per_class == 0 {
-        return Err(DataError::malformed(dir, "group_size and instances_per_class must be >= 1"));
+        return Err(DataError::malformed(
+            dir,
+            "group_size and instances_per_class must be >= 1",
+        ));
     }
     let train = load(dir, Split::Train)?;
     let test = load(dir, Split::Test)?;
-    let n_classes = train.labels.iter().copied().max().map_or(0, |m| m as usize + 1);
+    let n_classes = train
+        .labels
+        .iter()
+        .copied()
+        .max()
+        .map_or(0, |m| m as usize + 1);
     let classes = match &split.class_names {
         Some(names) if names.len() == n_classes => names.clone(),
         Some(names) => {
-            return Err(DataError::malformed(dir, format!("{} class names given for {n_classes} classes", names.len())))
+            return Err(DataError::malformed(
+                dir,
+                format!("{} class names given for {n_classes} classes", names.len()),
+            ))
         }
         None => (0..n_classes).map(|c| c.to_string()).collect(),
     };
@@ -231,10 +247,20 @@ pub fn index(name: &str, dir: &Path, split: &MnistSplit) -> Result<crate::Datase
             continue;
         }
         groups[l].push(idx.items.len());
-        idx.items.push(Item { source: Source::Idx { file: trf.clone(), index: i }, label: l });
+        idx.items.push(Item {
+            source: Source::Idx {
+                file: trf.clone(),
+                index: i,
+            },
+            label: l,
+        });
         if groups[l].len() == split.group_size {
             let n = done[l];
-            idx.train.push(Instance { name: format!("{}#{n}", idx.classes[l]), label: l, items: std::mem::take(&mut groups[l]) });
+            idx.train.push(Instance {
+                name: format!("{}#{n}", idx.classes[l]),
+                label: l,
+                items: std::mem::take(&mut groups[l]),
+            });
             done[l] += 1;
         }
     }
@@ -244,7 +270,13 @@ pub fn index(name: &str, dir: &Path, split: &MnistSplit) -> Result<crate::Datase
         if l < n_classes && taken[l] < split.test_per_class {
             taken[l] += 1;
             idx.test.push(idx.items.len());
-            idx.items.push(Item { source: Source::Idx { file: tef.clone(), index: i }, label: l });
+            idx.items.push(Item {
+                source: Source::Idx {
+                    file: tef.clone(),
+                    index: i,
+                },
+                label: l,
+            });
         }
     }
     Ok(idx)

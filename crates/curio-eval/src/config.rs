@@ -118,25 +118,39 @@ pub struct EvalConfig {
 impl EvalConfig {
     /// Parse TOML text; `origin` names the file in errors.
     pub fn parse(text: &str, origin: &Path) -> Result<Self, EvalError> {
-        let cfg: EvalConfig = toml::from_str(text).map_err(|e| EvalError::Config { path: origin.to_path_buf(), message: e.to_string() })?;
+        let cfg: EvalConfig = toml::from_str(text).map_err(|e| EvalError::Config {
+            path: origin.to_path_buf(),
+            message: e.to_string(),
+        })?;
         cfg.validate(origin)?;
         Ok(cfg)
     }
 
     /// Read and parse a config file.
     pub fn load(path: &Path) -> Result<Self, EvalError> {
-        let text = std::fs::read_to_string(path).map_err(|e| EvalError::Config { path: path.to_path_buf(), message: e.to_string() })?;
+        let text = std::fs::read_to_string(path).map_err(|e| EvalError::Config {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
         Self::parse(&text, path)
     }
 
     fn validate(&self, origin: &Path) -> Result<(), EvalError> {
-        let bad = |m: String| Err(EvalError::Config { path: origin.to_path_buf(), message: m });
+        let bad = |m: String| {
+            Err(EvalError::Config {
+                path: origin.to_path_buf(),
+                message: m,
+            })
+        };
         let p = &self.protocol;
         if p.candidates == 0 {
             return bad("protocol.candidates must be >= 1".into());
         }
         if p.ask == 0 || p.ask > p.candidates {
-            return bad(format!("protocol.ask = {} must be in 1..=candidates ({})", p.ask, p.candidates));
+            return bad(format!(
+                "protocol.ask = {} must be in 1..=candidates ({})",
+                p.ask, p.candidates
+            ));
         }
         if p.increments == 0 {
             return bad("protocol.increments must be >= 1".into());

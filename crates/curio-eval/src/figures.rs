@@ -22,23 +22,51 @@ const COLORS: [RGBColor; 8] = [
 pub fn ensure_font() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
-        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular());
+        let _ = plotters::style::register_font(
+            "sans-serif",
+            FontStyle::Normal,
+            dejavu::sans::regular(),
+        );
     });
 }
 
 type DrawResult = Result<(), Box<dyn std::error::Error>>;
 
-fn panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, r: &Results, accuracy: bool) -> DrawResult
+fn panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    r: &Results,
+    accuracy: bool,
+) -> DrawResult
 where
     DB::ErrorType: 'static,
 {
-    let n = r.summaries.iter().map(|s| s.accuracy_mean.len()).max().unwrap_or(1).max(2);
+    let n = r
+        .summaries
+        .iter()
+        .map(|s| s.accuracy_mean.len())
+        .max()
+        .unwrap_or(1)
+        .max(2);
     let ymax = if accuracy {
         1.0
     } else {
-        r.summaries.iter().flat_map(|s| s.classes_mean.iter().zip(&s.classes_std).map(|(m, sd)| m + sd)).fold(1.0, f64::max).ceil() + 0.5
+        r.summaries
+            .iter()
+            .flat_map(|s| {
+                s.classes_mean
+                    .iter()
+                    .zip(&s.classes_std)
+                    .map(|(m, sd)| m + sd)
+            })
+            .fold(1.0, f64::max)
+            .ceil()
+            + 0.5
     };
-    let title = if accuracy { "Test accuracy per increment" } else { "Classes learned per increment" };
+    let title = if accuracy {
+        "Test accuracy per increment"
+    } else {
+        "Classes learned per increment"
+    };
     let mut chart = ChartBuilder::on(area)
         .caption(title, ("sans-serif", 20))
         .margin(12)
@@ -48,20 +76,43 @@ where
     chart
         .configure_mesh()
         .x_desc("increment")
-        .y_desc(if accuracy { "accuracy" } else { "classes learned" })
+        .y_desc(if accuracy {
+            "accuracy"
+        } else {
+            "classes learned"
+        })
         .label_style(("sans-serif", 13))
         .draw()?;
     for (k, s) in r.summaries.iter().enumerate() {
         let c = COLORS[k % COLORS.len()];
-        let (mean, std) = if accuracy { (&s.accuracy_mean, &s.accuracy_std) } else { (&s.classes_mean, &s.classes_std) };
+        let (mean, std) = if accuracy {
+            (&s.accuracy_mean, &s.accuracy_std)
+        } else {
+            (&s.classes_mean, &s.classes_std)
+        };
         let xs = (1..=mean.len()).map(|i| i as f64);
-        let upper: Vec<(f64, f64)> = xs.clone().zip(mean.iter().zip(std)).map(|(x, (m, sd))| (x, (m + sd).min(ymax))).collect();
-        let lower: Vec<(f64, f64)> = xs.clone().zip(mean.iter().zip(std)).map(|(x, (m, sd))| (x, (m - sd).max(0.0))).collect();
+        let upper: Vec<(f64, f64)> = xs
+            .clone()
+            .zip(mean.iter().zip(std))
+            .map(|(x, (m, sd))| (x, (m + sd).min(ymax)))
+            .collect();
+        let lower: Vec<(f64, f64)> = xs
+            .clone()
+            .zip(mean.iter().zip(std))
+            .map(|(x, (m, sd))| (x, (m - sd).max(0.0)))
+            .collect();
         let band: Vec<(f64, f64)> = upper.into_iter().chain(lower.into_iter().rev()).collect();
         chart.draw_series(std::iter::once(Polygon::new(band, c.mix(0.18).filled())))?;
-        let label = if accuracy { format!("{} (AIA {:.3})", s.strategy, s.aia_mean) } else { s.strategy.clone() };
+        let label = if accuracy {
+            format!("{} (AIA {:.3})", s.strategy, s.aia_mean)
+        } else {
+            s.strategy.clone()
+        };
         chart
-            .draw_series(LineSeries::new(xs.zip(mean.iter().cloned()), c.stroke_width(2)))?
+            .draw_series(LineSeries::new(
+                xs.zip(mean.iter().cloned()),
+                c.stroke_width(2),
+            ))?
             .label(label)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3)));
     }
@@ -93,23 +144,46 @@ pub fn figure3(r: &Results, stem: &Path) -> Result<(), EvalError> {
     ensure_font();
     let png = stem.with_extension("png");
     let svg = stem.with_extension("svg");
-    let err = |p: &Path, e: Box<dyn std::error::Error>| EvalError::Write { path: p.to_path_buf(), message: e.to_string() };
+    let err = |p: &Path, e: Box<dyn std::error::Error>| EvalError::Write {
+        path: p.to_path_buf(),
+        message: e.to_string(),
+    };
     let tmp_png = stem.with_extension("tmp.png");
-    draw(BitMapBackend::new(&tmp_png, (1280, 520)).into_drawing_area(), r).map_err(|e| err(&png, e))?;
+    draw(
+        BitMapBackend::new(&tmp_png, (1280, 520)).into_drawing_area(),
+        r,
+    )
+    .map_err(|e| err(&png, e))?;
     std::fs::rename(&tmp_png, &png).map_err(|e| err(&png, Box::new(e)))?;
     let tmp_svg = stem.with_extension("tmp.svg");
-    draw(SVGBackend::new(&tmp_svg, (1280, 520)).into_drawing_area(), r).map_err(|e| err(&svg, e))?;
+    draw(
+        SVGBackend::new(&tmp_svg, (1280, 520)).into_drawing_area(),
+        r,
+    )
+    .map_err(|e| err(&svg, e))?;
     std::fs::rename(&tmp_svg, &svg).map_err(|e| err(&svg, Box::new(e)))?;
     Ok(())
 }
 
 /// Two scatter plots side by side (e.g. original 2-D points and pseudo-exemplars), coloured by
 /// class, written as PNG and SVG at `stem`.
-pub fn scatter_pair(stem: &Path, left: (&str, &[(f64, f64, usize)]), right: (&str, &[(f64, f64, usize)])) -> Result<(), EvalError> {
+pub fn scatter_pair(
+    stem: &Path,
+    left: (&str, &[(f64, f64, usize)]),
+    right: (&str, &[(f64, f64, usize)]),
+) -> Result<(), EvalError> {
     ensure_font();
     let all: Vec<&(f64, f64, usize)> = left.1.iter().chain(right.1).collect();
-    let (x0, x1) = all.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.0), b.max(p.0)));
-    let (y0, y1) = all.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)));
+    let (x0, x1) = all
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+            (a.min(p.0), b.max(p.0))
+        });
+    let (y0, y1) = all
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+            (a.min(p.1), b.max(p.1))
+        });
     fn draw_pair<DB: DrawingBackend>(
         root: DrawingArea<DB, Shift>,
         parts: [(&str, &[(f64, f64, usize)]); 2],
@@ -127,18 +201,36 @@ pub fn scatter_pair(stem: &Path, left: (&str, &[(f64, f64, usize)]), right: (&st
                 .x_label_area_size(30)
                 .y_label_area_size(40)
                 .build_cartesian_2d(range.0..range.1, range.2..range.3)?;
-            chart.configure_mesh().label_style(("sans-serif", 12)).draw()?;
-            chart.draw_series(pts.iter().map(|&(x, y, c)| Circle::new((x, y), 1, COLORS[c % COLORS.len()].mix(0.6).filled())))?;
+            chart
+                .configure_mesh()
+                .label_style(("sans-serif", 12))
+                .draw()?;
+            chart.draw_series(pts.iter().map(|&(x, y, c)| {
+                Circle::new((x, y), 1, COLORS[c % COLORS.len()].mix(0.6).filled())
+            }))?;
         }
         root.present()?;
         Ok(())
     }
     let pad = 0.05 * ((x1 - x0).max(y1 - y0)).max(1e-9);
     let range = (x0 - pad, x1 + pad, y0 - pad, y1 + pad);
-    let err = |p: &Path, e: Box<dyn std::error::Error>| EvalError::Write { path: p.to_path_buf(), message: e.to_string() };
+    let err = |p: &Path, e: Box<dyn std::error::Error>| EvalError::Write {
+        path: p.to_path_buf(),
+        message: e.to_string(),
+    };
     let png = stem.with_extension("png");
-    draw_pair(BitMapBackend::new(&png, (1200, 560)).into_drawing_area(), [left, right], range).map_err(|e| err(&png, e))?;
+    draw_pair(
+        BitMapBackend::new(&png, (1200, 560)).into_drawing_area(),
+        [left, right],
+        range,
+    )
+    .map_err(|e| err(&png, e))?;
     let svg = stem.with_extension("svg");
-    draw_pair(SVGBackend::new(&svg, (1200, 560)).into_drawing_area(), [left, right], range).map_err(|e| err(&svg, e))?;
+    draw_pair(
+        SVGBackend::new(&svg, (1200, 560)).into_drawing_area(),
+        [left, right],
+        range,
+    )
+    .map_err(|e| err(&svg, e))?;
     Ok(())
 }

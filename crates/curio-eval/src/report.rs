@@ -7,7 +7,10 @@ pub fn csv(r: &Results) -> String {
     let mut s = String::from("strategy,seed,increment,accuracy,classes_learned,fallback\n");
     for run in &r.runs {
         for i in &run.increments {
-            s.push_str(&format!("{},{},{},{:.6},{},{}\n", run.strategy, run.seed, i.increment, i.accuracy, i.classes_learned, i.fallback));
+            s.push_str(&format!(
+                "{},{},{},{:.6},{},{}\n",
+                run.strategy, run.seed, i.increment, i.accuracy, i.classes_learned, i.fallback
+            ));
         }
     }
     s
@@ -23,10 +26,20 @@ pub fn table(r: &Results) -> String {
             (Some(m), Some(sd)) => format!("{m:.1} ± {sd:.1}"),
             _ => "never".into(),
         };
-        let fin = x.accuracy_mean.last().map_or("-".into(), |m| format!("{:.4} ± {:.4}", m, x.accuracy_std.last().unwrap()));
+        let fin = x.accuracy_mean.last().map_or("-".into(), |m| {
+            format!("{:.4} ± {:.4}", m, x.accuracy_std.last().unwrap())
+        });
         s.push_str(&format!(
             "| {} | {} | {:.4} ± {:.4} | {} | {}/{} | {} | {} |\n",
-            x.strategy, x.runs, x.aia_mean, x.aia_std, all, x.all_classes_reached, x.runs, fin, x.fallback_increments
+            x.strategy,
+            x.runs,
+            x.aia_mean,
+            x.aia_std,
+            all,
+            x.all_classes_reached,
+            x.runs,
+            fin,
+            x.fallback_increments
         ));
     }
     s

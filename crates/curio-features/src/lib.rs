@@ -38,7 +38,9 @@ pub enum FeatureError {
         message: String,
     },
     /// An image could not be decoded (and skipping was not asked for).
-    #[error("unreadable image {path}: {message} (pass --skip-unreadable to skip and list such images)")]
+    #[error(
+        "unreadable image {path}: {message} (pass --skip-unreadable to skip and list such images)"
+    )]
     Image {
         /// The image.
         path: String,
@@ -54,7 +56,10 @@ pub enum FeatureError {
 }
 
 fn file_err(path: &Path, e: impl std::fmt::Display) -> FeatureError {
-    FeatureError::File { path: path.to_path_buf(), message: e.to_string() }
+    FeatureError::File {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
 }
 
 /// Everything recorded about how a feature file was made.
@@ -104,12 +109,16 @@ pub struct FeatureFile {
 impl FeatureFile {
     /// Rows of training instance `i`.
     pub fn instance_rows(&self, i: usize) -> Vec<usize> {
-        (0..self.instance.len()).filter(|&r| self.instance[r] == i as i64).collect()
+        (0..self.instance.len())
+            .filter(|&r| self.instance[r] == i as i64)
+            .collect()
     }
 
     /// Rows of the test set.
     pub fn test_rows(&self) -> Vec<usize> {
-        (0..self.instance.len()).filter(|&r| self.instance[r] < 0).collect()
+        (0..self.instance.len())
+            .filter(|&r| self.instance[r] < 0)
+            .collect()
     }
 
     /// Features of the given rows.
@@ -135,7 +144,13 @@ pub struct ExtractOptions {
 
 impl Default for ExtractOptions {
     fn default() -> Self {
-        Self { batch_size: 32, chunk_size: 256, skip_unreadable: false, progress: true, stop_after_chunks: None }
+        Self {
+            batch_size: 32,
+            chunk_size: 256,
+            skip_unreadable: false,
+            progress: true,
+            stop_after_chunks: None,
+        }
     }
 }
 
@@ -160,12 +175,22 @@ impl Job<'_> {
         h.update(serde_json::to_string(&self.index.train).unwrap_or_default());
         h.update(FORMAT_VERSION.to_le_bytes());
         let d = h.finalize();
-        format!("{}-{}-{}", self.index.name, self.extractor.name(), d.iter().take(8).map(|b| format!("{b:02x}")).collect::<String>())
+        format!(
+            "{}-{}-{}",
+            self.index.name,
+            self.extractor.name(),
+            d.iter()
+                .take(8)
+                .map(|b| format!("{b:02x}"))
+                .collect::<String>()
+        )
     }
 
     /// The cached feature file of this job in `cache`.
     pub fn cache_path(&self, cache: &Path) -> PathBuf {
-        cache.join("features").join(format!("{}.safetensors", self.key()))
+        cache
+            .join("features")
+            .join(format!("{}.safetensors", self.key()))
     }
 }
 
@@ -176,7 +201,10 @@ fn bytes_f32(v: &[f32]) -> Vec<u8> {
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), FeatureError> {
     let dir = path.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
-    let mut tmp = tempfile::Builder::new().prefix(".tmp").tempfile_in(dir).map_err(|e| file_err(dir, e))?;
+    let mut tmp = tempfile::Builder::new()
+        .prefix(".tmp")
+        .tempfile_in(dir)
+        .map_err(|e| file_err(dir, e))?;
     tmp.write_all(bytes).map_err(|e| file_err(path, e))?;
     tmp.as_file().sync_all().map_err(|e| file_err(path, e))?;
     tmp.persist(path).map_err(|e| file_err(path, e.error))?;
@@ -193,8 +221,15 @@ fn write_chunk(path: &Path, c: &Chunk, dim: usize) -> Result<(), FeatureError> {
     let n = c.kept.iter().filter(|&&k| k == 1).count();
     let fb = bytes_f32(&c.features);
     let tensors = vec![
-        ("features".to_string(), TensorView::new(Dtype::F32, vec![n, dim], &fb).map_err(|e| file_err(path, e))?),
-        ("kept".to_string(), TensorView::new(Dtype::U8, vec![c.kept.len()], &c.kept).map_err(|e| file_err(path, e))?),
+        (
+            "features".to_string(),
+            TensorView::new(Dtype::F32, vec![n, dim], &fb).map_err(|e| file_err(path, e))?,
+        ),
+        (
+            "kept".to_string(),
+            TensorView::new(Dtype::U8, vec![c.kept.len()], &c.kept)
+                .map_err(|e| file_err(path, e))?,
+        ),
     ];
     let bytes = safetensors::tensor::serialize(tensors, None).map_err(|e| file_err(path, e))?;
     write_atomic(path, &bytes)
@@ -205,12 +240,23 @@ fn read_chunk(path: &Path) -> Result<Chunk, FeatureError> {
     let st = SafeTensors::deserialize(&bytes).map_err(|e| file_err(path, e))?;
     let f = st.tensor("features").map_err(|e| file_err(path, e))?;
     let k = st.tensor("kept").map_err(|e| file_err(path, e))?;
-    let features = f.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-    Ok(Chunk { kept: k.data().to_vec(), features })
+    let features = f
+        .data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    Ok(Chunk {
+        kept: k.data().to_vec(),
+        features,
+    })
 }
 
 /// Extract (or resume extracting) `job` into `out`, returning the feature file.
-pub fn extract(job: &Job<'_>, out: &Path, opts: &ExtractOptions) -> Result<FeatureFile, FeatureError> {
+pub fn extract(
+    job: &Job<'_>,
+    out: &Path,
+    opts: &ExtractOptions,
+) -> Result<FeatureFile, FeatureError> {
     let index = job.index;
     let dim = job.extractor.dim();
     let n = index.items.len();
@@ -225,13 +271,21 @@ pub fn extract(job: &Job<'_>, out: &Path, opts: &ExtractOptions) -> Result<Featu
         write_atomic(&stamp, key.as_bytes())?;
     }
     let chunk_path = |c: usize| partial.join(format!("chunk-{c:06}.safetensors"));
-    let todo: Vec<usize> = (0..n_chunks).filter(|&c| !chunk_path(c).is_file()).collect();
+    let todo: Vec<usize> = (0..n_chunks)
+        .filter(|&c| !chunk_path(c).is_file())
+        .collect();
     let cached = n_chunks - todo.len();
-    let bar = if opts.progress { indicatif::ProgressBar::new(n as u64) } else { indicatif::ProgressBar::hidden() };
+    let bar = if opts.progress {
+        indicatif::ProgressBar::new(n as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} images  {per_sec}  eta {eta}")
-            .expect("template")
-            .progress_chars("=> "),
+        indicatif::ProgressStyle::with_template(
+            "{msg} [{bar:30}] {pos}/{len} images  {per_sec}  eta {eta}",
+        )
+        .expect("template")
+        .progress_chars("=> "),
     );
     bar.set_message(format!("extract {}", job.extractor.name()));
     bar.inc(((n_chunks - todo.len()) * chunk).min(n) as u64);
@@ -240,12 +294,16 @@ pub fn extract(job: &Job<'_>, out: &Path, opts: &ExtractOptions) -> Result<Featu
     let idx_cache = IdxCache::default();
     let (tx, rx) = sync_channel::<(usize, Vec<Result<image::RgbImage, String>>)>(1);
     let result: Result<(), FeatureError> = std::thread::scope(|s| {
+        // Owned here, so an early return drops it and unblocks the decoding thread.
+        let rx = rx;
         let todo_ref = &todo;
         let idx_cache = &idx_cache;
         s.spawn(move || {
             for &c in todo_ref {
                 let range = c * chunk..((c + 1) * chunk).min(n);
-                let imgs = range.map(|i| index.load_image(i, idx_cache).map_err(|e| e.to_string())).collect();
+                let imgs = range
+                    .map(|i| index.load_image(i, idx_cache).map_err(|e| e.to_string()))
+                    .collect();
                 if tx.send((c, imgs)).is_err() {
                     return;
                 }
@@ -266,7 +324,10 @@ pub fn extract(job: &Job<'_>, out: &Path, opts: &ExtractOptions) -> Result<Featu
                     }
                     Err(msg) => {
                         let src = index.items[c * chunk + j].source.describe();
-                        return Err(FeatureError::Image { path: src, message: msg });
+                        return Err(FeatureError::Image {
+                            path: src,
+                            message: msg,
+                        });
                     }
                 }
             }
@@ -306,7 +367,12 @@ pub fn extract(job: &Job<'_>, out: &Path, opts: &ExtractOptions) -> Result<Featu
     Ok(file)
 }
 
-fn assemble(job: &Job<'_>, n_chunks: usize, chunk_path: &dyn Fn(usize) -> PathBuf, dim: usize) -> Result<FeatureFile, FeatureError> {
+fn assemble(
+    job: &Job<'_>,
+    n_chunks: usize,
+    chunk_path: &dyn Fn(usize) -> PathBuf,
+    dim: usize,
+) -> Result<FeatureFile, FeatureError> {
     let index = job.index;
     let mut instance_of = vec![-1i64; index.items.len()];
     for (k, inst) in index.train.iter().enumerate() {
@@ -315,7 +381,8 @@ fn assemble(job: &Job<'_>, n_chunks: usize, chunk_path: &dyn Fn(usize) -> PathBu
         }
     }
     let mut features = Vec::new();
-    let (mut labels, mut instance, mut sources, mut skipped) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut labels, mut instance, mut sources, mut skipped) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut item = 0usize;
     for c in 0..n_chunks {
         let ch = read_chunk(&chunk_path(c))?;
@@ -349,8 +416,17 @@ fn assemble(job: &Job<'_>, n_chunks: usize, chunk_path: &dyn Fn(usize) -> PathBu
         skipped,
     };
     let rows = labels.len();
-    let features = Array2::from_shape_vec((rows, dim), features).map_err(|e| FeatureError::File { path: chunk_path(0), message: e.to_string() })?;
-    Ok(FeatureFile { meta, features, labels, instance })
+    let features =
+        Array2::from_shape_vec((rows, dim), features).map_err(|e| FeatureError::File {
+            path: chunk_path(0),
+            message: e.to_string(),
+        })?;
+    Ok(FeatureFile {
+        meta,
+        features,
+        labels,
+        instance,
+    })
 }
 
 fn sidecar(path: &Path) -> PathBuf {
@@ -359,18 +435,42 @@ fn sidecar(path: &Path) -> PathBuf {
 
 /// Write a feature file (safetensors + JSON sidecar), each atomically.
 pub fn save(file: &FeatureFile, path: &Path) -> Result<(), FeatureError> {
-    let fb = bytes_f32(file.features.as_standard_layout().as_slice().expect("contiguous"));
+    let fb = bytes_f32(
+        file.features
+            .as_standard_layout()
+            .as_slice()
+            .expect("contiguous"),
+    );
     let lb: Vec<u8> = file.labels.iter().flat_map(|x| x.to_le_bytes()).collect();
     let ib: Vec<u8> = file.instance.iter().flat_map(|x| x.to_le_bytes()).collect();
     let n = file.labels.len();
-    let meta = HashMap::from([("curio".to_string(), format!("{{\"version\":{},\"sidecar\":\"json\"}}", file.meta.version))]);
+    let meta = HashMap::from([(
+        "curio".to_string(),
+        format!("{{\"version\":{},\"sidecar\":\"json\"}}", file.meta.version),
+    )]);
     let tensors = vec![
-        ("features".to_string(), TensorView::new(Dtype::F32, vec![n, file.meta.dim], &fb).map_err(|e| file_err(path, e))?),
-        ("labels".to_string(), TensorView::new(Dtype::U32, vec![n], &lb).map_err(|e| file_err(path, e))?),
-        ("instance".to_string(), TensorView::new(Dtype::I64, vec![n], &ib).map_err(|e| file_err(path, e))?),
+        (
+            "features".to_string(),
+            TensorView::new(Dtype::F32, vec![n, file.meta.dim], &fb)
+                .map_err(|e| file_err(path, e))?,
+        ),
+        (
+            "labels".to_string(),
+            TensorView::new(Dtype::U32, vec![n], &lb).map_err(|e| file_err(path, e))?,
+        ),
+        (
+            "instance".to_string(),
+            TensorView::new(Dtype::I64, vec![n], &ib).map_err(|e| file_err(path, e))?,
+        ),
     ];
-    let bytes = safetensors::tensor::serialize(tensors, Some(meta)).map_err(|e| file_err(path, e))?;
-    write_atomic(&sidecar(path), serde_json::to_string_pretty(&file.meta).expect("meta json").as_bytes())?;
+    let bytes =
+        safetensors::tensor::serialize(tensors, Some(meta)).map_err(|e| file_err(path, e))?;
+    write_atomic(
+        &sidecar(path),
+        serde_json::to_string_pretty(&file.meta)
+            .expect("meta json")
+            .as_bytes(),
+    )?;
     write_atomic(path, &bytes)
 }
 
@@ -378,24 +478,56 @@ pub fn save(file: &FeatureFile, path: &Path) -> Result<(), FeatureError> {
 pub fn load(path: &Path) -> Result<FeatureFile, FeatureError> {
     let bytes = std::fs::read(path).map_err(|e| file_err(path, e))?;
     let side = sidecar(path);
-    let meta: FeatureMeta = serde_json::from_str(&std::fs::read_to_string(&side).map_err(|e| file_err(&side, e))?)
-        .map_err(|e| file_err(&side, e))?;
+    let meta: FeatureMeta =
+        serde_json::from_str(&std::fs::read_to_string(&side).map_err(|e| file_err(&side, e))?)
+            .map_err(|e| file_err(&side, e))?;
     if meta.version != FORMAT_VERSION {
-        return Err(file_err(path, format!("feature file version {}, this build reads {FORMAT_VERSION}", meta.version)));
+        return Err(file_err(
+            path,
+            format!(
+                "feature file version {}, this build reads {FORMAT_VERSION}",
+                meta.version
+            ),
+        ));
     }
     let st = SafeTensors::deserialize(&bytes).map_err(|e| file_err(path, e))?;
-    let get = |name: &str| st.tensor(name).map_err(|e| file_err(path, format!("tensor `{name}`: {e}")));
+    let get = |name: &str| {
+        st.tensor(name)
+            .map_err(|e| file_err(path, format!("tensor `{name}`: {e}")))
+    };
     let f = get("features")?;
-    let features: Vec<f32> = f.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-    let labels = get("labels")?.data().chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-    let instance = get("instance")?.data().chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect();
+    let features: Vec<f32> = f
+        .data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    let labels = get("labels")?
+        .data()
+        .chunks_exact(4)
+        .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    let instance = get("instance")?
+        .data()
+        .chunks_exact(8)
+        .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+        .collect();
     let shape = f.shape().to_vec();
-    let features = Array2::from_shape_vec((shape[0], shape[1]), features).map_err(|e| file_err(path, e))?;
-    Ok(FeatureFile { meta, features, labels, instance })
+    let features =
+        Array2::from_shape_vec((shape[0], shape[1]), features).map_err(|e| file_err(path, e))?;
+    Ok(FeatureFile {
+        meta,
+        features,
+        labels,
+        instance,
+    })
 }
 
 /// Load the cached features of `job` from `cache`, extracting them first if absent.
-pub fn cached(job: &Job<'_>, cache: &Path, opts: &ExtractOptions) -> Result<(FeatureFile, PathBuf), FeatureError> {
+pub fn cached(
+    job: &Job<'_>,
+    cache: &Path,
+    opts: &ExtractOptions,
+) -> Result<(FeatureFile, PathBuf), FeatureError> {
     let path = job.cache_path(cache);
     if path.is_file() && sidecar(&path).is_file() {
         return Ok((load(&path)?, path));

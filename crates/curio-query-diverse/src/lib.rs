@@ -26,7 +26,10 @@ pub struct DiverseCuriosityParams {
 
 impl Default for DiverseCuriosityParams {
     fn default() -> Self {
-        Self { weight: 0.5, probability: Probability::Distance }
+        Self {
+            weight: 0.5,
+            probability: Probability::Distance,
+        }
     }
 }
 
@@ -34,10 +37,22 @@ impl Checked for DiverseCuriosityParams {
     type Output = DiverseCuriosity;
     fn check(&self) -> Result<DiverseCuriosity, ParamError> {
         if !(self.weight.is_finite() && self.weight >= 0.0) {
-            return Err(ParamError::new("diverse-curiosity", "weight", self.weight, "a finite number >= 0"));
+            return Err(ParamError::new(
+                "diverse-curiosity",
+                "weight",
+                self.weight,
+                "a finite number >= 0",
+            ));
         }
-        let curiosity = CuriosityParams { probability: self.probability, ..Default::default() }.check()?;
-        Ok(DiverseCuriosity { weight: self.weight, curiosity })
+        let curiosity = CuriosityParams {
+            probability: self.probability,
+            ..Default::default()
+        }
+        .check()?;
+        Ok(DiverseCuriosity {
+            weight: self.weight,
+            curiosity,
+        })
     }
 }
 
@@ -53,32 +68,74 @@ impl QueryStrategy for DiverseCuriosity {
         "diverse-curiosity"
     }
 
-    fn scores(&self, learner: &dyn LearnerView, candidates: &[Candidate<'_>]) -> Result<Option<Vec<f64>>> {
+    fn scores(
+        &self,
+        learner: &dyn LearnerView,
+        candidates: &[Candidate<'_>],
+    ) -> Result<Option<Vec<f64>>> {
         self.curiosity.scores(learner, candidates)
     }
 
-    fn select(&self, learner: &dyn LearnerView, candidates: &[Candidate<'_>], k: usize, rng: &mut dyn RngCore) -> Result<Selection> {
+    fn select(
+        &self,
+        learner: &dyn LearnerView,
+        candidates: &[Candidate<'_>],
+        k: usize,
+        rng: &mut dyn RngCore,
+    ) -> Result<Selection> {
         let Some(scores) = self.scores(learner, candidates)? else {
             return Ok(curio_core::random_selection(candidates.len(), k, rng));
         };
-        let (lo, hi) = scores.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &s| (a.min(s), b.max(s)));
-        let scaled: Vec<f64> = scores.iter().map(|s| if hi > lo { (s - lo) / (hi - lo) } else { 0.0 }).collect();
-        let means: Vec<Array1<f32>> = candidates.iter().map(|c| c.features.mean_axis(Axis(0)).expect("non-empty")).collect();
-        let dist = |a: usize, b: usize| (&means[a] - &means[b]).mapv(|v| (v as f64).powi(2)).sum().sqrt();
-        let max_d = (0..means.len()).flat_map(|a| (0..a).map(move |b| (a, b))).map(|(a, b)| dist(a, b)).fold(0.0, f64::max).max(1e-12);
+        let (lo, hi) = scores
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &s| {
+                (a.min(s), b.max(s))
+            });
+        let scaled: Vec<f64> = scores
+            .iter()
+            .map(|s| if hi > lo { (s - lo) / (hi - lo) } else { 0.0 })
+            .collect();
+        let means: Vec<Array1<f32>> = candidates
+            .iter()
+            .map(|c| c.features.mean_axis(Axis(0)).expect("non-empty"))
+            .collect();
+        let dist = |a: usize, b: usize| {
+            (&means[a] - &means[b])
+                .mapv(|v| (v as f64).powi(2))
+                .sum()
+                .sqrt()
+        };
+        let max_d = (0..means.len())
+            .flat_map(|a| (0..a).map(move |b| (a, b)))
+            .map(|(a, b)| dist(a, b))
+            .fold(0.0, f64::max)
+            .max(1e-12);
         let mut chosen: Vec<usize> = Vec::new();
         while chosen.len() < k.min(candidates.len()) {
             let best = (0..candidates.len())
                 .filter(|i| !chosen.contains(i))
                 .map(|i| {
-                    let div = chosen.iter().map(|&c| dist(i, c) / max_d).fold(f64::INFINITY, f64::min);
+                    let div = chosen
+                        .iter()
+                        .map(|&c| dist(i, c) / max_d)
+                        .fold(f64::INFINITY, f64::min);
                     let div = if chosen.is_empty() { 0.0 } else { div };
                     (i, scaled[i] + self.weight * div)
                 })
-                .fold((usize::MAX, f64::NEG_INFINITY), |acc, x| if x.1 > acc.1 { x } else { acc });
+                .fold((usize::MAX, f64::NEG_INFINITY), |acc, x| {
+                    if x.1 > acc.1 {
+                        x
+                    } else {
+                        acc
+                    }
+                });
             chosen.push(best.0);
         }
-        Ok(Selection { chosen, fallback: false, scores: Some(scores) })
+        Ok(Selection {
+            chosen,
+            fallback: false,
+            scores: Some(scores),
+        })
     }
 }
 
@@ -86,7 +143,12 @@ impl QueryStrategy for DiverseCuriosity {
 pub fn register(registry: &mut Registry) {
     registry.register_query(
         "diverse-curiosity",
-        Box::new(|c: &Component| Ok(Box::new(parse_params::<DiverseCuriosityParams>("query strategy", c)?) as Box<dyn QueryStrategy>)),
+        Box::new(|c: &Component| {
+            Ok(
+                Box::new(parse_params::<DiverseCuriosityParams>("query strategy", c)?)
+                    as Box<dyn QueryStrategy>,
+            )
+        }),
     );
 }
 
@@ -112,15 +174,40 @@ mod tests {
     fn second_pick_prefers_a_different_region() {
         let mut c = ClassClusters::new(0);
         c.clusters.push(Cluster::from_point(&[0.0, 0.0]));
-        let view = View(ClusterMemory { dim: 2, classes: vec![c] });
+        let view = View(ClusterMemory {
+            dim: 2,
+            classes: vec![c],
+        });
         // Two near-duplicate novel candidates far right, one novel candidate up.
         let a = ndarray::array![[10.0f32, 0.0]];
         let b = ndarray::array![[10.1f32, 0.0]];
         let up = ndarray::array![[0.0f32, 9.0]];
-        let cands = [Candidate { id: 0, features: a.view() }, Candidate { id: 1, features: b.view() }, Candidate { id: 2, features: up.view() }];
-        let plain = Curiosity::clone(&CuriosityParams::default().check().unwrap()).select(&view, &cands, 2, &mut rand::thread_rng()).unwrap();
+        let cands = [
+            Candidate {
+                id: 0,
+                features: a.view(),
+            },
+            Candidate {
+                id: 1,
+                features: b.view(),
+            },
+            Candidate {
+                id: 2,
+                features: up.view(),
+            },
+        ];
+        let plain = Curiosity::clone(&CuriosityParams::default().check().unwrap())
+            .select(&view, &cands, 2, &mut rand::thread_rng())
+            .unwrap();
         assert_eq!(plain.chosen, vec![1, 0]);
-        let s = DiverseCuriosityParams { weight: 1.0, ..Default::default() }.check().unwrap().select(&view, &cands, 2, &mut rand::thread_rng()).unwrap();
+        let s = DiverseCuriosityParams {
+            weight: 1.0,
+            ..Default::default()
+        }
+        .check()
+        .unwrap()
+        .select(&view, &cands, 2, &mut rand::thread_rng())
+        .unwrap();
         assert_eq!(s.chosen, vec![1, 2]);
     }
 
@@ -128,9 +215,11 @@ mod tests {
     fn is_built_from_a_config_section() {
         let mut r = Registry::with_builtins();
         register(&mut r);
-        let section: Component = toml::from_str("kind = \"diverse-curiosity\"\nweight = 0.25\n").unwrap();
+        let section: Component =
+            toml::from_str("kind = \"diverse-curiosity\"\nweight = 0.25\n").unwrap();
         assert_eq!(r.query(&section).unwrap().name(), "diverse-curiosity");
-        let bad: Component = toml::from_str("kind = \"diverse-curiosity\"\nwieght = 0.25\n").unwrap();
+        let bad: Component =
+            toml::from_str("kind = \"diverse-curiosity\"\nwieght = 0.25\n").unwrap();
         assert!(r.query(&bad).err().unwrap().to_string().contains("wieght"));
     }
 }

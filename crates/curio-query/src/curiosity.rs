@@ -1,5 +1,6 @@
 use curio_core::{
-    check_positive, Candidate, Checked, ClusterMemory, LearnerView, ParamError, QueryStrategy, Result,
+    check_positive, Candidate, Checked, ClusterMemory, LearnerView, ParamError, QueryStrategy,
+    Result,
 };
 use ndarray::{Array1, Array2, ArrayView2, Axis};
 use serde::{Deserialize, Serialize};
@@ -42,7 +43,13 @@ pub struct CuriosityParams {
 
 impl Default for CuriosityParams {
     fn default() -> Self {
-        Self { probability: Probability::Distance, tau: 1.0, variance_floor: 1e-2, single_point_variance: 1.0, temperature: 1.0 }
+        Self {
+            probability: Probability::Distance,
+            tau: 1.0,
+            variance_floor: 1e-2,
+            single_point_variance: 1.0,
+            temperature: 1.0,
+        }
     }
 }
 
@@ -54,7 +61,10 @@ impl Checked for CuriosityParams {
         check_positive(c, "variance_floor", self.variance_floor)?;
         check_positive(c, "single_point_variance", self.single_point_variance)?;
         check_positive(c, "temperature", self.temperature)?;
-        Ok(Curiosity { params: self.clone(), name: format!("curiosity-{}", probability_name(self.probability)) })
+        Ok(Curiosity {
+            params: self.clone(),
+            name: format!("curiosity-{}", probability_name(self.probability)),
+        })
     }
 }
 
@@ -121,7 +131,11 @@ fn table(memory: &ClusterMemory, p: &CuriosityParams) -> Table {
         }
         log_norm[row] = -0.5 * (ln + d as f64 * (2.0 * std::f64::consts::PI).ln());
     }
-    Table { means, inv_var, log_norm }
+    Table {
+        means,
+        inv_var,
+        log_norm,
+    }
 }
 
 /// Squared Euclidean distances (n x m) through one product.
@@ -155,7 +169,8 @@ fn log_chi2_sf(q: f64, k: f64) -> f64 {
         (0.5 * libm::erfc(z / std::f64::consts::SQRT_2)).ln()
     } else {
         // Mills ratio: Q(z) ≈ φ(z)/z (1 - 1/z² + 3/z⁴).
-        -0.5 * z * z - z.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln() + (1.0 - 1.0 / (z * z) + 3.0 / z.powi(4)).ln()
+        -0.5 * z * z - z.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln()
+            + (1.0 - 1.0 / (z * z) + 3.0 / z.powi(4)).ln()
     }
 }
 
@@ -169,19 +184,36 @@ pub fn cluster_log_probabilities(
     let tau = params.tau * threshold.unwrap_or(1.0);
     let dim = memory.dim as f64;
     let row_max = |m: &Array2<f32>, f: &dyn Fn(usize, f64) -> f64| -> Vec<f64> {
-        m.rows().into_iter().map(|r| r.iter().enumerate().map(|(j, &v)| f(j, v as f64)).fold(f64::NEG_INFINITY, f64::max)).collect()
+        m.rows()
+            .into_iter()
+            .map(|r| {
+                r.iter()
+                    .enumerate()
+                    .map(|(j, &v)| f(j, v as f64))
+                    .fold(f64::NEG_INFINITY, f64::max)
+            })
+            .collect()
     };
     match params.probability {
         Probability::Distance | Probability::DistanceSquared => {
             let d2 = sq_distances(x, &table_means(memory));
             let sq = params.probability == Probability::DistanceSquared;
-            row_max(&d2, &|_, v| if sq { -v / (2.0 * tau * tau) } else { -v.sqrt() / tau })
+            row_max(&d2, &|_, v| {
+                if sq {
+                    -v / (2.0 * tau * tau)
+                } else {
+                    -v.sqrt() / tau
+                }
+            })
         }
         Probability::ChiSquare => {
             let t = table(memory, params);
             let d2 = mahalanobis(x, &t);
             // The sf is decreasing in d², so the max over clusters is at the smallest d².
-            d2.rows().into_iter().map(|r| log_chi2_sf(r.iter().cloned().fold(f32::INFINITY, f32::min) as f64, dim)).collect()
+            d2.rows()
+                .into_iter()
+                .map(|r| log_chi2_sf(r.iter().cloned().fold(f32::INFINITY, f32::min) as f64, dim))
+                .collect()
         }
         Probability::Likelihood | Probability::Posterior => {
             let t = table(memory, params);
@@ -194,7 +226,11 @@ pub fn cluster_log_probabilities(
                 d2.rows()
                     .into_iter()
                     .map(|r| {
-                        let s: Vec<f64> = r.iter().enumerate().map(|(j, &v)| ll(j, v as f64) / temp).collect();
+                        let s: Vec<f64> = r
+                            .iter()
+                            .enumerate()
+                            .map(|(j, &v)| ll(j, v as f64) / temp)
+                            .collect();
                         let best = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
                         best - log_sum_exp(s.iter().cloned())
                     })
@@ -226,7 +262,11 @@ impl QueryStrategy for Curiosity {
         &self.name
     }
 
-    fn scores(&self, learner: &dyn LearnerView, candidates: &[Candidate<'_>]) -> Result<Option<Vec<f64>>> {
+    fn scores(
+        &self,
+        learner: &dyn LearnerView,
+        candidates: &[Candidate<'_>],
+    ) -> Result<Option<Vec<f64>>> {
         let memory = learner.memory();
         if memory.n_clusters() == 0 {
             return Ok(None);
@@ -234,7 +274,12 @@ impl QueryStrategy for Curiosity {
         let scores = candidates
             .iter()
             .map(|c| {
-                let lp = cluster_log_probabilities(c.features, memory, &self.params, learner.threshold());
+                let lp = cluster_log_probabilities(
+                    c.features,
+                    memory,
+                    &self.params,
+                    learner.threshold(),
+                );
                 (c.features.nrows() as f64).ln() - log_sum_exp(lp.iter().cloned())
             })
             .collect();
@@ -265,7 +310,11 @@ mod tests {
         for (l, centre) in [(0usize, 0.0f32), (1, 10.0)] {
             let mut c = ClassClusters::new(l);
             let mut k = Cluster::from_point(&[centre, 0.0, 0.0]);
-            for p in [[centre + 0.5, 0.5, 0.0], [centre - 0.5, -0.5, 0.5], [centre, 0.0, -0.5]] {
+            for p in [
+                [centre + 0.5, 0.5, 0.0],
+                [centre - 0.5, -0.5, 0.5],
+                [centre, 0.0, -0.5],
+            ] {
                 k.push(&p);
             }
             c.clusters.push(k);
@@ -281,14 +330,36 @@ mod tests {
         let near1 = ndarray::array![[9.8f32, 0.1, 0.0], [10.1, 0.0, 0.2], [10.0, 0.2, 0.1]];
         let unseen = ndarray::array![[5.0f32, 6.0, -4.0], [5.5, 6.0, -4.0]];
         let cands = [
-            Candidate { id: 0, features: near0.view() },
-            Candidate { id: 1, features: unseen.view() },
-            Candidate { id: 2, features: near1.view() },
+            Candidate {
+                id: 0,
+                features: near0.view(),
+            },
+            Candidate {
+                id: 1,
+                features: unseen.view(),
+            },
+            Candidate {
+                id: 2,
+                features: near1.view(),
+            },
         ];
-        for p in [Probability::ChiSquare, Probability::Distance, Probability::DistanceSquared, Probability::Posterior, Probability::Likelihood] {
-            let c = CuriosityParams { probability: p, ..Default::default() }.check().unwrap();
+        for p in [
+            Probability::ChiSquare,
+            Probability::Distance,
+            Probability::DistanceSquared,
+            Probability::Posterior,
+            Probability::Likelihood,
+        ] {
+            let c = CuriosityParams {
+                probability: p,
+                ..Default::default()
+            }
+            .check()
+            .unwrap();
             let s = c.scores(&view, &cands).unwrap().unwrap();
-            let best = (0..3).max_by(|&a, &b| s[a].partial_cmp(&s[b]).unwrap()).unwrap();
+            let best = (0..3)
+                .max_by(|&a, &b| s[a].partial_cmp(&s[b]).unwrap())
+                .unwrap();
             // The posterior saturates for points far from everything, so it only must not prefer a known one.
             if p == Probability::Posterior {
                 assert!(s[1] >= s[0].min(s[2]), "{p:?}: {s:?}");
@@ -303,9 +374,35 @@ mod tests {
         let view = View(ClusterMemory::default());
         let x = ndarray::array![[1.0f32]];
         let c = CuriosityParams::default().check().unwrap();
-        assert_eq!(c.scores(&view, &[Candidate { id: 0, features: x.view() }]).unwrap(), None);
+        assert_eq!(
+            c.scores(
+                &view,
+                &[Candidate {
+                    id: 0,
+                    features: x.view()
+                }]
+            )
+            .unwrap(),
+            None
+        );
         let mut rng = rand::thread_rng();
-        let s = c.select(&view, &[Candidate { id: 0, features: x.view() }, Candidate { id: 1, features: x.view() }], 1, &mut rng).unwrap();
+        let s = c
+            .select(
+                &view,
+                &[
+                    Candidate {
+                        id: 0,
+                        features: x.view(),
+                    },
+                    Candidate {
+                        id: 1,
+                        features: x.view(),
+                    },
+                ],
+                1,
+                &mut rng,
+            )
+            .unwrap();
         assert!(s.fallback);
     }
 
@@ -314,12 +411,24 @@ mod tests {
         let a = log_chi2_sf(10.0, 10.0);
         let b = log_chi2_sf(1e4, 10.0);
         let c = log_chi2_sf(1e7, 512.0);
-        assert!(a > b && b.is_finite() && c.is_finite() && c < -1000.0, "{a} {b} {c}");
+        assert!(
+            a > b && b.is_finite() && c.is_finite() && c < -1000.0,
+            "{a} {b} {c}"
+        );
         assert!((a - 0.4405f64.ln()).abs() < 0.05, "{a}");
     }
 
     #[test]
     fn bad_tau_is_rejected() {
-        assert_eq!(CuriosityParams { tau: 0.0, ..Default::default() }.check().unwrap_err().field, "tau");
+        assert_eq!(
+            CuriosityParams {
+                tau: 0.0,
+                ..Default::default()
+            }
+            .check()
+            .unwrap_err()
+            .field,
+            "tau"
+        );
     }
 }

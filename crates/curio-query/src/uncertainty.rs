@@ -1,4 +1,6 @@
-use curio_core::{random_selection, Candidate, Checked, LearnerView, ParamError, QueryStrategy, Result, Selection};
+use curio_core::{
+    random_selection, Candidate, Checked, LearnerView, ParamError, QueryStrategy, Result, Selection,
+};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
@@ -51,7 +53,11 @@ fn per_image(kind: UncertaintyKind, p: ndarray::ArrayView1<'_, f32>) -> f64 {
     match kind {
         UncertaintyKind::LeastConfident => -sorted[0],
         UncertaintyKind::MostConfident => sorted[0],
-        UncertaintyKind::Entropy => -sorted.iter().filter(|&&v| v > 0.0).map(|v| v * v.ln()).sum::<f64>(),
+        UncertaintyKind::Entropy => -sorted
+            .iter()
+            .filter(|&&v| v > 0.0)
+            .map(|v| v * v.ln())
+            .sum::<f64>(),
         UncertaintyKind::Margin => -(sorted[0] - sorted.get(1).copied().unwrap_or(0.0)),
     }
 }
@@ -66,14 +72,23 @@ impl QueryStrategy for Uncertainty {
         }
     }
 
-    fn scores(&self, learner: &dyn LearnerView, candidates: &[Candidate<'_>]) -> Result<Option<Vec<f64>>> {
+    fn scores(
+        &self,
+        learner: &dyn LearnerView,
+        candidates: &[Candidate<'_>],
+    ) -> Result<Option<Vec<f64>>> {
         if learner.memory().n_classes() < 2 {
             return Ok(None);
         }
         let mut out = Vec::with_capacity(candidates.len());
         for c in candidates {
             let p = learner.predict_proba(c.features)?;
-            let s: f64 = p.rows().into_iter().map(|r| per_image(self.kind, r)).sum::<f64>() / p.nrows().max(1) as f64;
+            let s: f64 = p
+                .rows()
+                .into_iter()
+                .map(|r| per_image(self.kind, r))
+                .sum::<f64>()
+                / p.nrows().max(1) as f64;
             out.push(s);
         }
         Ok(Some(out))
@@ -101,13 +116,26 @@ impl QueryStrategy for RandomQuery {
         "random"
     }
 
-    fn scores(&self, _learner: &dyn LearnerView, _candidates: &[Candidate<'_>]) -> Result<Option<Vec<f64>>> {
+    fn scores(
+        &self,
+        _learner: &dyn LearnerView,
+        _candidates: &[Candidate<'_>],
+    ) -> Result<Option<Vec<f64>>> {
         Ok(None)
     }
 
-    fn select(&self, _l: &dyn LearnerView, candidates: &[Candidate<'_>], k: usize, rng: &mut dyn RngCore) -> Result<Selection> {
+    fn select(
+        &self,
+        _l: &dyn LearnerView,
+        candidates: &[Candidate<'_>],
+        k: usize,
+        rng: &mut dyn RngCore,
+    ) -> Result<Selection> {
         // Random is its own rule here, not a fallback.
-        Ok(Selection { fallback: false, ..random_selection(candidates.len(), k, rng) })
+        Ok(Selection {
+            fallback: false,
+            ..random_selection(candidates.len(), k, rng)
+        })
     }
 }
 
@@ -132,7 +160,10 @@ mod tests {
     }
 
     fn two_classes() -> View {
-        View(ClusterMemory { dim: 3, classes: vec![ClassClusters::new(0), ClassClusters::new(1)] })
+        View(ClusterMemory {
+            dim: 3,
+            classes: vec![ClassClusters::new(0), ClassClusters::new(1)],
+        })
     }
 
     #[test]
@@ -141,29 +172,58 @@ mod tests {
         let unsure = ndarray::array![[0.34f32, 0.33, 0.33], [0.4, 0.3, 0.3]];
         let torn = ndarray::array![[0.5f32, 0.5, 0.0], [0.49, 0.49, 0.02]];
         let c = [
-            Candidate { id: 0, features: sure.view() },
-            Candidate { id: 1, features: unsure.view() },
-            Candidate { id: 2, features: torn.view() },
+            Candidate {
+                id: 0,
+                features: sure.view(),
+            },
+            Candidate {
+                id: 1,
+                features: unsure.view(),
+            },
+            Candidate {
+                id: 2,
+                features: torn.view(),
+            },
         ];
         let v = two_classes();
         let mut rng = rand::thread_rng();
-        let pick = |k: UncertaintyKind, rng: &mut dyn RngCore| Uncertainty::new(k).select(&v, &c, 1, rng).unwrap().chosen[0];
+        let pick = |k: UncertaintyKind, rng: &mut dyn RngCore| {
+            Uncertainty::new(k).select(&v, &c, 1, rng).unwrap().chosen[0]
+        };
         assert_eq!(pick(UncertaintyKind::LeastConfident, &mut rng), 1);
         assert_eq!(pick(UncertaintyKind::MostConfident, &mut rng), 0);
         assert_eq!(pick(UncertaintyKind::Entropy, &mut rng), 1);
         assert_eq!(pick(UncertaintyKind::Margin, &mut rng), 2);
-        let two = Uncertainty::new(UncertaintyKind::LeastConfident).select(&v, &c, 2, &mut rng).unwrap();
+        let two = Uncertainty::new(UncertaintyKind::LeastConfident)
+            .select(&v, &c, 2, &mut rng)
+            .unwrap();
         assert_eq!(two.chosen, vec![1, 2]);
     }
 
     #[test]
     fn one_class_carries_no_information() {
-        let v = View(ClusterMemory { dim: 1, classes: vec![ClassClusters::new(0)] });
+        let v = View(ClusterMemory {
+            dim: 1,
+            classes: vec![ClassClusters::new(0)],
+        });
         let x = ndarray::array![[1.0f32]];
-        let c = [Candidate { id: 0, features: x.view() }, Candidate { id: 1, features: x.view() }];
-        let s = Uncertainty::new(UncertaintyKind::Entropy).select(&v, &c, 1, &mut rand::thread_rng()).unwrap();
+        let c = [
+            Candidate {
+                id: 0,
+                features: x.view(),
+            },
+            Candidate {
+                id: 1,
+                features: x.view(),
+            },
+        ];
+        let s = Uncertainty::new(UncertaintyKind::Entropy)
+            .select(&v, &c, 1, &mut rand::thread_rng())
+            .unwrap();
         assert!(s.fallback);
-        let r = RandomQuery.select(&v, &c, 2, &mut rand::thread_rng()).unwrap();
+        let r = RandomQuery
+            .select(&v, &c, 2, &mut rand::thread_rng())
+            .unwrap();
         assert!(!r.fallback);
         let mut chosen = r.chosen.clone();
         chosen.sort();

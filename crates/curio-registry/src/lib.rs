@@ -28,7 +28,10 @@ pub struct Component {
 impl Component {
     /// A section of `kind` with no parameters.
     pub fn kind(kind: &str) -> Self {
-        Self { kind: kind.into(), params: toml::Table::new() }
+        Self {
+            kind: kind.into(),
+            params: toml::Table::new(),
+        }
     }
 
     /// The same section with `key = value` set.
@@ -42,7 +45,11 @@ impl Component {
         if self.params.is_empty() {
             return self.kind.clone();
         }
-        let p: Vec<String> = self.params.iter().map(|(k, v)| format!("{k}={}", v.to_string().trim_matches('"'))).collect();
+        let p: Vec<String> = self
+            .params
+            .iter()
+            .map(|(k, v)| format!("{k}={}", v.to_string().trim_matches('"')))
+            .collect();
         format!("{}({})", self.kind, p.join(","))
     }
 }
@@ -76,10 +83,17 @@ pub enum RegistryError {
 }
 
 /// Deserialise `section.params` into `P` (unknown fields rejected by `P`) and check it.
-pub fn parse_params<P: DeserializeOwned + Checked>(role: &'static str, section: &Component) -> Result<P::Output, RegistryError> {
+pub fn parse_params<P: DeserializeOwned + Checked>(
+    role: &'static str,
+    section: &Component,
+) -> Result<P::Output, RegistryError> {
     let p: P = toml::Value::Table(section.params.clone())
         .try_into()
-        .map_err(|e: toml::de::Error| RegistryError::Params { role, kind: section.kind.clone(), message: e.message().to_string() })?;
+        .map_err(|e: toml::de::Error| RegistryError::Params {
+            role,
+            kind: section.kind.clone(),
+            message: e.message().to_string(),
+        })?;
     Ok(p.check()?)
 }
 
@@ -93,14 +107,20 @@ struct Table<T: ?Sized> {
 
 impl<T: ?Sized> Table<T> {
     fn new(role: &'static str) -> Self {
-        Self { role, ctors: BTreeMap::new() }
+        Self {
+            role,
+            ctors: BTreeMap::new(),
+        }
     }
     fn build(&self, c: &Component) -> Result<Box<T>, RegistryError> {
-        let f = self.ctors.get(&c.kind).ok_or_else(|| RegistryError::UnknownKind {
-            role: self.role,
-            kind: c.kind.clone(),
-            known: self.ctors.keys().cloned().collect::<Vec<_>>().join(", "),
-        })?;
+        let f = self
+            .ctors
+            .get(&c.kind)
+            .ok_or_else(|| RegistryError::UnknownKind {
+                role: self.role,
+                kind: c.kind.clone(),
+                known: self.ctors.keys().cloned().collect::<Vec<_>>().join(", "),
+            })?;
         f(c)
     }
 }
@@ -137,7 +157,12 @@ impl Checked for SoftmaxParams {
         match self.pick.as_str() {
             "lowest" => Ok(curio_query::Uncertainty::new(LeastConfident)),
             "highest" => Ok(curio_query::Uncertainty::new(MostConfident)),
-            other => Err(curio_core::ParamError::new("softmax", "pick", other, "\"lowest\" (least confident) or \"highest\"")),
+            other => Err(curio_core::ParamError::new(
+                "softmax",
+                "pick",
+                other,
+                "\"lowest\" (least confident) or \"highest\"",
+            )),
         }
     }
 }
@@ -152,18 +177,53 @@ impl Registry {
     /// A registry with every component of Curio's own crates.
     pub fn with_builtins() -> Self {
         let mut r = Self::empty();
-        r.clusterers.ctors.insert("agg-var".into(), simple!("clusterer", curio_cluster::AggVarParams));
-        r.clusterers.ctors.insert("k-means".into(), simple!("clusterer", curio_cluster::KMeansParams));
-        r.clusterers.ctors.insert("class-mean".into(), simple!("clusterer", curio_cluster::ClassMeanParams));
-        r.rehearsal.ctors.insert("gaussian".into(), simple!("rehearsal", curio_rehearsal::GaussianParams));
-        r.rehearsal.ctors.insert("centroid".into(), simple!("rehearsal", curio_rehearsal::CentroidParams));
-        r.rehearsal.ctors.insert("none".into(), simple!("rehearsal", curio_rehearsal::NoRehearsalParams));
-        r.classifiers.ctors.insert("linear".into(), simple!("classifier", curio_classifier::LinearHeadParams));
-        r.classifiers.ctors.insert("nearest-centroid".into(), simple!("classifier", curio_classifier::NearestCentroidParams));
-        r.queries.ctors.insert("curiosity".into(), simple!("query strategy", curio_query::CuriosityParams));
-        r.queries.ctors.insert("softmax".into(), simple!("query strategy", SoftmaxParams));
-        r.queries.ctors.insert("random".into(), simple!("query strategy", curio_query::RandomParams));
-        for (kind, k) in [("entropy", curio_query::UncertaintyKind::Entropy), ("margin", curio_query::UncertaintyKind::Margin)] {
+        r.clusterers.ctors.insert(
+            "agg-var".into(),
+            simple!("clusterer", curio_cluster::AggVarParams),
+        );
+        r.clusterers.ctors.insert(
+            "k-means".into(),
+            simple!("clusterer", curio_cluster::KMeansParams),
+        );
+        r.clusterers.ctors.insert(
+            "class-mean".into(),
+            simple!("clusterer", curio_cluster::ClassMeanParams),
+        );
+        r.rehearsal.ctors.insert(
+            "gaussian".into(),
+            simple!("rehearsal", curio_rehearsal::GaussianParams),
+        );
+        r.rehearsal.ctors.insert(
+            "centroid".into(),
+            simple!("rehearsal", curio_rehearsal::CentroidParams),
+        );
+        r.rehearsal.ctors.insert(
+            "none".into(),
+            simple!("rehearsal", curio_rehearsal::NoRehearsalParams),
+        );
+        r.classifiers.ctors.insert(
+            "linear".into(),
+            simple!("classifier", curio_classifier::LinearHeadParams),
+        );
+        r.classifiers.ctors.insert(
+            "nearest-centroid".into(),
+            simple!("classifier", curio_classifier::NearestCentroidParams),
+        );
+        r.queries.ctors.insert(
+            "curiosity".into(),
+            simple!("query strategy", curio_query::CuriosityParams),
+        );
+        r.queries
+            .ctors
+            .insert("softmax".into(), simple!("query strategy", SoftmaxParams));
+        r.queries.ctors.insert(
+            "random".into(),
+            simple!("query strategy", curio_query::RandomParams),
+        );
+        for (kind, k) in [
+            ("entropy", curio_query::UncertaintyKind::Entropy),
+            ("margin", curio_query::UncertaintyKind::Margin),
+        ] {
             let f = Fixed(k).0;
             r.queries.ctors.insert(
                 kind.into(),
@@ -222,17 +282,30 @@ impl Registry {
 
     /// Build a learner from its config.
     pub fn learner(&self, cfg: &LearnerConfig) -> Result<Learner, RegistryError> {
-        let threshold = cfg.clusterer.params.get("threshold").and_then(|v| v.as_float().or(v.as_integer().map(|i| i as f64)));
-        Ok(Learner::new(self.clusterer(&cfg.clusterer)?, self.rehearsal(&cfg.rehearsal)?, self.classifier(&cfg.classifier)?)
-            .with_max_clusters(cfg.max_clusters)
-            .with_threshold(threshold))
+        let threshold = cfg
+            .clusterer
+            .params
+            .get("threshold")
+            .and_then(|v| v.as_float().or(v.as_integer().map(|i| i as f64)));
+        Ok(Learner::new(
+            self.clusterer(&cfg.clusterer)?,
+            self.rehearsal(&cfg.rehearsal)?,
+            self.classifier(&cfg.classifier)?,
+        )
+        .with_max_clusters(cfg.max_clusters)
+        .with_threshold(threshold))
     }
 }
 
 fn parse_params_none(role: &'static str, c: &Component) -> Result<(), RegistryError> {
-    let _: NoParams = toml::Value::Table(c.params.clone())
-        .try_into()
-        .map_err(|e: toml::de::Error| RegistryError::Params { role, kind: c.kind.clone(), message: e.message().to_string() })?;
+    let _: NoParams =
+        toml::Value::Table(c.params.clone())
+            .try_into()
+            .map_err(|e: toml::de::Error| RegistryError::Params {
+                role,
+                kind: c.kind.clone(),
+                message: e.message().to_string(),
+            })?;
     Ok(())
 }
 
@@ -272,13 +345,29 @@ mod tests {
         for k in ["curiosity", "softmax", "random", "entropy", "margin"] {
             assert!(r.query(&Component::kind(k)).is_ok(), "{k}");
         }
-        let e = r.query(&Component::kind("oracle")).err().unwrap().to_string();
+        let e = r
+            .query(&Component::kind("oracle"))
+            .err()
+            .unwrap()
+            .to_string();
         assert!(e.contains("oracle") && e.contains("curiosity"), "{e}");
-        let e = r.query(&Component::kind("curiosity").with("tua", 1.0)).err().unwrap().to_string();
+        let e = r
+            .query(&Component::kind("curiosity").with("tua", 1.0))
+            .err()
+            .unwrap()
+            .to_string();
         assert!(e.contains("tua"), "{e}");
-        let e = r.clusterer(&Component::kind("agg-var").with("threshold", -2.0)).err().unwrap().to_string();
+        let e = r
+            .clusterer(&Component::kind("agg-var").with("threshold", -2.0))
+            .err()
+            .unwrap()
+            .to_string();
         assert!(e.contains("threshold") && e.contains("-2"), "{e}");
-        let e = r.query(&Component::kind("softmax").with("pick", "middle")).err().unwrap().to_string();
+        let e = r
+            .query(&Component::kind("softmax").with("pick", "middle"))
+            .err()
+            .unwrap()
+            .to_string();
         assert!(e.contains("pick") && e.contains("middle"), "{e}");
         let l = r.learner(&LearnerConfig::default()).unwrap();
         assert_eq!(l.describe(), "agg-var/gaussian/linear");

@@ -623,3 +623,117 @@ fn gather(
         data: out,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn s(out: &mut Vec<u8>, text: &str) {
+        out.push(b'X');
+        out.extend((text.len() as u32).to_le_bytes());
+        out.extend(text.as_bytes());
+    }
+
+    fn global(out: &mut Vec<u8>, module: &str, name: &str) {
+        out.push(b'c');
+        out.extend(format!("{module}\n{name}\n").as_bytes());
+    }
+
+    fn tuple_ints(out: &mut Vec<u8>, v: &[u8]) {
+        out.push(b'(');
+        for &x in v {
+            out.extend([b'K', x]);
+        }
+        out.push(b't');
+    }
+
+    /// A tensor entry `name` over storage `key` of `ty`, with size and stride.
+    fn tensor(
+        out: &mut Vec<u8>,
+        name: &str,
+        ty: &str,
+        key: &str,
+        numel: u8,
+        size: &[u8],
+        stride: &[u8],
+    ) {
+        s(out, name);
+        global(out, "torch._utils", "_rebuild_tensor_v2");
+        out.push(b'(');
+        out.push(b'(');
+        s(out, "storage");
+        global(out, "torch", ty);
+        s(out, key);
+        s(out, "cpu");
+        out.extend([b'K', numel]);
+        out.push(b'N');
+        out.push(b't');
+        out.push(b'Q');
+        out.extend([b'K', 0]);
+        tuple_ints(out, size);
+        tuple_ints(out, stride);
+        out.push(0x89);
+        global(out, "collections", "OrderedDict");
+        out.extend([b')', b'R', b't', b'R']);
+    }
+
+    fn file(body: impl Fn(&mut Vec<u8>)) -> Vec<u8> {
+        let mut f = vec![0x80, 2, 0x8a, 10];
+        f.extend(MAGIC);
+        f.push(b'.');
+        f.extend([0x80, 2, b'M', 0xe9, 0x03, b'.']);
+        f.extend([0x80, 2, b'}', b'.']);
+        f.extend([0x80, 2]);
+        global(&mut f, "collections", "OrderedDict");
+        f.extend([b')', b'R', b'q', 1, b'(']);
+        body(&mut f);
+        f.extend([b'u', b'.']);
+        f.extend([0x80, 2, b']', b'(']);
+        s(&mut f, "0");
+        s(&mut f, "1");
+        f.extend([b'e', b'.']);
+        f.extend(6i64.to_le_bytes());
+        for v in [0f32, 1.0, 2.0, 3.0, 4.0, 5.0] {
+            f.extend(v.to_le_bytes());
+        }
+        f.extend(1i64.to_le_bytes());
+        f.extend(7i64.to_le_bytes());
+        f
+    }
+
+    #[test]
+    fn reads_a_permuted_tensor_and_drops_num_batches_tracked() {
+        let bytes = file(|f| {
+            // Storage [0..6) viewed as 2 x 3 with strides (1, 2): column-major.
+            tensor(f, "layer.weight", "FloatStorage", "0", 6, &[2, 3], &[1, 2]);
+            tensor(f, "bn.num_batches_tracked", "LongStorage", "1", 1, &[], &[]);
+        });
+        let t = read_legacy(&bytes).unwrap();
+        assert_eq!(t.len(), 1);
+        assert_eq!(t[0].0, "layer.weight");
+        assert_eq!(t[0].1.shape, vec![2, 3]);
+        assert_eq!(t[0].1.data, vec![0.0, 2.0, 4.0, 1.0, 3.0, 5.0]);
+    }
+
+    #[test]
+    fn refuses_any_other_global() {
+        let bytes = file(|f| {
+            s(f, "evil");
+            global(f, "os", "system");
+            s(f, "echo hi");
+            f.extend([0x85, b'R']);
+        });
+        let e = read_legacy(&bytes).unwrap_err();
+        assert!(
+            matches!(&e, WeightsError::RefusedGlobal(g) if g == "os.system"),
+            "{e}"
+        );
+        assert!(e.to_string().contains("os.system"));
+        let e = read_legacy(b"PK\x03\x04rest").unwrap_err().to_string();
+        assert!(e.contains("zip"), "{e}");
+        let e = read_legacy(&[0x80, 2, b'K', 1, b'.'])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("magic"), "{e}");
+    }
+}

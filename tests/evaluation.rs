@@ -1,0 +1,175 @@
+//! The evaluation end to end on small real features (MNIST pixels grouped into instances):
+//! resume after interruption gives identical results, bad configs are clear errors, and a
+//! third-party strategy is used from a config with no change to Curio's crates.
+
+use curio_eval::{evaluate, EvalConfig, EvalOptions, Prepared};
+use curio_tests::{mnist, Digits};
+
+const CONFIG: &str = r#"
+name = "mnist-pixels"
+[dataset]
+kind = "mnist"
+root = "unused"
+[backbone]
+name = "none"
+[learner]
+clusterer = { kind = "agg-var", threshold = 5.0 }
+rehearsal = { kind = "gaussian" }
+classifier = { kind = "linear", epochs = 5 }
+[protocol]
+candidates = 5
+ask = 1
+increments = 12
+seeds = [0, 1]
+[[strategies]]
+name = "curiosity"
+kind = "curiosity"
+[[strategies]]
+name = "softmax"
+kind = "softmax"
+[[strategies]]
+name = "diverse"
+kind = "diverse-curiosity"
+weight = 0.5
+"#;
+
+fn prepared() -> Option<Prepared> {
+    let train = mnist(curio_data::mnist::Split::Train, Some(100))?;
+    let test = mnist(curio_data::mnist::Split::Test, None)?.only(&[0, 1, 2, 3, 4, 5, 6, 7, 8, 9]);
+    // Instances: 10 groups of 10 same-digit images per digit.
+    let mut instances = Vec::new();
+    let mut labels = Vec::new();
+    for d in 0..10 {
+        let Digits { x, .. } = train.only(&[d]);
+        for g in 0..10 {
+            instances.push(x.slice(ndarray::s![g * 10..(g + 1) * 10, ..]).to_owned());
+            labels.push(d);
+        }
+    }
+    let sub: Vec<usize> = (0..test.y.len()).step_by(10).collect();
+    Some(Prepared {
+        names: (0..instances.len()).map(|i| format!("g{i}")).collect(),
+        instances,
+        labels,
+        test_x: test.x.select(ndarray::Axis(0), &sub),
+        test_y: sub.iter().map(|&i| test.y[i]).collect(),
+        n_classes: 10,
+        features: None,
+    })
+}
+
+fn registry() -> curio_registry::Registry {
+    let mut r = curio_registry::Registry::with_builtins();
+    curio_query_diverse::register(&mut r);
+    r
+}
+
+#[test]
+fn interrupted_evaluation_resumes_to_identical_results() {
+    let Some(prep) = prepared() else { return };
+    let cfg = EvalConfig::parse(CONFIG, "inline.toml".as_ref()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let whole = evaluate(
+        &cfg,
+        &prep,
+        &dir.path().join("a"),
+        &registry(),
+        &EvalOptions::default(),
+    )
+    .unwrap();
+    let out = dir.path().join("b");
+    let stop = EvalOptions {
+        stop_after_runs: Some(2),
+        verbose: false,
+    };
+    assert!(evaluate(&cfg, &prep, &out, &registry(), &stop).is_err());
+    let done = std::fs::read_dir(out.join("runs")).unwrap().count();
+    assert!(
+        (1..6).contains(&done),
+        "{done} runs finished before the stop"
+    );
+    let resumed = evaluate(&cfg, &prep, &out, &registry(), &EvalOptions::default()).unwrap();
+    let strip = |r: &curio_eval::Results| {
+        r.runs
+            .iter()
+            .map(|x| {
+                (
+                    x.strategy.clone(),
+                    x.seed,
+                    x.increments.clone(),
+                    x.average_incremental_accuracy,
+                )
+            })
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(strip(&whole), strip(&resumed));
+    assert_eq!(whole.summaries, resumed.summaries);
+    for f in [
+        "results.json",
+        "results.csv",
+        "report.md",
+        "fig3.png",
+        "fig3.svg",
+    ] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    // Consistency: the CSV has one row per increment per run, and the summary matches the runs.
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 3 * 2 * 12);
+    let s = &resumed.summaries[0];
+    let mean: f64 = resumed
+        .runs
+        .iter()
+        .filter(|r| r.strategy == s.strategy)
+        .map(|r| r.average_incremental_accuracy)
+        .sum::<f64>()
+        / 2.0;
+    assert!((s.aia_mean - mean).abs() < 1e-12);
+    assert!(resumed
+        .runs
+        .iter()
+        .all(|r| r.increments[0].fallback || r.strategy == "random"));
+    // Learning works: accuracy rises well above chance.
+    assert!(
+        s.accuracy_mean.last().unwrap() > &0.5,
+        "{:?}",
+        s.accuracy_mean
+    );
+}
+
+#[test]
+fn unknown_strategy_or_key_is_a_clear_error() {
+    let Some(prep) = prepared() else { return };
+    let bad = CONFIG.replace("kind = \"softmax\"", "kind = \"sofmax\"");
+    let cfg = EvalConfig::parse(&bad, "bad.toml".as_ref()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let e = evaluate(
+        &cfg,
+        &prep,
+        dir.path(),
+        &registry(),
+        &EvalOptions::default(),
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("sofmax") && e.contains("softmax"), "{e}");
+    let bad = CONFIG.replace("increments = 12", "increments = 12\nincrement = 3");
+    let e = EvalConfig::parse(&bad, "bad.toml".as_ref())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("bad.toml") && e.contains("increment"), "{e}");
+    let bad = CONFIG.replace("weight = 0.5", "weight = -1.0");
+    let cfg = EvalConfig::parse(&bad, "bad.toml".as_ref()).unwrap();
+    let e = evaluate(
+        &cfg,
+        &prep,
+        dir.path(),
+        &registry(),
+        &EvalOptions::default(),
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("weight") && e.contains("-1"), "{e}");
+}
