@@ -11,11 +11,12 @@
 
 mod linear;
 mod nearest;
+pub mod ops;
 mod sgd;
 
 pub use linear::{LinearHead, LinearHeadParams};
 pub use nearest::{NearestCentroid, NearestCentroidParams};
-pub use sgd::{SgdMomentum, SgdMomentumConfig};
+pub use sgd::{sgd_update, SgdMomentum, SgdMomentumConfig};
 
 pub(crate) fn tensor_err(e: candle_core::Error) -> curio_core::CurioError {
     curio_core::CurioError::Tensor(e.to_string())

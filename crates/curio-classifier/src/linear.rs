@@ -1,5 +1,5 @@
-use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::{Linear, Module, Optimizer};
+use candle_core::{Device, Tensor};
+use candle_nn::{Linear, Module};
 use curio_core::{
     check_positive, check_range, Checked, Classifier, ClassifierState, ClusterMemory, CurioError,
     ParamError, Result, TrainingSet,
@@ -9,7 +9,9 @@ use rand::seq::SliceRandom;
 use rand::{Rng, RngCore};
 use serde::{Deserialize, Serialize};
 
-use crate::{tensor_err, SgdMomentum, SgdMomentumConfig};
+use crate::ops::{matmul_nt, matmul_tn, softmax_grad};
+use crate::sgd::sgd_update;
+use crate::{tensor_err, SgdMomentumConfig};
 
 /// Parameters of [`LinearHead`] (defaults: the authors' values, SPEC section 5).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -72,6 +74,11 @@ impl LinearHead {
         self.layer.as_ref()
     }
 
+    /// Mini-batch SGD on softmax cross-entropy. The gradient of the mean loss of a linear layer
+    /// is closed-form, `dW = (softmax(xW' + b) - onehot(y))' x / B` and `db = Σ (p - onehot) / B`,
+    /// so it is computed directly with candle ops rather than through the autograd graph (the
+    /// same numbers without the graph's per-step cost), with serial kernels ([`crate::ops`]). The bias rides along as a last weight
+    /// column against a constant-1 input column; weight decay applies to it as in PyTorch's SGD.
     fn train(&self, data: &TrainingSet, rng: &mut dyn RngCore) -> candle_core::Result<Linear> {
         let dev = Device::Cpu;
         let (n, d) = data.x.dim();
@@ -80,39 +87,48 @@ impl LinearHead {
         let bound = 1.0 / (d as f32).sqrt();
         let w: Vec<f32> = (0..c * d).map(|_| rng.gen_range(-bound..bound)).collect();
         let b: Vec<f32> = (0..c).map(|_| rng.gen_range(-bound..bound)).collect();
-        let w = Var::from_vec(w, (c, d), &dev)?;
-        let b = Var::from_vec(b, c, &dev)?;
-        let layer = Linear::new(w.as_tensor().clone(), Some(b.as_tensor().clone()));
-        let p = &self.params;
-        let mut opt = SgdMomentum::new(
-            vec![w.clone(), b.clone()],
-            SgdMomentumConfig {
-                lr: p.lr,
-                momentum: p.momentum,
-                weight_decay: p.weight_decay,
-            },
+        let mut wb = Tensor::cat(
+            &[
+                Tensor::from_vec(w, (c, d), &dev)?,
+                Tensor::from_vec(b, (c, 1), &dev)?,
+            ],
+            1,
         )?;
-        let x = Tensor::from_slice(data.x.as_slice().expect("standard layout"), (n, d), &dev)?;
-        let y: Vec<u32> = data.y.iter().map(|&v| v as u32).collect();
-        let y = Tensor::from_vec(y, n, &dev)?;
+        let p = &self.params;
+        let cfg = SgdMomentumConfig {
+            lr: p.lr,
+            momentum: p.momentum,
+            weight_decay: p.weight_decay,
+        };
+        let mut buf = None;
+        let mut xa = Vec::with_capacity(n * (d + 1));
+        for row in data.x.rows() {
+            xa.extend(row.iter());
+            xa.push(1.0);
+        }
+        let x = Tensor::from_vec(xa, (n, d + 1), &dev)?;
+        let mut onehot = vec![0f32; n * c];
+        for (i, &y) in data.y.iter().enumerate() {
+            onehot[i * c + y] = 1.0;
+        }
+        let onehot = Tensor::from_vec(onehot, (n, c), &dev)?;
         let mut order: Vec<u32> = (0..n as u32).collect();
         for _ in 0..p.epochs {
             order.shuffle(rng);
             let idx = Tensor::from_slice(&order, n, &dev)?;
-            let (xe, ye) = (x.index_select(&idx, 0)?, y.index_select(&idx, 0)?);
+            let (xe, ye) = (x.index_select(&idx, 0)?, onehot.index_select(&idx, 0)?);
             let mut start = 0;
             while start < n {
                 let len = p.batch_size.min(n - start);
-                let logits = layer.forward(&xe.narrow(0, start, len)?)?;
-                let loss = candle_nn::loss::cross_entropy(&logits, &ye.narrow(0, start, len)?)?;
-                opt.backward_step(&loss)?;
+                let xb = xe.narrow(0, start, len)?;
+                let g = softmax_grad(&matmul_nt(&xb, &wb)?, &ye.narrow(0, start, len)?)?;
+                wb = sgd_update(&wb, &mut buf, &matmul_tn(&g, &xb)?, &cfg)?;
                 start += len;
             }
         }
-        Ok(Linear::new(
-            w.as_tensor().detach(),
-            Some(b.as_tensor().detach()),
-        ))
+        let w = wb.narrow(1, 0, d)?.contiguous()?;
+        let b = wb.narrow(1, d, 1)?.flatten_all()?;
+        Ok(Linear::new(w, Some(b)))
     }
 }
 
@@ -198,7 +214,6 @@ impl Classifier for LinearHead {
                 b.dims()
             )));
         }
-        let _ = DType::F32;
         self.layer = Some(Linear::new(w, Some(b)));
         Ok(())
     }

@@ -75,6 +75,32 @@ impl Optimizer for SgdMomentum {
     }
 }
 
+/// One SGD-with-momentum update of `w` given `grad`; `buf` is the momentum buffer (None before the
+/// first step). Returns the new weights.
+pub fn sgd_update(
+    w: &Tensor,
+    buf: &mut Option<Tensor>,
+    grad: &Tensor,
+    c: &SgdMomentumConfig,
+) -> Result<Tensor> {
+    let g = if c.weight_decay != 0.0 {
+        (grad + w.affine(c.weight_decay, 0.0)?)?
+    } else {
+        grad.clone()
+    };
+    let dir = if c.momentum != 0.0 {
+        let next = match buf.take() {
+            Some(b) => (b.affine(c.momentum, 0.0)? + &g)?,
+            None => g,
+        };
+        *buf = Some(next.clone());
+        next
+    } else {
+        g
+    };
+    w - dir.affine(c.lr, 0.0)?
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

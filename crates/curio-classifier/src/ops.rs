@@ -1,0 +1,195 @@
+//! Serial CPU kernels for the head's small training matrices, as candle custom ops. candle's
+//! matmul and softmax dispatch to the thread pool even for a 64 x 10 batch, which costs more than
+//! the arithmetic; these run on the calling thread (the evaluation already runs seeds in parallel).
+
+use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+
+fn contiguous<'a>(s: &'a CpuStorage, l: &Layout) -> Result<(&'a [f32], usize, usize)> {
+    let (r, c) = l.shape().dims2()?;
+    let data = s.as_slice::<f32>()?;
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok((&data[a..b], r, c)),
+        None => candle_core::bail!("serial kernel needs contiguous input"),
+    }
+}
+
+/// `op(A) · op(B)` for contiguous 2-D f32 tensors, `op` an optional transpose.
+struct SerialMatMul {
+    ta: bool,
+    tb: bool,
+}
+
+impl CustomOp2 for SerialMatMul {
+    fn name(&self) -> &'static str {
+        "curio-serial-matmul"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (a, ar, ac) = contiguous(s1, l1)?;
+        let (b, br, bc) = contiguous(s2, l2)?;
+        // Logical shapes and (row, column) strides after the optional transposes.
+        let (m, k, a_rs, a_cs) = if self.ta {
+            (ac, ar, 1, ac)
+        } else {
+            (ar, ac, ac, 1)
+        };
+        let (k2, n, b_rs, b_cs) = if self.tb {
+            (bc, br, 1, bc)
+        } else {
+            (br, bc, bc, 1)
+        };
+        if k != k2 {
+            candle_core::bail!("serial matmul: inner dimensions {k} and {k2} differ");
+        }
+        let mut dst = vec![0f32; m * n];
+        // SAFETY: the pointers cover m*k, k*n and m*n elements with the strides given.
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                dst.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                a.as_ptr(),
+                a_cs as isize,
+                a_rs as isize,
+                b.as_ptr(),
+                b_cs as isize,
+                b_rs as isize,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
+        Ok((CpuStorage::F32(dst), Shape::from((m, n))))
+    }
+}
+
+/// `(softmax(logits) - targets) / rows`: the gradient of the mean cross-entropy w.r.t. logits.
+struct SoftmaxGrad;
+
+impl CustomOp2 for SoftmaxGrad {
+    fn name(&self) -> &'static str {
+        "curio-softmax-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (z, r, c) = contiguous(s1, l1)?;
+        let (t, r2, c2) = contiguous(s2, l2)?;
+        if (r, c) != (r2, c2) {
+            candle_core::bail!("softmax grad: logits {r}x{c} and targets {r2}x{c2} differ");
+        }
+        let mut out = vec![0f32; r * c];
+        for ((zr, tr), or) in z
+            .chunks_exact(c)
+            .zip(t.chunks_exact(c))
+            .zip(out.chunks_exact_mut(c))
+        {
+            let m = zr.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+            let mut s = 0f32;
+            for (o, &v) in or.iter_mut().zip(zr) {
+                *o = (v - m).exp();
+                s += *o;
+            }
+            for (o, &y) in or.iter_mut().zip(tr) {
+                *o = (*o / s - y) / r as f32;
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((r, c))))
+    }
+}
+
+/// `a · bᵀ` on the calling thread.
+pub fn matmul_nt(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    a.contiguous()?.apply_op2_no_bwd(
+        &b.contiguous()?,
+        &SerialMatMul {
+            ta: false,
+            tb: true,
+        },
+    )
+}
+
+/// `aᵀ · b` on the calling thread.
+pub fn matmul_tn(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    a.contiguous()?.apply_op2_no_bwd(
+        &b.contiguous()?,
+        &SerialMatMul {
+            ta: true,
+            tb: false,
+        },
+    )
+}
+
+/// `(softmax(logits) - targets) / rows`.
+pub fn softmax_grad(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
+    logits
+        .contiguous()?
+        .apply_op2_no_bwd(&targets.contiguous()?, &SoftmaxGrad)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn kernels_match_candle() {
+        let dev = Device::Cpu;
+        let a = Tensor::arange(0f32, 12.0, &dev)
+            .unwrap()
+            .reshape((3, 4))
+            .unwrap()
+            .sin()
+            .unwrap();
+        let b = Tensor::arange(0f32, 8.0, &dev)
+            .unwrap()
+            .reshape((2, 4))
+            .unwrap()
+            .cos()
+            .unwrap();
+        let c = Tensor::arange(0f32, 6.0, &dev)
+            .unwrap()
+            .reshape((3, 2))
+            .unwrap();
+        let close = |x: Tensor, y: Tensor| {
+            let d = (x - y)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(d < 1e-5, "{d}");
+        };
+        close(
+            matmul_nt(&a, &b).unwrap(),
+            a.matmul(&b.t().unwrap()).unwrap(),
+        );
+        close(
+            matmul_tn(&a, &c).unwrap(),
+            a.t().unwrap().matmul(&c).unwrap(),
+        );
+        let t = Tensor::new(&[[1f32, 0.0], [0.0, 1.0], [1.0, 0.0]], &dev).unwrap();
+        let want = ((candle_nn::ops::softmax_last_dim(&c).unwrap() - &t).unwrap() / 3.0).unwrap();
+        close(softmax_grad(&c, &t).unwrap(), want);
+    }
+}
