@@ -4,7 +4,7 @@
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
-use crate::ops::{DepthwiseConv, Pad};
+use crate::ops::{BiasAct, DepthwiseConv, Pad};
 
 /// How padding is chosen.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -31,7 +31,7 @@ pub enum Act {
 #[derive(Debug, Clone)]
 pub struct ConvBn {
     weight: Tensor,
-    bias: Tensor,
+    bias: Vec<f32>,
     cin: usize,
     cout: usize,
     k: usize,
@@ -97,7 +97,7 @@ impl ConvBn {
         };
         Ok(Self {
             weight,
-            bias,
+            bias: bias.to_vec1()?,
             cin: s.cin,
             cout: s.cout,
             k: s.k,
@@ -114,14 +114,6 @@ impl ConvBn {
             Padding::Symmetric => Pad::symmetric(self.k / 2),
         }
     }
-
-    fn activate(&self, x: Tensor) -> Result<Tensor> {
-        match self.act {
-            Act::None => Ok(x),
-            Act::Relu6 => x.clamp(0f32, 6f32),
-            Act::Relu => x.relu(),
-        }
-    }
 }
 
 impl Module for ConvBn {
@@ -134,29 +126,35 @@ impl Module for ConvBn {
             let mut op = dw.clone();
             op.pad = self.pad_for(h, w);
             let y = x.contiguous()?.apply_op1_no_bwd(&op)?;
-            return if self.act == Act::Relu6 {
-                Ok(y)
-            } else {
-                self.activate(y)
+            // ReLU6 is fused into the depthwise op; others run after it.
+            return match self.act {
+                Act::Relu6 | Act::None => Ok(y),
+                Act::Relu => y.relu(),
             };
         }
-        let bias = self.bias.reshape((1, self.cout, 1))?;
-        if self.k == 1 && self.stride == 1 {
+        let (y, oh, ow) = if self.k == 1 && self.stride == 1 {
             // A 1x1 convolution is one matrix product per image.
             let w2 = self.weight.reshape((self.cout, self.cin))?;
-            let y = w2
-                .broadcast_matmul(&x.reshape((n, c, h * w))?)?
-                .broadcast_add(&bias)?;
-            return self.activate(y.reshape((n, self.cout, h, w))?);
-        }
-        let p = self.pad_for(h, w);
-        let xp = x
-            .pad_with_zeros(2, p.top, p.bottom)?
-            .pad_with_zeros(3, p.left, p.right)?;
-        let y = xp.conv2d(&self.weight, 0, self.stride, 1, 1)?;
-        let (_, _, oh, ow) = y.dims4()?;
-        let y = y.reshape((n, self.cout, oh * ow))?.broadcast_add(&bias)?;
-        self.activate(y.reshape((n, self.cout, oh, ow))?)
+            (w2.broadcast_matmul(&x.reshape((n, c, h * w))?)?, h, w)
+        } else {
+            let p = self.pad_for(h, w);
+            let xp = x
+                .pad_with_zeros(2, p.top, p.bottom)?
+                .pad_with_zeros(3, p.left, p.right)?;
+            let y = xp.conv2d(&self.weight, 0, self.stride, 1, 1)?;
+            let (_, _, oh, ow) = y.dims4()?;
+            (y.reshape((n, self.cout, oh * ow))?, oh, ow)
+        };
+        let act = match self.act {
+            Act::None => 0,
+            Act::Relu6 => 1,
+            Act::Relu => 2,
+        };
+        let y = y.contiguous()?.apply_op1_no_bwd(&BiasAct {
+            bias: self.bias.clone(),
+            act,
+        })?;
+        y.reshape((n, self.cout, oh, ow))
     }
 }
 

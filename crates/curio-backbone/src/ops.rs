@@ -75,53 +75,54 @@ impl DepthwiseConv {
         let ow = Pad::out_len(w, k, s, p.left, p.right);
         let c = self.channels;
         let mut out = vec![0f32; n * c * oh * ow];
-        out.par_chunks_mut(oh * ow)
-            .enumerate()
-            .for_each(|(plane, o)| {
+        // The zero-padded plane is split into s x s phases (rows and columns congruent mod s),
+        // each `rows x pc` row-major. Output position (oy, ox) and tap (ky, kx) then read phase
+        // (ky % s, kx % s) at flat index (oy * pc + ox) + (ky / s) * pc + kx / s, so each tap is
+        // one contiguous multiply-add over the whole plane (computed `pc` wide, cropped after).
+        let (ph, pw) = (h + p.top + p.bottom, w + p.left + p.right);
+        let (pc, rows) = (pw.div_ceil(s), ph.div_ceil(s) + k / s + 1);
+        let plane_len = rows * pc;
+        out.par_chunks_mut(oh * ow).enumerate().for_each_init(
+            || (vec![0f32; s * s * plane_len], vec![0f32; oh * pc]),
+            |(phases, full), (plane, o)| {
                 let ch = plane % c;
                 let input = &x[plane * h * w..(plane + 1) * h * w];
-                let wk = &self.weight[ch * k * k..(ch + 1) * k * k];
-                o.fill(self.bias[ch]);
-                for oy in 0..oh {
-                    let orow = &mut o[oy * ow..(oy + 1) * ow];
-                    for ky in 0..k {
-                        let iy = (oy * s + ky) as isize - p.top as isize;
-                        if iy < 0 || iy >= h as isize {
-                            continue;
-                        }
-                        let irow = &input[iy as usize * w..(iy as usize + 1) * w];
-                        for kx in 0..k {
-                            let wv = wk[ky * k + kx];
-                            // Output columns whose input column ox*s + kx - left lies in [0, w).
-                            let lo = p.left.saturating_sub(kx).div_ceil(s);
-                            let hi_num = (w - 1 + p.left) as isize - kx as isize;
-                            if hi_num < 0 {
-                                continue;
-                            }
-                            let hi = ((hi_num as usize) / s).min(ow - 1);
-                            if lo > hi {
-                                continue;
-                            }
-                            let base = lo * s + kx - p.left;
-                            if s == 1 {
-                                let src = &irow[base..base + (hi - lo + 1)];
-                                for (d, v) in orow[lo..=hi].iter_mut().zip(src) {
-                                    *d += wv * v;
-                                }
-                            } else {
-                                for (i, d) in orow[lo..=hi].iter_mut().enumerate() {
-                                    *d += wv * irow[base + i * s];
-                                }
-                            }
-                        }
-                    }
-                    if self.relu6 {
-                        for v in orow.iter_mut() {
-                            *v = v.clamp(0.0, 6.0);
+                for (y, row) in input.chunks_exact(w).enumerate() {
+                    let py = y + p.top;
+                    if s == 1 {
+                        let at = py * pc + p.left;
+                        phases[at..at + w].copy_from_slice(row);
+                    } else {
+                        for (xi, &v) in row.iter().enumerate() {
+                            let px = xi + p.left;
+                            phases[((py % s) * s + px % s) * plane_len + (py / s) * pc + px / s] =
+                                v;
                         }
                     }
                 }
-            });
+                let wk = &self.weight[ch * k * k..(ch + 1) * k * k];
+                full.fill(0.0);
+                for ky in 0..k {
+                    for kx in 0..k {
+                        let wv = wk[ky * k + kx];
+                        let start = ((ky % s) * s + kx % s) * plane_len + (ky / s) * pc + kx / s;
+                        for (d, v) in full.iter_mut().zip(&phases[start..start + oh * pc]) {
+                            *d += wv * v;
+                        }
+                    }
+                }
+                let b = self.bias[ch];
+                for (orow, frow) in o.chunks_exact_mut(ow).zip(full.chunks_exact(pc)) {
+                    for (d, v) in orow.iter_mut().zip(frow) {
+                        *d = if self.relu6 {
+                            (v + b).clamp(0.0, 6.0)
+                        } else {
+                            v + b
+                        };
+                    }
+                }
+            },
+        );
         (out, oh, ow)
     }
 }
@@ -146,6 +147,53 @@ impl CustomOp1 for DepthwiseConv {
         };
         let (out, oh, ow) = self.run(x, n, h, w);
         Ok((CpuStorage::F32(out), Shape::from((n, c, oh, ow))))
+    }
+}
+
+/// `y = act(x + bias[c])` over (N, C, L) f32, in one pass: the bias and activation of a
+/// convolution, which candle would run as two broadcast passes.
+#[derive(Debug, Clone)]
+pub struct BiasAct {
+    /// One bias per channel.
+    pub bias: Vec<f32>,
+    /// 0: none, 1: ReLU6, 2: ReLU.
+    pub act: u8,
+}
+
+impl CustomOp1 for BiasAct {
+    fn name(&self) -> &'static str {
+        "curio-bias-act"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, c, l) = layout.shape().dims3()?;
+        if c != self.bias.len() {
+            candle_core::bail!("bias-act built for {} channels got {c}", self.bias.len());
+        }
+        let data = storage.as_slice::<f32>()?;
+        let x = match layout.contiguous_offsets() {
+            Some((a, b)) => &data[a..b],
+            None => candle_core::bail!("bias-act needs a contiguous input"),
+        };
+        let mut out = vec![0f32; n * c * l];
+        out.par_chunks_mut(l)
+            .zip(x.par_chunks(l))
+            .enumerate()
+            .for_each(|(plane, (o, xi))| {
+                let b = self.bias[plane % c];
+                match self.act {
+                    1 => o
+                        .iter_mut()
+                        .zip(xi)
+                        .for_each(|(d, v)| *d = (v + b).clamp(0.0, 6.0)),
+                    2 => o
+                        .iter_mut()
+                        .zip(xi)
+                        .for_each(|(d, v)| *d = (v + b).max(0.0)),
+                    _ => o.iter_mut().zip(xi).for_each(|(d, v)| *d = v + b),
+                }
+            });
+        Ok((CpuStorage::F32(out), Shape::from((n, c, l))))
     }
 }
 
