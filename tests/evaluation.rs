@@ -49,6 +49,7 @@ fn prepared() -> Option<Prepared> {
     let sub: Vec<usize> = (0..test.y.len()).step_by(10).collect();
     Some(Prepared {
         names: (0..instances.len()).map(|i| format!("g{i}")).collect(),
+        sources: vec![Vec::new(); instances.len()],
         instances,
         labels,
         test_x: test.x.select(ndarray::Axis(0), &sub),

@@ -150,6 +150,7 @@ fn protocol_bench() -> Result<()> {
         .collect();
     let prep = curio_eval::Prepared {
         names: (0..400).map(|i| format!("i{i}")).collect(),
+        sources: vec![Vec::new(); 400],
         instances,
         labels,
         test_x,

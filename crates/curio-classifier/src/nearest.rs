@@ -106,11 +106,42 @@ impl Classifier for NearestCentroid {
     }
 
     fn state(&self) -> ClassifierState {
-        // Everything is derived from the cluster memory, which the learner saves itself.
-        ClassifierState::default()
+        let mut s = ClassifierState::default();
+        if self.n_classes > 0 {
+            s.tensors.insert(
+                "centroids".into(),
+                (
+                    self.centroids.shape().to_vec(),
+                    self.centroids.iter().cloned().collect(),
+                ),
+            );
+            s.tensors.insert(
+                "owner".into(),
+                (
+                    vec![self.owner.len()],
+                    self.owner.iter().map(|&o| o as f32).collect(),
+                ),
+            );
+        }
+        s
     }
 
-    fn load_state(&mut self, _state: &ClassifierState) -> Result<()> {
+    fn load_state(&mut self, state: &ClassifierState) -> Result<()> {
+        let (Some((shape, c)), Some((_, owner))) =
+            (state.tensors.get("centroids"), state.tensors.get("owner"))
+        else {
+            self.n_classes = 0;
+            return Ok(());
+        };
+        if shape.len() != 2 || owner.len() != shape[0] || c.len() != shape[0] * shape[1] {
+            return Err(CurioError::State(
+                "nearest centroid: centroids and owners do not fit together".into(),
+            ));
+        }
+        self.centroids =
+            Array2::from_shape_vec((shape[0], shape[1]), c.clone()).expect("checked shape");
+        self.owner = owner.iter().map(|&o| o as usize).collect();
+        self.n_classes = self.owner.iter().max().map_or(0, |m| m + 1);
         Ok(())
     }
 }

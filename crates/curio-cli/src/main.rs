@@ -5,6 +5,8 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
+
+mod ask;
 use curio_backbone::{Backbone, BackboneKind};
 
 #[derive(Parser)]
@@ -57,6 +59,32 @@ enum Cmd {
     },
     /// Obtain the default data set (Fashion-MNIST from Debian's package) and print its path.
     Data,
+    /// The robot scenario: show the most curious unlabeled instance, take a person's answer (a
+    /// class name; a new name is a new class; empty or `skip` passes), learn it, save the state,
+    /// and go on.
+    Ask {
+        /// An evaluation config: its learner, its first strategy and `protocol.candidates`.
+        #[arg(long)]
+        config: PathBuf,
+        /// Override the data set root (when features are extracted).
+        #[arg(long)]
+        root: Option<PathBuf>,
+        /// Use this feature file instead of extracting the config's data set.
+        #[arg(long)]
+        features: Option<PathBuf>,
+        /// The learner state file, created if absent and rewritten after every answer.
+        #[arg(long)]
+        state: PathBuf,
+        /// Read answers from this file instead of the terminal.
+        #[arg(long)]
+        answers: Option<PathBuf>,
+        /// Stop after this many questions.
+        #[arg(long)]
+        rounds: Option<usize>,
+        /// Seed of a new state (candidate sampling and learning draws).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
 }
 
 #[derive(Subcommand)]
@@ -173,6 +201,31 @@ fn main() -> Result<()> {
             }
         }
         Cmd::Data => println!("{}", curio_data::fetch::fashion_mnist(&cache)?.display()),
+        Cmd::Ask {
+            config,
+            root,
+            features,
+            state,
+            answers,
+            rounds,
+            seed,
+        } => {
+            let mut cfg = curio_eval::EvalConfig::load(&config)?;
+            if let Some(r) = root {
+                cfg.dataset.set_root(r);
+            }
+            let prep = match features {
+                Some(f) => curio_eval::Prepared::from_features(&curio_features::load(&f)?, Some(f)),
+                None => curio_eval::prepare(&cfg, &cache, true)?,
+            };
+            let input: Box<dyn std::io::BufRead> = match answers {
+                Some(p) => Box::new(std::io::BufReader::new(
+                    std::fs::File::open(&p).with_context(|| p.display().to_string())?,
+                )),
+                None => Box::new(std::io::stdin().lock()),
+            };
+            ask::run(&mut cfg, &prep, &state, input, rounds, seed)?;
+        }
     }
     Ok(())
 }

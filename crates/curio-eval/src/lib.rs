@@ -80,6 +80,8 @@ pub struct Prepared {
     pub labels: Vec<usize>,
     /// Name of each instance.
     pub names: Vec<String>,
+    /// Source images of each instance (paths, or `file#index`).
+    pub sources: Vec<Vec<String>>,
     /// Test features.
     pub test_x: Array2<f32>,
     /// Test labels.
@@ -110,6 +112,10 @@ impl Prepared {
             instances: keep.iter().map(|&i| f.rows(&rows[i])).collect(),
             labels: keep.iter().map(|&i| labels[i]).collect(),
             names: keep.iter().map(|&i| f.meta.instances[i].clone()).collect(),
+            sources: keep
+                .iter()
+                .map(|&i| rows[i].iter().map(|&r| f.meta.sources[r].clone()).collect())
+                .collect(),
             test_x: f.rows(&test),
             test_y: test.iter().map(|&r| f.labels[r] as usize).collect(),
             n_classes: f.meta.classes.len(),

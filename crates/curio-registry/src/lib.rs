@@ -7,6 +7,10 @@
 //! no change to Curio's crates.
 #![deny(missing_docs)]
 
+mod state;
+
+pub use state::{LearnerState, StateError, STATE_FORMAT, STATE_VERSION};
+
 use std::collections::BTreeMap;
 
 use curio_core::{Checked, Classifier, Clusterer, QueryStrategy, RehearsalGenerator};
@@ -171,8 +175,6 @@ impl Checked for SoftmaxParams {
 #[serde(deny_unknown_fields)]
 struct NoParams {}
 
-struct Fixed(curio_query::UncertaintyKind);
-
 impl Registry {
     /// A registry with every component of Curio's own crates.
     pub fn with_builtins() -> Self {
@@ -224,7 +226,7 @@ impl Registry {
             ("entropy", curio_query::UncertaintyKind::Entropy),
             ("margin", curio_query::UncertaintyKind::Margin),
         ] {
-            let f = Fixed(k).0;
+            let f = k;
             r.queries.ctors.insert(
                 kind.into(),
                 Box::new(move |c: &Component| {

@@ -1,0 +1,184 @@
+//! `curio ask` driven non-interactively: several rounds over two invocations (continuing from the
+//! saved state) equal the same learning done in one program, and a saved state predicts the same.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use curio_core::seeded_rng;
+use curio_features::{FeatureFile, FeatureMeta};
+use curio_registry::{LearnerState, Registry};
+
+const CONFIG: &str = r#"
+name = "ask-test"
+[dataset]
+kind = "mnist"
+root = "unused"
+[backbone]
+name = "none"
+[learner]
+clusterer = { kind = "agg-var", threshold = 5.0 }
+rehearsal = { kind = "gaussian" }
+classifier = { kind = "linear", epochs = 5 }
+[protocol]
+candidates = 4
+increments = 1
+seeds = [0]
+[[strategies]]
+kind = "curiosity"
+"#;
+
+/// MNIST pixels of digits 0-3, 5 instances of 8 images each per digit, as a feature file.
+fn features(dir: &Path) -> Option<PathBuf> {
+    let mnist = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/mnist");
+    if !mnist.is_dir() {
+        eprintln!("skipping: {} is absent", mnist.display());
+        return None;
+    }
+    let d = curio_data::mnist::load(&mnist, curio_data::mnist::Split::Train).unwrap();
+    let (mut rows, mut labels, mut instance, mut sources, mut names) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for digit in 0..4u8 {
+        let idx: Vec<usize> = (0..d.len())
+            .filter(|&i| d.labels[i] == digit)
+            .take(40)
+            .collect();
+        for (g, chunk) in idx.chunks(8).enumerate() {
+            names.push(format!("digit{digit}#{g}"));
+            for &i in chunk {
+                rows.extend(d.image(i).iter().map(|&p| p as f32 / 255.0));
+                labels.push(digit as u32);
+                instance.push(names.len() as i64 - 1);
+                sources.push(format!("train-images-idx3-ubyte#{i}"));
+            }
+        }
+    }
+    let n = labels.len();
+    let meta = FeatureMeta {
+        version: curio_features::FORMAT_VERSION,
+        curio_version: "test".into(),
+        backbone: "pixels".into(),
+        weight_sha256: "none".into(),
+        preprocessing: curio_core::Preprocessing {
+            input_size: 28,
+            resize_shorter: None,
+            mean: [0.0; 3],
+            std: [255.0; 3],
+            scale: 1.0,
+        },
+        image_size: 28,
+        dim: 784,
+        dataset: "mnist".into(),
+        split: "test".into(),
+        classes: (0..4).map(|c| c.to_string()).collect(),
+        instances: names,
+        sources,
+        skipped: vec![],
+    };
+    let file = FeatureFile {
+        meta,
+        features: ndarray::Array2::from_shape_vec((n, 784), rows).unwrap(),
+        labels,
+        instance,
+    };
+    let path = dir.join("pixels.safetensors");
+    curio_features::save(&file, &path).unwrap();
+    Some(path)
+}
+
+fn ask(dir: &Path, feats: &Path, answers: &str, rounds: usize) -> String {
+    let cfg = dir.join("ask.toml");
+    std::fs::write(&cfg, CONFIG).unwrap();
+    let ans = dir.join("answers.txt");
+    std::fs::write(&ans, answers).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .args(["ask", "--seed", "7", "--rounds", &rounds.to_string()])
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--features")
+        .arg(feats)
+        .arg("--state")
+        .arg(dir.join("state.json"))
+        .arg("--answers")
+        .arg(&ans)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    text
+}
+
+#[test]
+fn ask_rounds_equal_learning_in_one_program() {
+    let dir = tempfile::tempdir().unwrap();
+    let Some(feats) = features(dir.path()) else {
+        return;
+    };
+    let first = ask(dir.path(), &feats, "zero\nseven\nskip\n", 3);
+    assert!(
+        first.contains("question 1:") && first.contains("new class `zero`"),
+        "{first}"
+    );
+    let second = ask(dir.path(), &feats, "zero\neight\n", 2);
+    assert!(
+        second.contains("question 4:") && second.contains("known classes: zero, seven"),
+        "{second}"
+    );
+    let state = LearnerState::load(&dir.path().join("state.json")).unwrap();
+    assert_eq!(state.class_names, vec!["zero", "seven", "eight"]);
+    let asked: Vec<String> = serde_json::from_value(state.extra["asked"].clone()).unwrap();
+    assert_eq!(asked.len(), 4);
+    assert_eq!(state.increments, 4);
+
+    // The same learning in one program: the asked instances, in order, with the same answers and
+    // the same per-round generators (round 3 was skipped).
+    let file = curio_features::load(&feats).unwrap();
+    let prep = curio_eval::Prepared::from_features(&file, None);
+    let registry = Registry::with_builtins();
+    let mut learner = registry.learner(&state.learner).unwrap();
+    let answers = [(0u64, 0usize), (1, 1), (3, 0), (4, 2)];
+    for (name, (round, label)) in asked.iter().zip(answers) {
+        let i = prep.names.iter().position(|n| n == name).unwrap();
+        learner
+            .learn(
+                prep.instances[i].view(),
+                label,
+                &mut seeded_rng(7, 300_000 + round),
+            )
+            .unwrap();
+    }
+    assert!(learner.memory() == &state.memory, "cluster memory differs");
+    assert!(
+        learner.classifier().state() == state.classifier,
+        "classifier state differs"
+    );
+
+    // Saved and loaded: identical predictions.
+    let restored = state.restore(&registry, Path::new("state.json")).unwrap();
+    let a = learner.predict_proba(file.features.view()).unwrap();
+    let b = restored.predict_proba(file.features.view()).unwrap();
+    assert!(a
+        .iter()
+        .zip(b.iter())
+        .all(|(x, y)| x.to_bits() == y.to_bits()));
+}
+
+#[test]
+fn damaged_or_foreign_state_files_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("s.json");
+    std::fs::write(&p, "{\"format\": \"curio-learner\", \"version\": 99}").unwrap();
+    let e = LearnerState::load(&p).unwrap_err().to_string();
+    assert!(e.contains("s.json") && e.contains("version"), "{e}");
+    std::fs::write(&p, "{\"format\": \"curio-learner\", \"vers").unwrap();
+    let e = LearnerState::load(&p).unwrap_err().to_string();
+    assert!(e.contains("damaged"), "{e}");
+    std::fs::write(&p, "{\"format\": \"other\"}").unwrap();
+    assert!(LearnerState::load(&p)
+        .unwrap_err()
+        .to_string()
+        .contains("not a Curio learner state"));
+}
