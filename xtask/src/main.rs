@@ -3,9 +3,13 @@
 //! - `main`: all setup (weights via pip, Fashion-MNIST via Debian's package) and the main job,
 //!   the curiosity-vs-baselines evaluation of `configs/default.toml`.
 //! - `eval --config FILE --out DIR [--root PATH]`: a whole evaluation (features extracted if not cached).
+//! - `sweep --config FILE`: an ablation sweep over any parameters (see `sweep.rs`).
+//! - `figure-mnist`: the paper's MNIST illustration of pseudo-rehearsal.
 //! - `bench learner|extract|protocol`: timings, printed.
 
 mod bench;
+mod figure;
+mod sweep;
 
 use std::path::{Path, PathBuf};
 
@@ -41,6 +45,30 @@ enum Cmd {
         /// Override the data set location.
         #[arg(long)]
         root: Option<PathBuf>,
+    },
+    /// Run every cell of a parameter sweep and write one combined table.
+    Sweep {
+        /// An evaluation config with a `[sweep]` table.
+        #[arg(long)]
+        config: PathBuf,
+        /// Output directory.
+        #[arg(long, default_value = "runs/sweep")]
+        out: PathBuf,
+        /// Override the data set location.
+        #[arg(long)]
+        root: Option<PathBuf>,
+    },
+    /// The paper's MNIST illustration (points beside pseudo-exemplars).
+    FigureMnist {
+        /// The figure config.
+        #[arg(long, default_value = "configs/mnist-figure.toml")]
+        config: PathBuf,
+        /// Directory with MNIST's IDX files.
+        #[arg(long)]
+        root: Option<PathBuf>,
+        /// Output directory.
+        #[arg(long, default_value = "runs/mnist-figure")]
+        out: PathBuf,
     },
     /// Print timings.
     Bench {
@@ -120,6 +148,8 @@ fn main() -> Result<()> {
         Cmd::Eval { config, out, root } => {
             eval(&cache, &config, &out, root)?;
         }
+        Cmd::Sweep { config, out, root } => sweep::run(&cache, &config, &out, root)?,
+        Cmd::FigureMnist { config, root, out } => figure::run(&config, root, &out)?,
         Cmd::Bench { what, root } => bench::run(&what, &cache, &root)?,
     }
     Ok(())

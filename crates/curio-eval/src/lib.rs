@@ -418,6 +418,7 @@ pub struct EvalOptions {
 
 fn fingerprint(cfg: &EvalConfig, prep: &Prepared, strategy: &Component, seed: u64) -> String {
     let mut h = Sha256::new();
+    h.update(env!("CARGO_PKG_VERSION"));
     h.update(serde_json::to_string(&cfg.learner).unwrap_or_default());
     h.update(serde_json::to_string(&cfg.protocol.candidates).unwrap_or_default());
     h.update(
