@@ -30,7 +30,10 @@ fn pca2(x: &Array2<f64>) -> Array2<f64> {
             v = w / n;
         }
         let lambda = v.dot(&c.dot(&v));
-        let outer = v.view().insert_axis(Axis(1)).dot(&v.view().insert_axis(Axis(0)));
+        let outer = v
+            .view()
+            .insert_axis(Axis(1))
+            .dot(&v.view().insert_axis(Axis(0)));
         c = c - outer * lambda;
         axes.column_mut(a).assign(&v);
     }
@@ -40,12 +43,15 @@ fn pca2(x: &Array2<f64>) -> Array2<f64> {
 /// Run it; writes `OUT/mnist-2d.png` and `.svg`.
 pub fn run(config: &Path, root: Option<PathBuf>, out: &Path) -> Result<()> {
     let text = std::fs::read_to_string(config).with_context(|| config.display().to_string())?;
-    let mut cfg: FigureConfig = toml::from_str(&text).with_context(|| config.display().to_string())?;
+    let mut cfg: FigureConfig =
+        toml::from_str(&text).with_context(|| config.display().to_string())?;
     if let Some(r) = root {
         cfg.root = r;
     }
     let d = curio_data::mnist::load(&cfg.root, curio_data::mnist::Split::Train)?;
-    let idx: Vec<usize> = (0..d.len()).filter(|&i| cfg.digits.contains(&d.labels[i])).collect();
+    let idx: Vec<usize> = (0..d.len())
+        .filter(|&i| cfg.digits.contains(&d.labels[i]))
+        .collect();
     let mut x = Array2::<f64>::zeros((idx.len(), d.rows * d.cols));
     for (r, &i) in idx.iter().enumerate() {
         for (c, &p) in d.image(i).iter().enumerate() {
@@ -55,9 +61,19 @@ pub fn run(config: &Path, root: Option<PathBuf>, out: &Path) -> Result<()> {
     let mean = x.mean_axis(Axis(0)).expect("rows");
     let xc = &x - &mean;
     let z = xc.dot(&pca2(&xc)).mapv(|v| v as f32);
-    let labels: Vec<usize> = idx.iter().map(|&i| cfg.digits.iter().position(|&g| g == d.labels[i]).unwrap()).collect();
+    let labels: Vec<usize> = idx
+        .iter()
+        .map(|&i| cfg.digits.iter().position(|&g| g == d.labels[i]).unwrap())
+        .collect();
     let per_class: Vec<Array2<f32>> = (0..cfg.digits.len())
-        .map(|c| z.select(Axis(0), &(0..labels.len()).filter(|&r| labels[r] == c).collect::<Vec<_>>()))
+        .map(|c| {
+            z.select(
+                Axis(0),
+                &(0..labels.len())
+                    .filter(|&r| labels[r] == c)
+                    .collect::<Vec<_>>(),
+            )
+        })
         .collect();
     let views: Vec<_> = per_class.iter().map(|m| m.view()).collect();
     let ratio = cfg.target_clusters as f64 / z.nrows() as f64;
@@ -76,8 +92,14 @@ pub fn run(config: &Path, root: Option<PathBuf>, out: &Path) -> Result<()> {
         pseudo.extend(p.rows().into_iter().map(|r| (r[0] as f64, r[1] as f64, c)));
     }
     let n = z.nrows();
-    println!("digits {:?}: {} training images, reduced to 2-D by PCA", cfg.digits, n);
-    println!("Agg-Var threshold D = {threshold:.4}: {clusters} clusters ({:.3} clusters per image)", got);
+    println!(
+        "digits {:?}: {} training images, reduced to 2-D by PCA",
+        cfg.digits, n
+    );
+    println!(
+        "Agg-Var threshold D = {threshold:.4}: {clusters} clusters ({:.3} clusters per image)",
+        got
+    );
     println!(
         "memory: {} floats (mean + variance per cluster) vs {} raw floats = {:.1}% ({:.1}% counting the cluster sizes)",
         clusters * 4,
@@ -90,8 +112,15 @@ pub fn run(config: &Path, root: Option<PathBuf>, out: &Path) -> Result<()> {
     curio_eval::figures::scatter_pair(
         &stem,
         (&format!("original 2-D points ({n})"), &orig),
-        (&format!("pseudo-exemplars from {clusters} clusters"), &pseudo),
+        (
+            &format!("pseudo-exemplars from {clusters} clusters"),
+            &pseudo,
+        ),
     )?;
-    println!("{}\n{}", stem.with_extension("png").display(), stem.with_extension("svg").display());
+    println!(
+        "{}\n{}",
+        stem.with_extension("png").display(),
+        stem.with_extension("svg").display()
+    );
     Ok(())
 }

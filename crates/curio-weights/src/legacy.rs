@@ -625,7 +625,7 @@ fn gather(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     fn s(out: &mut Vec<u8>, text: &str) {
@@ -648,7 +648,7 @@ mod tests {
     }
 
     /// A tensor entry `name` over storage `key` of `ty`, with size and stride.
-    fn tensor(
+    pub(crate) fn tensor(
         out: &mut Vec<u8>,
         name: &str,
         ty: &str,
@@ -677,7 +677,7 @@ mod tests {
         out.extend([b')', b'R', b't', b'R']);
     }
 
-    fn file(body: impl Fn(&mut Vec<u8>)) -> Vec<u8> {
+    pub(crate) fn file(body: impl Fn(&mut Vec<u8>)) -> Vec<u8> {
         let mut f = vec![0x80, 2, 0x8a, 10];
         f.extend(MAGIC);
         f.push(b'.');
