@@ -4,9 +4,8 @@ use std::io::{BufRead, Write};
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use curio_core::{seeded_rng, Candidate};
+use curio_core::seeded_rng;
 use curio_registry::{LearnerState, Registry};
-use rand::seq::index::sample;
 
 /// Streams of the state's seed: one per round and purpose, so a continued session draws exactly
 /// what an uninterrupted one would.
@@ -64,16 +63,13 @@ pub fn run(
             writeln!(out, "every instance has been asked about")?;
             break;
         }
-        let m = cfg.protocol.candidates.min(pool.len());
-        let picks = sample(&mut seeded_rng(seed, POOL_STREAM + round), pool.len(), m).into_vec();
-        let ids: Vec<usize> = picks.iter().map(|&p| pool[p]).collect();
-        let cands: Vec<Candidate> = ids
-            .iter()
-            .map(|&i| Candidate {
-                id: i,
-                features: prep.instances[i].view(),
-            })
-            .collect();
+        let cands = curio_eval::draw_candidates(
+            prep,
+            &pool,
+            cfg.protocol.candidates,
+            &mut seeded_rng(seed, POOL_STREAM + round),
+        );
+        let ids: Vec<usize> = cands.iter().map(|c| c.id).collect();
         let sel = strategy.select(
             &learner,
             &cands,

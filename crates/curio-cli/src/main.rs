@@ -162,19 +162,7 @@ fn main() -> Result<()> {
                 cfg.dataset.set_root(r);
             }
             let index = cfg.dataset.load()?;
-            let kind = BackboneKind::parse(&cfg.backbone.name)?;
-            let weights = match &cfg.backbone.weights {
-                Some(p) => p.clone(),
-                None => curio_weights::fetch(kind.name(), &cache, &Default::default())?,
-            };
-            let sha = curio_weights::sha256_hex(
-                &std::fs::read(&weights).with_context(|| weights.display().to_string())?,
-            );
-            let net = Backbone::load(
-                kind,
-                &weights,
-                kind.preprocessing(cfg.backbone.input_size, cfg.backbone.resize_shorter),
-            )?;
+            let (net, sha) = curio_eval::load_backbone(&cfg.backbone, &cache)?;
             let job = curio_features::Job {
                 index: &index,
                 extractor: &net,
