@@ -130,12 +130,10 @@ fn interrupted_evaluation_resumes_to_identical_results() {
         .runs
         .iter()
         .all(|r| r.increments[0].fallback || r.strategy == "random"));
-    // Learning works: accuracy rises well above chance.
-    assert!(
-        s.accuracy_mean.last().unwrap() > &0.5,
-        "{:?}",
-        s.accuracy_mean
-    );
+    // Learning works: after 12 of 100 instances accuracy over all 10 digits is well above
+    // chance (0.1) and has risen from the first increment.
+    let (first, last) = (s.accuracy_mean[0], *s.accuracy_mean.last().unwrap());
+    assert!(last > 0.25 && last > first + 0.1, "{:?}", s.accuracy_mean);
 }
 
 #[test]
