@@ -11,7 +11,7 @@ name = "mnist-pixels"
 kind = "mnist"
 root = "unused"
 [backbone]
-name = "none"
+kind = "none"
 [learner]
 clusterer = { kind = "agg-var", threshold = 5.0 }
 rehearsal = { kind = "gaussian" }

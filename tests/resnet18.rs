@@ -280,3 +280,44 @@ fn a_wrong_shape_or_missing_tensor_is_named() {
         .to_string();
     assert!(e.contains("layer4.1.bn2.running_var"), "{e}");
 }
+
+#[test]
+fn the_registry_builds_the_same_backbone_from_a_config_section() {
+    let w = weights();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("resnet18.safetensors");
+    save(&w, &path);
+    let section: curio_registry::Component = toml::from_str(&format!(
+        "kind = \"resnet18\"\ninput_size = 32\nweights = {:?}\n",
+        path.display().to_string()
+    ))
+    .unwrap();
+    let registry = curio_registry::Registry::with_builtins();
+    let net = registry.backbone(&section).unwrap();
+    let direct = Backbone::load(
+        BackboneKind::Resnet18,
+        &path,
+        BackboneKind::Resnet18.preprocessing(32, None),
+    )
+    .unwrap();
+    let img = image::RgbImage::from_fn(32, 32, |x, y| image::Rgb([x as u8 * 7, y as u8 * 5, 90]));
+    use curio_core::FeatureExtractor;
+    assert_eq!(
+        net.extract(&[img.clone()]).unwrap(),
+        direct.extract(&[img]).unwrap()
+    );
+    assert_eq!(net.fingerprint().len(), 64, "sha256 of the weight file");
+    let bad: curio_registry::Component =
+        toml::from_str("kind = \"resnet18\"\ninput_sise = 32\n").unwrap();
+    let e = registry.backbone(&bad).err().unwrap().to_string();
+    assert!(e.contains("input_sise"), "{e}");
+    let e = registry
+        .backbone(&curio_registry::Component::kind("vgg16"))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("vgg16") && e.contains("efficientnet-lite0"),
+        "{e}"
+    );
+}

@@ -104,7 +104,7 @@ fn eval(
         cfg.protocol.seeds.len(),
         cfg.protocol.increments
     );
-    let prep = curio_eval::prepare(&cfg, cache, true)?;
+    let prep = curio_eval::prepare(&cfg, cache, &registry(), true)?;
     eprintln!(
         "{} training instances, {} test images, {} classes",
         prep.instances.len(),

@@ -142,7 +142,10 @@ pub fn run(
         // Features are extracted once per data set and backbone.
         let key = serde_json::to_string(&(&cfg.dataset, &cfg.backbone))?;
         if !prepared.contains_key(&key) {
-            prepared.insert(key.clone(), curio_eval::prepare(&cfg, cache, true)?);
+            prepared.insert(
+                key.clone(),
+                curio_eval::prepare(&cfg, cache, &registry, true)?,
+            );
         }
         let values: Vec<String> = keys
             .iter()

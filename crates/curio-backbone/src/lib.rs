@@ -23,6 +23,7 @@ use candle_nn::VarBuilder;
 use curio_core::{CurioError, FeatureExtractor, Preprocessing, Result};
 use ndarray::Array2;
 use serde::{Deserialize, Serialize};
+use sha2::Digest;
 
 pub use efficientnet::EfficientNetLite0;
 pub use mobilenet::MobileNetV2;
@@ -105,6 +106,7 @@ pub struct Backbone {
     kind: BackboneKind,
     net: Net,
     pre: Preprocessing,
+    fingerprint: String,
 }
 
 fn terr(e: candle_core::Error) -> CurioError {
@@ -125,7 +127,12 @@ impl Backbone {
             BackboneKind::MobilenetV2 => Net::Mobile(MobileNetV2::load(vb).map_err(terr)?),
             BackboneKind::Resnet18 => Net::Res(ResNet18::load(vb).map_err(terr)?),
         };
-        Ok(Self { kind, net, pre })
+        Ok(Self {
+            kind,
+            net,
+            pre,
+            fingerprint: format!("{}:in-memory", kind.name()),
+        })
     }
 
     /// Load from a safetensors file or a zip-format `.pth`/`.pt` file.
@@ -145,8 +152,15 @@ impl Backbone {
             unsafe { VarBuilder::from_mmaped_safetensors(&[weights], DType::F32, &Device::Cpu) }
                 .map_err(ctx)?
         };
-        Self::from_var_builder(kind, vb, pre)
-            .map_err(|e| CurioError::Other(format!("{}: {e}", weights.display())))
+        let mut b = Self::from_var_builder(kind, vb, pre)
+            .map_err(|e| CurioError::Other(format!("{}: {e}", weights.display())))?;
+        let bytes = std::fs::read(weights)
+            .map_err(|e| CurioError::Other(format!("{}: {e}", weights.display())))?;
+        b.fingerprint = sha2::Sha256::digest(&bytes)
+            .iter()
+            .map(|x| format!("{x:02x}"))
+            .collect();
+        Ok(b)
     }
 
     /// Which backbone.
@@ -232,6 +246,11 @@ impl FeatureExtractor for Backbone {
 
     fn preprocessing(&self) -> &Preprocessing {
         &self.pre
+    }
+
+    /// The sha256 of the weight file (when loaded from one).
+    fn fingerprint(&self) -> String {
+        self.fingerprint.clone()
     }
 
     fn extract(&self, images: &[image::RgbImage]) -> Result<Array2<f32>> {

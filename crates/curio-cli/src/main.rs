@@ -162,14 +162,16 @@ fn main() -> Result<()> {
                 cfg.dataset.set_root(r);
             }
             let index = cfg.dataset.load()?;
-            let (net, sha) = curio_eval::load_backbone(&cfg.backbone, &cache)?;
+            let (section, batch_size) = cfg.backbone_section(&cache)?;
+            let net = curio_registry::Registry::with_builtins().backbone(&section)?;
+            let sha = net.fingerprint();
             let job = curio_features::Job {
                 index: &index,
-                extractor: &net,
+                extractor: net.as_ref(),
                 weight_sha256: &sha,
             };
             let opts = curio_features::ExtractOptions {
-                batch_size: cfg.backbone.batch_size,
+                batch_size,
                 chunk_size,
                 skip_unreadable,
                 ..Default::default()
@@ -204,7 +206,12 @@ fn main() -> Result<()> {
             }
             let prep = match features {
                 Some(f) => curio_eval::Prepared::from_features(&curio_features::load(&f)?, Some(f)),
-                None => curio_eval::prepare(&cfg, &cache, true)?,
+                None => curio_eval::prepare(
+                    &cfg,
+                    &cache,
+                    &curio_registry::Registry::with_builtins(),
+                    true,
+                )?,
             };
             let input: Box<dyn std::io::BufRead> = match answers {
                 Some(p) => Box::new(std::io::BufReader::new(

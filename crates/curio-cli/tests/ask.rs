@@ -14,7 +14,7 @@ name = "ask-test"
 kind = "mnist"
 root = "unused"
 [backbone]
-name = "none"
+kind = "none"
 [learner]
 clusterer = { kind = "agg-var", threshold = 5.0 }
 rehearsal = { kind = "gaussian" }

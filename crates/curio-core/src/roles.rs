@@ -34,6 +34,11 @@ pub trait FeatureExtractor: Send + Sync {
     fn preprocessing(&self) -> &Preprocessing;
     /// Features for a batch of images.
     fn extract(&self, images: &[image::RgbImage]) -> Result<Array2<f32>>;
+    /// A string that changes whenever the weights change (e.g. their sha256); feature caches
+    /// are keyed by it.
+    fn fingerprint(&self) -> String {
+        self.name().to_string()
+    }
 }
 
 /// Role 2: keeps one class's clusters up to date as new vectors of that class arrive.

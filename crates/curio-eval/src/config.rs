@@ -1,39 +1,12 @@
 //! The evaluation config (TOML): data set, backbone, learner, protocol and strategies.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use curio_data::DatasetSpec;
 use curio_registry::{Component, LearnerConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::EvalError;
-
-/// The backbone and its input.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct BackboneConfig {
-    /// `efficientnet-lite0`, `mobilenet-v2` or `resnet18`.
-    pub name: String,
-    /// Square input side fed to the network.
-    #[serde(default = "default_size")]
-    pub input_size: usize,
-    /// Resize the shorter side to this and centre-crop `input_size` (the authors' 256/224).
-    #[serde(default)]
-    pub resize_shorter: Option<usize>,
-    /// A weight file (required for resnet18; the others are fetched into the cache if absent).
-    #[serde(default)]
-    pub weights: Option<PathBuf>,
-    /// Images per forward pass.
-    #[serde(default = "default_batch")]
-    pub batch_size: usize,
-}
-
-fn default_size() -> usize {
-    128
-}
-fn default_batch() -> usize {
-    32
-}
 
 /// The curiosity-driven protocol (SPEC section 7).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -102,8 +75,9 @@ pub struct EvalConfig {
     pub name: String,
     /// The data set.
     pub dataset: DatasetSpec,
-    /// The backbone.
-    pub backbone: BackboneConfig,
+    /// The backbone: a registry section (`kind = "efficientnet-lite0"`, `input_size`, …), plus
+    /// `batch_size`, the images per forward pass of the feature pipeline (default 32).
+    pub backbone: Component,
     /// The learner.
     pub learner: LearnerConfig,
     /// Optional threshold calibration (overrides `learner.clusterer.threshold`).
@@ -116,6 +90,24 @@ pub struct EvalConfig {
 }
 
 impl EvalConfig {
+    /// The backbone section for the registry (with `cache_dir` filled in) and the batch size.
+    pub fn backbone_section(&self, cache: &Path) -> Result<(Component, usize), EvalError> {
+        let mut c = self.backbone.clone();
+        let batch = match c.params.remove("batch_size") {
+            None => 32,
+            Some(toml::Value::Integer(b)) if b > 0 => b as usize,
+            Some(other) => {
+                return Err(EvalError::Other(format!(
+                    "backbone.batch_size: expected an integer >= 1, found {other}"
+                )))
+            }
+        };
+        c.params
+            .entry("cache_dir")
+            .or_insert_with(|| toml::Value::String(cache.display().to_string()));
+        Ok((c, batch))
+    }
+
     /// Parse TOML text; `origin` names the file in errors.
     pub fn parse(text: &str, origin: &Path) -> Result<Self, EvalError> {
         let cfg: EvalConfig = toml::from_str(text).map_err(|e| EvalError::Config {

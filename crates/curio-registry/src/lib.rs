@@ -1,4 +1,5 @@
-//! Curio's component registry: the one place that knows every implementation.
+//! Curio's component registry: the one place that knows every implementation (clusterers,
+//! rehearsal generators, classifiers, query strategies and backbones).
 //!
 //! A component is configured as a TOML table `{ kind = "...", <its parameters> }`. The
 //! [`Registry`] maps each kind to a constructor that deserialises the parameters (unknown fields
@@ -13,7 +14,9 @@ pub use state::{LearnerState, StateError, STATE_FORMAT, STATE_VERSION};
 
 use std::collections::BTreeMap;
 
-use curio_core::{Checked, Classifier, Clusterer, QueryStrategy, RehearsalGenerator};
+use curio_core::{
+    Checked, Classifier, Clusterer, FeatureExtractor, QueryStrategy, RehearsalGenerator,
+};
 use curio_learner::Learner;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
@@ -84,6 +87,16 @@ pub enum RegistryError {
     /// A parameter was out of range.
     #[error(transparent)]
     Invalid(#[from] curio_core::ParamError),
+    /// The component could not be built (e.g. its weights could not be loaded).
+    #[error("{role} `{kind}`: {message}")]
+    Build {
+        /// The role.
+        role: &'static str,
+        /// The kind.
+        kind: String,
+        /// What failed.
+        message: String,
+    },
 }
 
 /// Deserialise `section.params` into `P` (unknown fields rejected by `P`) and check it.
@@ -135,6 +148,74 @@ pub struct Registry {
     rehearsal: Table<dyn RehearsalGenerator>,
     classifiers: Table<dyn Classifier>,
     queries: Table<dyn QueryStrategy>,
+    backbones: Table<dyn FeatureExtractor>,
+}
+
+/// Parameters of the built-in backbones (`kind` = `efficientnet-lite0`, `mobilenet-v2`, `resnet18`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BackboneParams {
+    /// Square input side fed to the network.
+    pub input_size: usize,
+    /// Resize the shorter side to this, then centre-crop `input_size` (the authors' 256/224).
+    pub resize_shorter: Option<usize>,
+    /// A weight file (safetensors or zip `.pth`); required for resnet18, fetched otherwise.
+    pub weights: Option<std::path::PathBuf>,
+    /// Where fetched weights are cached (default: `curio_weights::cache_dir`).
+    pub cache_dir: Option<std::path::PathBuf>,
+}
+
+impl Default for BackboneParams {
+    fn default() -> Self {
+        Self {
+            input_size: 128,
+            resize_shorter: None,
+            weights: None,
+            cache_dir: None,
+        }
+    }
+}
+
+fn build_backbone(c: &Component) -> Result<Box<dyn FeatureExtractor>, RegistryError> {
+    let role = "backbone";
+    let fail = |m: String| RegistryError::Build {
+        role,
+        kind: c.kind.clone(),
+        message: m,
+    };
+    let p: BackboneParams =
+        toml::Value::Table(c.params.clone())
+            .try_into()
+            .map_err(|e: toml::de::Error| RegistryError::Params {
+                role,
+                kind: c.kind.clone(),
+                message: e.message().to_string(),
+            })?;
+    if p.input_size < 32 {
+        return Err(curio_core::ParamError::new(
+            &c.kind,
+            "input_size",
+            p.input_size,
+            "an integer >= 32",
+        )
+        .into());
+    }
+    let kind = curio_backbone::BackboneKind::parse(&c.kind).map_err(|e| fail(e.to_string()))?;
+    let weights = match p.weights {
+        Some(w) => w,
+        None => {
+            let cache = curio_weights::cache_dir(p.cache_dir.as_deref());
+            curio_weights::fetch(kind.name(), &cache, &Default::default())
+                .map_err(|e| fail(e.to_string()))?
+        }
+    };
+    let net = curio_backbone::Backbone::load(
+        kind,
+        &weights,
+        kind.preprocessing(p.input_size, p.resize_shorter),
+    )
+    .map_err(|e| fail(e.to_string()))?;
+    Ok(Box::new(net))
 }
 
 macro_rules! simple {
@@ -211,6 +292,11 @@ impl Registry {
             "nearest-centroid".into(),
             simple!("classifier", curio_classifier::NearestCentroidParams),
         );
+        for kind in ["efficientnet-lite0", "mobilenet-v2", "resnet18"] {
+            r.backbones
+                .ctors
+                .insert(kind.into(), Box::new(build_backbone));
+        }
         r.queries.ctors.insert(
             "curiosity".into(),
             simple!("query strategy", curio_query::CuriosityParams),
@@ -245,6 +331,7 @@ impl Registry {
             rehearsal: Table::new("rehearsal generator"),
             classifiers: Table::new("classifier"),
             queries: Table::new("query strategy"),
+            backbones: Table::new("backbone"),
         }
     }
 
@@ -259,6 +346,10 @@ impl Registry {
     /// Register a rehearsal generator kind.
     pub fn register_rehearsal(&mut self, kind: &str, ctor: Ctor<dyn RehearsalGenerator>) {
         self.rehearsal.ctors.insert(kind.into(), ctor);
+    }
+    /// Register a backbone (feature extractor) kind.
+    pub fn register_backbone(&mut self, kind: &str, ctor: Ctor<dyn FeatureExtractor>) {
+        self.backbones.ctors.insert(kind.into(), ctor);
     }
     /// Register a classifier kind.
     pub fn register_classifier(&mut self, kind: &str, ctor: Ctor<dyn Classifier>) {
@@ -276,6 +367,10 @@ impl Registry {
     /// Build a classifier.
     pub fn classifier(&self, c: &Component) -> Result<Box<dyn Classifier>, RegistryError> {
         self.classifiers.build(c)
+    }
+    /// Build a backbone (fetching its weights if needed).
+    pub fn backbone(&self, c: &Component) -> Result<Box<dyn FeatureExtractor>, RegistryError> {
+        self.backbones.build(c)
     }
     /// Build a query strategy.
     pub fn query(&self, c: &Component) -> Result<Box<dyn QueryStrategy>, RegistryError> {
