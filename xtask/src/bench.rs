@@ -211,37 +211,36 @@ fn protocol_bench() -> Result<()> {
         t.elapsed().as_secs_f64()
     );
     let _ = std::fs::remove_dir_all(&out);
-    // Cost growth: one curiosity run to 400 increments, timing each increment.
+    // Cost growth: the memory after t-1 increments is built by clustering t-1 instances
+    // directly (the head is rebuilt from scratch every increment, so its past is irrelevant);
+    // then increment t is timed in full: scoring 5 candidates, learning one, test accuracy.
     let strat = registry.query(&Component::kind("curiosity"))?;
-    let mut l = registry.learner(&learner)?;
-    let mut lrng = seeded_rng(0, 2);
-    let mut arng = seeded_rng(0, 3);
-    let mut prng = seeded_rng(0, 1);
-    let mut pool: Vec<usize> = (0..400).collect();
-    for inc in 1..=400 {
-        let t = Instant::now();
-        let m = 5.min(pool.len());
-        let picks = rand::seq::index::sample(&mut prng, pool.len(), m).into_vec();
-        let ids: Vec<usize> = picks.iter().map(|&p| pool[p]).collect();
-        let cands: Vec<curio_core::Candidate> = ids
-            .iter()
-            .map(|&i| curio_core::Candidate {
-                id: i,
-                features: prep.instances[i].view(),
-            })
-            .collect();
-        let sel = strat.select(&l, &cands, 1, &mut arng)?;
-        let i = ids[sel.chosen[0]];
-        l.learn(prep.instances[i].view(), prep.labels[i], &mut lrng)?;
-        pool.retain(|&p| p != i);
-        let _acc = l.accuracy(prep.test_x.view(), &prep.test_y)?;
-        if [10, 50, 200, 400].contains(&inc) {
-            println!(
-                "increment {inc}: {:.2} s ({} clusters)",
-                t.elapsed().as_secs_f64(),
-                l.memory().n_clusters()
-            );
+    let clusterer = registry.clusterer(&learner.clusterer)?;
+    let mut memory = curio_core::ClusterMemory { dim, classes: Vec::new() };
+    let mut done = 0;
+    let mut rng = seeded_rng(0, 2);
+    for t in [10usize, 50, 200, 400] {
+        while done < t - 1 {
+            let i = done;
+            let c = memory.index_or_insert(prep.labels[i]);
+            clusterer.update(&mut memory.classes[c], prep.instances[i].view(), &mut rng)?;
+            done += 1;
         }
+        let mut l = registry.learner(&learner)?;
+        l.restore(memory.clone(), &Default::default(), t - 1)?;
+        let start = Instant::now();
+        let pool: Vec<usize> = (t - 1..400).collect();
+        let cands = curio_eval::draw_candidates(&prep, &pool, 5, &mut rng);
+        let sel = strat.select(&l, &cands, 1, &mut rng)?;
+        let i = cands[sel.chosen[0]].id;
+        l.learn(prep.instances[i].view(), prep.labels[i], &mut rng)?;
+        let _acc = l.accuracy(prep.test_x.view(), &prep.test_y)?;
+        println!(
+            "increment {t}: {:.2} s ({} clusters, {} pseudo-exemplars + 300 new vectors trained on)",
+            start.elapsed().as_secs_f64(),
+            l.memory().n_clusters(),
+            memory.represented()
+        );
     }
     Ok(())
 }
