@@ -34,8 +34,8 @@ fn core50_tree_from_the_real_inventory() {
     for line in counts_text.lines().filter(|l| l.starts_with('o')) {
         let cols: Vec<&str> = line.split('\t').collect();
         let o: usize = cols[0][1..].parse().unwrap();
-        for s in 1..=11usize {
-            official.insert((s, o), cols[s].parse::<usize>().unwrap());
+        for (s, n) in cols.iter().enumerate().skip(1).take(11) {
+            official.insert((s, o), n.parse::<usize>().unwrap());
         }
     }
     let mut expected_frames = std::collections::BTreeMap::new();

@@ -43,6 +43,7 @@ impl W {
 }
 
 /// Naive convolution, NCHW with N = 1, symmetric zero padding, f64.
+#[allow(clippy::too_many_arguments)]
 fn conv(
     x: &[f64],
     c: usize,
@@ -303,7 +304,7 @@ fn the_registry_builds_the_same_backbone_from_a_config_section() {
     let img = image::RgbImage::from_fn(32, 32, |x, y| image::Rgb([x as u8 * 7, y as u8 * 5, 90]));
     use curio_core::FeatureExtractor;
     assert_eq!(
-        net.extract(&[img.clone()]).unwrap(),
+        net.extract(std::slice::from_ref(&img)).unwrap(),
         direct.extract(&[img]).unwrap()
     );
     assert_eq!(net.fingerprint().len(), 64, "sha256 of the weight file");

@@ -146,7 +146,7 @@ fn protocol_bench() -> Result<()> {
     let views: Vec<_> = tests.iter().map(|t| t.view()).collect();
     let test_x = ndarray::concatenate(ndarray::Axis(0), &views)?;
     let test_y: Vec<usize> = (0..150)
-        .flat_map(|i| std::iter::repeat(i % classes).take(per))
+        .flat_map(|i| std::iter::repeat_n(i % classes, per))
         .collect();
     let prep = curio_eval::Prepared {
         names: (0..400).map(|i| format!("i{i}")).collect(),
@@ -216,7 +216,10 @@ fn protocol_bench() -> Result<()> {
     // then increment t is timed in full: scoring 5 candidates, learning one, test accuracy.
     let strat = registry.query(&Component::kind("curiosity"))?;
     let clusterer = registry.clusterer(&learner.clusterer)?;
-    let mut memory = curio_core::ClusterMemory { dim, classes: Vec::new() };
+    let mut memory = curio_core::ClusterMemory {
+        dim,
+        classes: Vec::new(),
+    };
     let mut done = 0;
     let mut rng = seeded_rng(0, 2);
     for t in [10usize, 50, 200, 400] {

@@ -1,9 +1,9 @@
 //! ImageNet CNN backbones for Curio, in candle (SPEC section 2). Each returns the globally
 //! average-pooled output of its last convolutional stage (no head, no feature normalisation):
 //!
-//! - [`EfficientNetLite0`]: 1280-d; also exposes its 1000-class ImageNet head.
-//! - [`MobileNetV2`]: 1280-d.
-//! - [`ResNet18`]: 512-d, torchvision names; weights supplied by the user.
+//! - [`EfficientNetLite0`] — 1280-d; also exposes its 1000-class ImageNet head.
+//! - [`MobileNetV2`] — 1280-d.
+//! - [`ResNet18`] — 512-d, torchvision names; weights supplied by the user.
 //!
 //! [`Backbone`] wraps one of them with its preprocessing and implements
 //! [`curio_core::FeatureExtractor`]. Batch norm is folded into the convolutions at load time and

@@ -1,9 +1,9 @@
 //! Classifiers for Curio (SPEC section 5).
 //!
-//! - [`LinearHead`]: one linear layer (features → classes seen so far) in candle-nn, softmax
+//! - [`LinearHead`] — one linear layer (features → classes seen so far) in candle-nn, softmax
 //!   cross-entropy, rebuilt from scratch every increment and trained with [`SgdMomentum`]
 //!   (PyTorch-style SGD with momentum and weight decay, which `candle_nn::SGD` lacks).
-//! - [`NearestCentroid`]: the class of the nearest cluster mean over all clusters (CBCL).
+//! - [`NearestCentroid`] — the class of the nearest cluster mean over all clusters (CBCL).
 //!
 //! Weight initialisation and batch order come from the caller's seeded generator; the final
 //! epoch's weights are kept (no model selection on test data).

@@ -1,9 +1,9 @@
 //! Clusterers for Curio (SPEC section 3): each keeps per-class cluster statistics (count, mean,
 //! diagonal variance) so that no raw feature has to be stored.
 //!
-//! - [`AggVar`]: the paper's one-pass agglomerative clustering with a distance threshold.
-//! - [`KMeansClusterer`]: k-means per class through `linfa-clustering`.
-//! - [`ClassMean`]: one cluster per class (nearest class mean).
+//! - [`AggVar`] — the paper's one-pass agglomerative clustering with a distance threshold.
+//! - [`KMeansClusterer`] — k-means per class through `linfa-clustering`.
+//! - [`ClassMean`] — one cluster per class (nearest class mean).
 //!
 //! Every clusterer here also implements the optional memory budget ([`reduce_to_budget`]).
 //! Hyperparameters are plain serde structs whose `check()` gives the clusterer.

@@ -86,8 +86,11 @@ impl DatasetIndex {
 /// IDX files loaded once and shared by every image that points into them.
 #[derive(Debug, Default)]
 pub struct IdxCache {
-    files: std::sync::Mutex<Vec<(PathBuf, std::sync::Arc<(usize, usize, Vec<u8>)>)>>,
+    files: std::sync::Mutex<Vec<(PathBuf, std::sync::Arc<IdxPixels>)>>,
 }
+
+/// Rows, columns and pixels of one loaded IDX images file.
+type IdxPixels = (usize, usize, Vec<u8>);
 
 impl IdxCache {
     fn image(&self, file: &Path, index: usize) -> Result<image::RgbImage, DataError> {

@@ -32,6 +32,9 @@ pub fn ensure_font() {
 
 type DrawResult = Result<(), Box<dyn std::error::Error>>;
 
+/// A titled scatter panel: points `(x, y, class)`.
+type Panel<'a> = (&'a str, &'a [(f64, f64, usize)]);
+
 fn panel<DB: DrawingBackend>(
     area: &DrawingArea<DB, Shift>,
     r: &Results,
@@ -186,7 +189,7 @@ pub fn scatter_pair(
         });
     fn draw_pair<DB: DrawingBackend>(
         root: DrawingArea<DB, Shift>,
-        parts: [(&str, &[(f64, f64, usize)]); 2],
+        parts: [Panel<'_>; 2],
         range: (f64, f64, f64, f64),
     ) -> DrawResult
     where

@@ -108,7 +108,7 @@ impl Learner {
         let mut y: Vec<usize> = Vec::new();
         for (i, class) in self.memory.classes.iter().enumerate() {
             let p = self.rehearsal.generate(class, dim, rng);
-            y.extend(std::iter::repeat(i).take(p.nrows()));
+            y.extend(std::iter::repeat_n(i, p.nrows()));
             parts.push(p);
         }
         // 2. Cluster the new features; 4. they are trained on as they are.
@@ -116,7 +116,7 @@ impl Learner {
             let i = self.memory.index_or_insert(b.label);
             self.clusterer
                 .update(&mut self.memory.classes[i], b.features, rng)?;
-            y.extend(std::iter::repeat(i).take(b.features.nrows()));
+            y.extend(std::iter::repeat_n(i, b.features.nrows()));
             parts.push(b.features.to_owned());
         }
         // 3. Budget.

@@ -1,10 +1,10 @@
 //! Query strategies for Curio (SPEC section 6): which of the m unlabeled candidates to ask about.
 //!
-//! - [`Curiosity`]: the paper's `A_j = m_j / Σ_i p_j^i`, with p (the probability of an image
+//! - [`Curiosity`] — the paper's `A_j = m_j / Σ_i p_j^i`, with p (the probability of an image
 //!   belonging to its most probable cluster) chosen by [`Probability`]; computed in log space.
-//! - [`Uncertainty`]: classifier-based scores: least confidence (the paper's softmax baseline,
+//! - [`Uncertainty`] — classifier-based scores: least confidence (the paper's softmax baseline,
 //!   or its literal "highest average" reading), entropy, margin.
-//! - [`RandomQuery`]: uniform.
+//! - [`RandomQuery`] — uniform.
 //!
 //! Before any class is learned (and, for the classifier scores, while fewer than two are), the
 //! scores carry no information: the strategies return no scores and selection falls back to

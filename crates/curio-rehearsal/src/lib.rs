@@ -1,10 +1,10 @@
 //! Pseudo-rehearsal generators for Curio (SPEC section 4): they turn a class's cluster statistics
 //! back into training vectors, so old classes can be rehearsed without keeping their images.
 //!
-//! - [`Gaussian`]: per cluster of n > 1 points, n draws from N(mean, diag(variance)); a one-point
+//! - [`Gaussian`] — per cluster of n > 1 points, n draws from N(mean, diag(variance)); a one-point
 //!   cluster replays its point (the paper's generator).
-//! - [`CentroidReplay`]: every cluster's mean, repeated once per absorbed point (or once).
-//! - [`NoRehearsal`]: nothing (the lower bound: only the newest data is trained on).
+//! - [`CentroidReplay`] — every cluster's mean, repeated once per absorbed point (or once).
+//! - [`NoRehearsal`] — nothing (the lower bound: only the newest data is trained on).
 //!
 //! All randomness comes from the generator the caller passes in.
 #![deny(missing_docs)]

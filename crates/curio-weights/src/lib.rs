@@ -442,6 +442,7 @@ mod tests {
         };
         let bad_res = fetch_source(&bad, &dir.path().join("cache2"), &pip);
         let _ = server.kill();
+        let _ = server.wait();
         let out = got.unwrap();
         assert_eq!(out, weights_path(&cache, "fixture"));
         let t = candle_core::safetensors::load(&out, &candle_core::Device::Cpu).unwrap();
