@@ -9,8 +9,7 @@ use rand::seq::SliceRandom;
 use rand::{Rng, RngCore};
 use serde::{Deserialize, Serialize};
 
-use crate::ops::{matmul_nt, matmul_tn, softmax_grad};
-use crate::sgd::sgd_update;
+use crate::ops::{matmul_nt, matmul_tn, softmax_grad, SgdStep};
 use crate::{tensor_err, SgdMomentumConfig};
 
 /// Parameters of [`LinearHead`] (defaults: the authors' values, SPEC section 5).
@@ -100,7 +99,7 @@ impl LinearHead {
             momentum: p.momentum,
             weight_decay: p.weight_decay,
         };
-        let mut buf = None;
+        let step = SgdStep::new(cfg);
         let mut xa = Vec::with_capacity(n * (d + 1));
         for row in data.x.rows() {
             xa.extend(row.iter());
@@ -122,7 +121,7 @@ impl LinearHead {
                 let len = p.batch_size.min(n - start);
                 let xb = xe.narrow(0, start, len)?;
                 let g = softmax_grad(&matmul_nt(&xb, &wb)?, &ye.narrow(0, start, len)?)?;
-                wb = sgd_update(&wb, &mut buf, &matmul_tn(&g, &xb)?, &cfg)?;
+                wb = step.apply(&wb, &matmul_tn(&g, &xb)?)?;
                 start += len;
             }
         }

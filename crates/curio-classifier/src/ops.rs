@@ -116,6 +116,68 @@ impl CustomOp2 for SoftmaxGrad {
     }
 }
 
+/// One SGD step with momentum and weight decay (PyTorch semantics, as
+/// [`crate::sgd_update`]) fused into a single pass; the op holds the momentum buffer.
+pub struct SgdStep {
+    cfg: crate::SgdMomentumConfig,
+    buf: std::sync::Mutex<Option<Vec<f32>>>,
+}
+
+impl SgdStep {
+    /// A step with an empty momentum buffer.
+    pub fn new(cfg: crate::SgdMomentumConfig) -> Self {
+        Self {
+            cfg,
+            buf: std::sync::Mutex::new(None),
+        }
+    }
+
+    /// `w` after one step along `grad`.
+    pub fn apply(&self, w: &Tensor, grad: &Tensor) -> Result<Tensor> {
+        w.contiguous()?.apply_op2_no_bwd(&grad.contiguous()?, self)
+    }
+}
+
+impl CustomOp2 for SgdStep {
+    fn name(&self) -> &'static str {
+        "curio-sgd-step"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (w, r, c) = contiguous(s1, l1)?;
+        let (g, r2, c2) = contiguous(s2, l2)?;
+        if (r, c) != (r2, c2) {
+            candle_core::bail!("sgd step: weights {r}x{c} and gradient {r2}x{c2} differ");
+        }
+        let (lr, mu, wd) = (
+            self.cfg.lr as f32,
+            self.cfg.momentum as f32,
+            self.cfg.weight_decay as f32,
+        );
+        let mut guard = self.buf.lock().expect("sgd buffer lock");
+        let first = guard.is_none();
+        let buf = guard.get_or_insert_with(|| vec![0f32; w.len()]);
+        let mut out = vec![0f32; w.len()];
+        for i in 0..w.len() {
+            let d = g[i] + w[i] * wd;
+            let dir = if mu == 0.0 {
+                d
+            } else {
+                buf[i] = if first { d } else { buf[i] * mu + d };
+                buf[i]
+            };
+            out[i] = w[i] - dir * lr;
+        }
+        Ok((CpuStorage::F32(out), Shape::from((r, c))))
+    }
+}
+
 /// `a · bᵀ` on the calling thread.
 pub fn matmul_nt(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     a.contiguous()?.apply_op2_no_bwd(
@@ -188,6 +250,19 @@ mod tests {
             matmul_tn(&a, &c).unwrap(),
             a.t().unwrap().matmul(&c).unwrap(),
         );
+        // The fused step equals the tensor-op step over several iterations.
+        let cfg = crate::SgdMomentumConfig {
+            lr: 0.1,
+            momentum: 0.9,
+            weight_decay: 0.01,
+        };
+        let step = SgdStep::new(cfg);
+        let (mut w1, mut w2, mut buf) = (a.clone(), a.clone(), None);
+        for _ in 0..3 {
+            w1 = step.apply(&w1, &a.cos().unwrap()).unwrap();
+            w2 = crate::sgd_update(&w2, &mut buf, &a.cos().unwrap(), &cfg).unwrap();
+        }
+        close(w1, w2);
         let t = Tensor::new(&[[1f32, 0.0], [0.0, 1.0], [1.0, 0.0]], &dev).unwrap();
         let want = ((candle_nn::ops::softmax_last_dim(&c).unwrap() - &t).unwrap() / 3.0).unwrap();
         close(softmax_grad(&c, &t).unwrap(), want);
