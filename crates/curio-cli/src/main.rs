@@ -161,22 +161,18 @@ fn main() -> Result<()> {
             if let Some(r) = root {
                 cfg.dataset.set_root(r);
             }
-            let index = cfg.dataset.load()?;
-            let (section, batch_size) = cfg.backbone_section(&cache)?;
-            let net = curio_registry::Registry::with_builtins().backbone(&section)?;
-            let sha = net.fingerprint();
-            let job = curio_features::Job {
-                index: &index,
-                extractor: net.as_ref(),
-                weight_sha256: &sha,
-            };
+            let ex = curio_eval::Extraction::new(
+                &cfg,
+                &cache,
+                &curio_registry::Registry::with_builtins(),
+            )?;
             let opts = curio_features::ExtractOptions {
-                batch_size,
+                batch_size: ex.batch_size,
                 chunk_size,
                 skip_unreadable,
                 ..Default::default()
             };
-            let f = curio_features::extract(&job, &out, &opts)?;
+            let f = curio_features::extract(&ex.job(), &out, &opts)?;
             println!(
                 "{} rows x {} features -> {}",
                 f.features.nrows(),

@@ -141,6 +141,43 @@ pub fn draw_candidates<'a>(
         .collect()
 }
 
+/// A data set index and the backbone that will read it, as a config describes them.
+pub struct Extraction {
+    /// The data set.
+    pub index: curio_data::DatasetIndex,
+    /// The backbone, built through the registry.
+    pub net: Box<dyn curio_core::FeatureExtractor>,
+    /// The backbone's weight fingerprint.
+    pub fingerprint: String,
+    /// Images per forward pass.
+    pub batch_size: usize,
+}
+
+impl Extraction {
+    /// Index the config's data set and build its backbone (fetching weights into `cache`).
+    pub fn new(cfg: &EvalConfig, cache: &Path, registry: &Registry) -> Result<Self, EvalError> {
+        let index = cfg.dataset.load()?;
+        let (section, batch_size) = cfg.backbone_section(cache)?;
+        let net = registry.backbone(&section)?;
+        let fingerprint = net.fingerprint();
+        Ok(Self {
+            index,
+            net,
+            fingerprint,
+            batch_size,
+        })
+    }
+
+    /// The extraction job.
+    pub fn job(&self) -> curio_features::Job<'_> {
+        curio_features::Job {
+            index: &self.index,
+            extractor: self.net.as_ref(),
+            weight_sha256: &self.fingerprint,
+        }
+    }
+}
+
 /// Load the data set, obtain the backbone's weights and the (cached) features.
 pub fn prepare(
     cfg: &EvalConfig,
@@ -148,21 +185,13 @@ pub fn prepare(
     registry: &Registry,
     progress: bool,
 ) -> Result<Prepared, EvalError> {
-    let index = cfg.dataset.load()?;
-    let (section, batch_size) = cfg.backbone_section(cache)?;
-    let net = registry.backbone(&section)?;
-    let sha = net.fingerprint();
-    let job = curio_features::Job {
-        index: &index,
-        extractor: net.as_ref(),
-        weight_sha256: &sha,
-    };
+    let ex = Extraction::new(cfg, cache, registry)?;
     let opts = curio_features::ExtractOptions {
-        batch_size,
+        batch_size: ex.batch_size,
         progress,
         ..Default::default()
     };
-    let (file, path) = curio_features::cached(&job, cache, &opts)?;
+    let (file, path) = curio_features::cached(&ex.job(), cache, &opts)?;
     Ok(Prepared::from_features(&file, Some(path)))
 }
 
