@@ -218,10 +218,12 @@ fn build_backbone(c: &Component) -> Result<Box<dyn FeatureExtractor>, RegistryEr
     Ok(Box::new(net))
 }
 
-macro_rules! simple {
-    ($role:expr, $p:ty) => {
-        Box::new(|c: &Component| Ok(Box::new(parse_params::<$p>($role, c)?) as Box<_>))
-    };
+/// Register `kind => Params` pairs in a table: each kind deserialises and checks its params.
+macro_rules! register {
+    ($table:expr, $($kind:literal => $p:ty),+ $(,)?) => {{
+        let role = $table.role;
+        $( $table.ctors.insert($kind.into(), Box::new(move |c: &Component| Ok(Box::new(parse_params::<$p>(role, c)?) as Box<_>))); )+
+    }};
 }
 
 #[derive(Deserialize)]
@@ -260,64 +262,39 @@ impl Registry {
     /// A registry with every component of Curio's own crates.
     pub fn with_builtins() -> Self {
         let mut r = Self::empty();
-        r.clusterers.ctors.insert(
-            "agg-var".into(),
-            simple!("clusterer", curio_cluster::AggVarParams),
+        register!(r.clusterers,
+            "agg-var" => curio_cluster::AggVarParams,
+            "k-means" => curio_cluster::KMeansParams,
+            "class-mean" => curio_cluster::ClassMeanParams,
         );
-        r.clusterers.ctors.insert(
-            "k-means".into(),
-            simple!("clusterer", curio_cluster::KMeansParams),
+        register!(r.rehearsal,
+            "gaussian" => curio_rehearsal::GaussianParams,
+            "centroid" => curio_rehearsal::CentroidParams,
+            "none" => curio_rehearsal::NoRehearsalParams,
         );
-        r.clusterers.ctors.insert(
-            "class-mean".into(),
-            simple!("clusterer", curio_cluster::ClassMeanParams),
+        register!(r.classifiers,
+            "linear" => curio_classifier::LinearHeadParams,
+            "nearest-centroid" => curio_classifier::NearestCentroidParams,
         );
-        r.rehearsal.ctors.insert(
-            "gaussian".into(),
-            simple!("rehearsal", curio_rehearsal::GaussianParams),
-        );
-        r.rehearsal.ctors.insert(
-            "centroid".into(),
-            simple!("rehearsal", curio_rehearsal::CentroidParams),
-        );
-        r.rehearsal.ctors.insert(
-            "none".into(),
-            simple!("rehearsal", curio_rehearsal::NoRehearsalParams),
-        );
-        r.classifiers.ctors.insert(
-            "linear".into(),
-            simple!("classifier", curio_classifier::LinearHeadParams),
-        );
-        r.classifiers.ctors.insert(
-            "nearest-centroid".into(),
-            simple!("classifier", curio_classifier::NearestCentroidParams),
+        register!(r.queries,
+            "curiosity" => curio_query::CuriosityParams,
+            "softmax" => SoftmaxParams,
+            "random" => curio_query::RandomParams,
         );
         for kind in ["efficientnet-lite0", "mobilenet-v2", "resnet18"] {
             r.backbones
                 .ctors
                 .insert(kind.into(), Box::new(build_backbone));
         }
-        r.queries.ctors.insert(
-            "curiosity".into(),
-            simple!("query strategy", curio_query::CuriosityParams),
-        );
-        r.queries
-            .ctors
-            .insert("softmax".into(), simple!("query strategy", SoftmaxParams));
-        r.queries.ctors.insert(
-            "random".into(),
-            simple!("query strategy", curio_query::RandomParams),
-        );
         for (kind, k) in [
             ("entropy", curio_query::UncertaintyKind::Entropy),
             ("margin", curio_query::UncertaintyKind::Margin),
         ] {
-            let f = k;
             r.queries.ctors.insert(
                 kind.into(),
                 Box::new(move |c: &Component| {
                     parse_params_none("query strategy", c)?;
-                    Ok(Box::new(curio_query::Uncertainty::new(f)) as Box<dyn QueryStrategy>)
+                    Ok(Box::new(curio_query::Uncertainty::new(k)) as Box<dyn QueryStrategy>)
                 }),
             );
         }
