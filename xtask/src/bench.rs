@@ -62,9 +62,8 @@ fn learner_bench() -> Result<()> {
             let mean: Vec<f64> = (0..512)
                 .map(|_| normal(&mut rng) as f64 + c as f64)
                 .collect();
-            let mut k = Cluster::from_stats(10, mean, &vec![0.01; 512]);
-            k.count = 10;
-            cc.clusters.push(k);
+            cc.clusters
+                .push(Cluster::from_stats(10, mean, &vec![0.01; 512]));
         }
         memory.classes.push(cc);
     }

@@ -4,7 +4,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
-use crate::layers::{global_avg_pool, Act, ConvBn, ConvSpec, Padding};
+use crate::layers::{pooled, Act, ConvBn, ConvSpec, Padding};
 
 /// (repeats, kernel, stride, expand, out) per stage.
 const STAGES: [(usize, usize, usize, usize, usize); 7] = [
@@ -125,11 +125,7 @@ impl EfficientNetLite0 {
 
     /// Pooled 1280-d features of a preprocessed (N, 3, H, W) batch.
     pub fn features(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = self.stem.forward(x)?;
-        for b in &self.blocks {
-            h = b.forward(&h)?;
-        }
-        global_avg_pool(&self.head.forward(&h)?)
+        pooled(&self.stem, &self.blocks, &self.head, x)
     }
 
     /// ImageNet logits from pooled features.

@@ -158,6 +158,15 @@ impl Module for ConvBn {
     }
 }
 
+/// Stem, blocks in order, head, then global average pooling: the shape of both mobile backbones.
+pub fn pooled<M: Module>(stem: &ConvBn, blocks: &[M], head: &ConvBn, x: &Tensor) -> Result<Tensor> {
+    let mut h = stem.forward(x)?;
+    for b in blocks {
+        h = b.forward(&h)?;
+    }
+    global_avg_pool(&head.forward(&h)?)
+}
+
 /// Global average pool over H and W: (N, C, H, W) -> (N, C).
 pub fn global_avg_pool(x: &Tensor) -> Result<Tensor> {
     x.flatten_from(2)?.mean(D::Minus1)

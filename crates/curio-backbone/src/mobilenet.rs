@@ -5,7 +5,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::layers::{global_avg_pool, Act, ConvBn, ConvSpec, Padding};
+use crate::layers::{pooled, Act, ConvBn, ConvSpec, Padding};
 
 /// (expand t, out c, repeats n, stride s) per stage.
 const STAGES: [(usize, usize, usize, usize); 7] = [
@@ -117,10 +117,6 @@ impl MobileNetV2 {
 
     /// Pooled 1280-d features of a preprocessed (N, 3, H, W) batch.
     pub fn features(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = self.stem.forward(x)?;
-        for b in &self.blocks {
-            h = b.forward(&h)?;
-        }
-        global_avg_pool(&self.head.forward(&h)?)
+        pooled(&self.stem, &self.blocks, &self.head, x)
     }
 }

@@ -16,7 +16,7 @@ mod sgd;
 
 pub use linear::{LinearHead, LinearHeadParams};
 pub use nearest::{NearestCentroid, NearestCentroidParams};
-pub use sgd::{sgd_update, SgdMomentum, SgdMomentumConfig};
+pub use sgd::{SgdMomentum, SgdMomentumConfig};
 
 pub(crate) fn tensor_err(e: candle_core::Error) -> curio_core::CurioError {
     curio_core::CurioError::Tensor(e.to_string())

@@ -4,13 +4,17 @@
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
-fn contiguous<'a>(s: &'a CpuStorage, l: &Layout) -> Result<(&'a [f32], usize, usize)> {
-    let (r, c) = l.shape().dims2()?;
+fn flat<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
     let data = s.as_slice::<f32>()?;
     match l.contiguous_offsets() {
-        Some((a, b)) => Ok((&data[a..b], r, c)),
+        Some((a, b)) => Ok(&data[a..b]),
         None => candle_core::bail!("serial kernel needs contiguous input"),
     }
+}
+
+fn contiguous<'a>(s: &'a CpuStorage, l: &Layout) -> Result<(&'a [f32], usize, usize)> {
+    let (r, c) = l.shape().dims2()?;
+    Ok((flat(s, l)?, r, c))
 }
 
 /// `op(A) · op(B)` for contiguous 2-D f32 tensors, `op` an optional transpose.
@@ -116,8 +120,9 @@ impl CustomOp2 for SoftmaxGrad {
     }
 }
 
-/// One SGD step with momentum and weight decay (PyTorch semantics, as
-/// [`crate::sgd_update`]) fused into a single pass; the op holds the momentum buffer.
+/// One SGD step with momentum and weight decay (PyTorch semantics, see
+/// [`crate::SgdMomentum`]) fused into a single pass; the op holds the momentum buffer.
+#[derive(Debug)]
 pub struct SgdStep {
     cfg: crate::SgdMomentumConfig,
     buf: std::sync::Mutex<Option<Vec<f32>>>,
@@ -132,9 +137,14 @@ impl SgdStep {
         }
     }
 
+    /// Change the step size (the buffer is kept).
+    pub fn set_learning_rate(&mut self, lr: f64) {
+        self.cfg.lr = lr;
+    }
+
     /// `w` after one step along `grad`.
     pub fn apply(&self, w: &Tensor, grad: &Tensor) -> Result<Tensor> {
-        w.contiguous()?.apply_op2_no_bwd(&grad.contiguous()?, self)
+        serial(w, grad, self)
     }
 }
 
@@ -150,11 +160,14 @@ impl CustomOp2 for SgdStep {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (w, r, c) = contiguous(s1, l1)?;
-        let (g, r2, c2) = contiguous(s2, l2)?;
-        if (r, c) != (r2, c2) {
-            candle_core::bail!("sgd step: weights {r}x{c} and gradient {r2}x{c2} differ");
+        if l1.shape() != l2.shape() {
+            candle_core::bail!(
+                "sgd step: weights {:?} and gradient {:?} differ",
+                l1.shape(),
+                l2.shape()
+            );
         }
+        let (w, g) = (flat(s1, l1)?, flat(s2, l2)?);
         let (lr, mu, wd) = (
             self.cfg.lr as f32,
             self.cfg.momentum as f32,
@@ -174,14 +187,19 @@ impl CustomOp2 for SgdStep {
             };
             out[i] = w[i] - dir * lr;
         }
-        Ok((CpuStorage::F32(out), Shape::from((r, c))))
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
+}
+
+fn serial(a: &Tensor, b: &Tensor, op: &impl CustomOp2) -> Result<Tensor> {
+    a.contiguous()?.apply_op2_no_bwd(&b.contiguous()?, op)
 }
 
 /// `a · bᵀ` on the calling thread.
 pub fn matmul_nt(a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    a.contiguous()?.apply_op2_no_bwd(
-        &b.contiguous()?,
+    serial(
+        a,
+        b,
         &SerialMatMul {
             ta: false,
             tb: true,
@@ -191,8 +209,9 @@ pub fn matmul_nt(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 
 /// `aᵀ · b` on the calling thread.
 pub fn matmul_tn(a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    a.contiguous()?.apply_op2_no_bwd(
-        &b.contiguous()?,
+    serial(
+        a,
+        b,
         &SerialMatMul {
             ta: true,
             tb: false,
@@ -202,9 +221,7 @@ pub fn matmul_tn(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 
 /// `(softmax(logits) - targets) / rows`.
 pub fn softmax_grad(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
-    logits
-        .contiguous()?
-        .apply_op2_no_bwd(&targets.contiguous()?, &SoftmaxGrad)
+    serial(logits, targets, &SoftmaxGrad)
 }
 
 #[cfg(test)]
@@ -250,19 +267,6 @@ mod tests {
             matmul_tn(&a, &c).unwrap(),
             a.t().unwrap().matmul(&c).unwrap(),
         );
-        // The fused step equals the tensor-op step over several iterations.
-        let cfg = crate::SgdMomentumConfig {
-            lr: 0.1,
-            momentum: 0.9,
-            weight_decay: 0.01,
-        };
-        let step = SgdStep::new(cfg);
-        let (mut w1, mut w2, mut buf) = (a.clone(), a.clone(), None);
-        for _ in 0..3 {
-            w1 = step.apply(&w1, &a.cos().unwrap()).unwrap();
-            w2 = crate::sgd_update(&w2, &mut buf, &a.cos().unwrap(), &cfg).unwrap();
-        }
-        close(w1, w2);
         let t = Tensor::new(&[[1f32, 0.0], [0.0, 1.0], [1.0, 0.0]], &dev).unwrap();
         let want = ((candle_nn::ops::softmax_last_dim(&c).unwrap() - &t).unwrap() / 3.0).unwrap();
         close(softmax_grad(&c, &t).unwrap(), want);

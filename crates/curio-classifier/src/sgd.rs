@@ -1,4 +1,6 @@
-use candle_core::{backprop::GradStore, Result, Tensor, Var};
+use candle_core::{backprop::GradStore, Result, Var};
+
+use crate::ops::SgdStep;
 use candle_nn::Optimizer;
 
 /// Configuration of [`SgdMomentum`].
@@ -24,9 +26,10 @@ impl Default for SgdMomentumConfig {
 
 /// SGD with momentum and weight decay, PyTorch semantics:
 /// `g = grad + wd * w; buf = momentum * buf + g` (`buf = g` at the first step); `w -= lr * buf`.
+/// A `candle_nn::Optimizer`; each variable's update is one [`SgdStep`] (which holds its buffer).
 #[derive(Debug)]
 pub struct SgdMomentum {
-    vars: Vec<(Var, Option<Tensor>)>,
+    vars: Vec<(Var, SgdStep)>,
     config: SgdMomentumConfig,
 }
 
@@ -37,31 +40,16 @@ impl Optimizer for SgdMomentum {
         let vars = vars
             .into_iter()
             .filter(|v| v.dtype().is_float())
-            .map(|v| (v, None))
+            .map(|v| (v, SgdStep::new(config)))
             .collect();
         Ok(Self { vars, config })
     }
 
     fn step(&mut self, grads: &GradStore) -> Result<()> {
-        let c = self.config;
-        for (var, buf) in self.vars.iter_mut() {
-            let Some(grad) = grads.get(var) else { continue };
-            let g = if c.weight_decay != 0.0 {
-                (grad + (var.as_tensor() * c.weight_decay)?)?
-            } else {
-                grad.clone()
-            };
-            let dir = if c.momentum != 0.0 {
-                let next = match buf.take() {
-                    Some(b) => ((b * c.momentum)? + &g)?,
-                    None => g,
-                };
-                *buf = Some(next.clone());
-                next
-            } else {
-                g
-            };
-            var.set(&(var.as_tensor() - (dir * c.lr)?)?)?;
+        for (var, step) in &self.vars {
+            if let Some(grad) = grads.get(var) {
+                var.set(&step.apply(var.as_tensor(), grad)?)?;
+            }
         }
         Ok(())
     }
@@ -72,39 +60,16 @@ impl Optimizer for SgdMomentum {
 
     fn set_learning_rate(&mut self, lr: f64) {
         self.config.lr = lr;
+        for (_, step) in &mut self.vars {
+            step.set_learning_rate(lr);
+        }
     }
-}
-
-/// One SGD-with-momentum update of `w` given `grad`; `buf` is the momentum buffer (None before the
-/// first step). Returns the new weights.
-pub fn sgd_update(
-    w: &Tensor,
-    buf: &mut Option<Tensor>,
-    grad: &Tensor,
-    c: &SgdMomentumConfig,
-) -> Result<Tensor> {
-    let g = if c.weight_decay != 0.0 {
-        (grad + w.affine(c.weight_decay, 0.0)?)?
-    } else {
-        grad.clone()
-    };
-    let dir = if c.momentum != 0.0 {
-        let next = match buf.take() {
-            Some(b) => (b.affine(c.momentum, 0.0)? + &g)?,
-            None => g,
-        };
-        *buf = Some(next.clone());
-        next
-    } else {
-        g
-    };
-    w - dir.affine(c.lr, 0.0)?
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::Device;
+    use candle_core::{Device, Tensor};
 
     #[test]
     fn matches_the_pytorch_update_by_hand() {

@@ -44,9 +44,6 @@ pub enum EvalError {
     /// Feature extraction failed.
     #[error(transparent)]
     Features(#[from] curio_features::FeatureError),
-    /// Weights could not be obtained.
-    #[error(transparent)]
-    Weights(#[from] curio_weights::WeightsError),
     /// A component could not be built.
     #[error(transparent)]
     Registry(#[from] curio_registry::RegistryError),

@@ -17,7 +17,7 @@ use std::time::Instant;
 
 use curio_core::{FeatureExtractor, Preprocessing};
 use curio_data::{DatasetIndex, IdxCache};
-use ndarray::{Array2, ArrayView2};
+use ndarray::Array2;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -288,7 +288,8 @@ pub fn extract(
         .progress_chars("=> "),
     );
     bar.set_message(format!("extract {}", job.extractor.name()));
-    bar.inc(((n_chunks - todo.len()) * chunk).min(n) as u64);
+    let from_cache = (cached * chunk).min(n);
+    bar.inc(from_cache as u64);
     let start = Instant::now();
     let mut computed = 0usize;
     let idx_cache = IdxCache::default();
@@ -318,10 +319,7 @@ pub fn extract(
                         kept.push(1u8);
                         good.push(img);
                     }
-                    Err(msg) if opts.skip_unreadable => {
-                        let _ = msg;
-                        kept.push(0u8);
-                    }
+                    Err(_) if opts.skip_unreadable => kept.push(0u8),
                     Err(msg) => {
                         let src = index.items[c * chunk + j].source.describe();
                         return Err(FeatureError::Image {
@@ -352,13 +350,13 @@ pub fn extract(
     save(&file, out)?;
     let _ = std::fs::remove_dir_all(&partial);
     let secs = start.elapsed().as_secs_f64();
-    let fresh = n.saturating_sub(cached * chunk);
+    let fresh = n - from_cache;
     if opts.progress {
         eprintln!(
             "extracted {} images with {} ({} from earlier chunks) in {:.1}s, {:.1} images/s -> {}",
             file.features.nrows(),
             job.extractor.name(),
-            (cached * chunk).min(n),
+            from_cache,
             secs,
             fresh as f64 / secs.max(1e-9),
             out.display()
@@ -533,9 +531,4 @@ pub fn cached(
         return Ok((load(&path)?, path));
     }
     Ok((extract(job, &path, opts)?, path))
-}
-
-/// A view helper: the features of `rows` as a matrix.
-pub fn select(features: ArrayView2<'_, f32>, rows: &[usize]) -> Array2<f32> {
-    features.select(ndarray::Axis(0), rows)
 }

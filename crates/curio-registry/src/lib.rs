@@ -99,19 +99,26 @@ pub enum RegistryError {
     },
 }
 
-/// Deserialise `section.params` into `P` (unknown fields rejected by `P`) and check it.
-pub fn parse_params<P: DeserializeOwned + Checked>(
+/// Deserialise `section.params` into `P` (unknown fields rejected by `P`).
+fn deserialize_params<P: DeserializeOwned>(
     role: &'static str,
     section: &Component,
-) -> Result<P::Output, RegistryError> {
-    let p: P = toml::Value::Table(section.params.clone())
+) -> Result<P, RegistryError> {
+    toml::Value::Table(section.params.clone())
         .try_into()
         .map_err(|e: toml::de::Error| RegistryError::Params {
             role,
             kind: section.kind.clone(),
             message: e.message().to_string(),
-        })?;
-    Ok(p.check()?)
+        })
+}
+
+/// Deserialise `section.params` into `P` (unknown fields rejected by `P`) and check it.
+pub fn parse_params<P: DeserializeOwned + Checked>(
+    role: &'static str,
+    section: &Component,
+) -> Result<P::Output, RegistryError> {
+    Ok(deserialize_params::<P>(role, section)?.check()?)
 }
 
 /// A constructor of one role.
@@ -183,14 +190,7 @@ fn build_backbone(c: &Component) -> Result<Box<dyn FeatureExtractor>, RegistryEr
         kind: c.kind.clone(),
         message: m,
     };
-    let p: BackboneParams =
-        toml::Value::Table(c.params.clone())
-            .try_into()
-            .map_err(|e: toml::de::Error| RegistryError::Params {
-                role,
-                kind: c.kind.clone(),
-                message: e.message().to_string(),
-            })?;
+    let p: BackboneParams = deserialize_params(role, c)?;
     if p.input_size < 32 {
         return Err(curio_core::ParamError::new(
             &c.kind,
@@ -293,7 +293,7 @@ impl Registry {
             r.queries.ctors.insert(
                 kind.into(),
                 Box::new(move |c: &Component| {
-                    parse_params_none("query strategy", c)?;
+                    deserialize_params::<NoParams>("query strategy", c)?;
                     Ok(Box::new(curio_query::Uncertainty::new(k)) as Box<dyn QueryStrategy>)
                 }),
             );
@@ -369,18 +369,6 @@ impl Registry {
         .with_max_clusters(cfg.max_clusters)
         .with_threshold(threshold))
     }
-}
-
-fn parse_params_none(role: &'static str, c: &Component) -> Result<(), RegistryError> {
-    let _: NoParams =
-        toml::Value::Table(c.params.clone())
-            .try_into()
-            .map_err(|e: toml::de::Error| RegistryError::Params {
-                role,
-                kind: c.kind.clone(),
-                message: e.message().to_string(),
-            })?;
-    Ok(())
 }
 
 /// The learner's three components and its memory budget.
