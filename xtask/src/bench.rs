@@ -201,6 +201,7 @@ fn protocol_bench() -> Result<()> {
                 component: c.clone(),
             })
             .collect(),
+        baseline: None,
     };
     let out = std::env::temp_dir().join(format!("curio-bench-protocol-{}", std::process::id()));
     let t = Instant::now();

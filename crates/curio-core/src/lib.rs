@@ -19,7 +19,7 @@ pub use memory::{ClassClusters, Cluster, ClusterMemory};
 pub use params::{check_finite, check_positive, check_range, Checked};
 pub use rng::{seeded_rng, CurioRng};
 pub use roles::{
-    random_selection, Candidate, Classifier, ClassifierState, Clusterer, FeatureExtractor,
+    random_selection, top_k, Candidate, Classifier, ClassifierState, Clusterer, FeatureExtractor,
     LearnerView, Preprocessing, QueryStrategy, RehearsalGenerator, Selection, TrainingSet,
 };
 

@@ -6,7 +6,7 @@ use rand::seq::index::sample;
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
-use crate::{ClassClusters, ClusterMemory, Result};
+use crate::{ClassClusters, ClusterMemory, Label, Result};
 
 /// How images were turned into the backbone's input; recorded with every feature file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -132,10 +132,30 @@ pub struct Candidate<'a> {
     pub id: usize,
     /// One row per image.
     pub features: ArrayView2<'a, f32>,
+    /// The true class. The evaluation fills it in only for strategies whose
+    /// [`QueryStrategy::reads_labels`] is true (diagnostics such as `oracle-novel`); every other
+    /// strategy sees `None`.
+    pub label: Option<Label>,
+}
+
+impl<'a> Candidate<'a> {
+    /// A candidate without its label (what every label-free strategy sees).
+    pub fn new(id: usize, features: ArrayView2<'a, f32>) -> Self {
+        Self {
+            id,
+            features,
+            label: None,
+        }
+    }
+
+    /// The same candidate with its label hidden.
+    pub fn unlabeled(self) -> Self {
+        Self { label: None, ..self }
+    }
 }
 
 /// A strategy's choice among the candidates.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Selection {
     /// Positions (into the candidate slice) of the instances to ask about, best first.
     pub chosen: Vec<usize>,
@@ -143,12 +163,22 @@ pub struct Selection {
     pub fallback: bool,
     /// The score of every candidate, when there was one.
     pub scores: Option<Vec<f64>>,
+    /// For strategies with a novelty gate: whether the gate judged some candidate to be of an
+    /// unseen class (and so chose it); `None` for strategies without a gate.
+    #[serde(default)]
+    pub gate: Option<bool>,
 }
 
 /// Role 5: decides which `k` of the candidates to ask a person about.
 pub trait QueryStrategy: Send + Sync + Debug {
     /// A stable name, e.g. `curiosity`.
     fn name(&self) -> &str;
+
+    /// True for diagnostic strategies that read the candidates' true labels (an oracle bound,
+    /// never a real strategy). Only these are given [`Candidate::label`].
+    fn reads_labels(&self) -> bool {
+        false
+    }
 
     /// One score per candidate, higher = ask first; `None` when the learner's state carries no
     /// information for this strategy (then [`QueryStrategy::select`] falls back to random).
@@ -172,8 +202,8 @@ pub trait QueryStrategy: Send + Sync + Debug {
         match self.scores(learner, candidates)? {
             Some(scores) => Ok(Selection {
                 chosen: top_k(&scores, k),
-                fallback: false,
                 scores: Some(scores),
+                ..Default::default()
             }),
             None => Ok(random_selection(candidates.len(), k, rng)),
         }
@@ -181,7 +211,7 @@ pub trait QueryStrategy: Send + Sync + Debug {
 }
 
 /// Indices of the `k` largest scores, best first; NaN sorts last, ties keep the earlier index.
-pub(crate) fn top_k(scores: &[f64], k: usize) -> Vec<usize> {
+pub fn top_k(scores: &[f64], k: usize) -> Vec<usize> {
     let mut order: Vec<usize> = (0..scores.len()).collect();
     order.sort_by(|&a, &b| {
         let (x, y) = (scores[a], scores[b]);
@@ -202,7 +232,7 @@ pub fn random_selection(n: usize, k: usize, rng: &mut dyn RngCore) -> Selection 
     Selection {
         chosen,
         fallback: true,
-        scores: None,
+        ..Default::default()
     }
 }
 

@@ -87,9 +87,21 @@ pub struct EvalConfig {
     pub protocol: ProtocolConfig,
     /// Strategies to compare.
     pub strategies: Vec<StrategyConfig>,
+    /// The strategy (display name) every other is compared with, seed by seed; the first
+    /// strategy when absent.
+    #[serde(default)]
+    pub baseline: Option<String>,
 }
 
 impl EvalConfig {
+    /// The baseline's display name.
+    pub fn baseline_name(&self) -> String {
+        self.baseline
+            .clone()
+            .or_else(|| self.strategies.first().map(|s| s.display()))
+            .unwrap_or_default()
+    }
+
     /// The backbone section for the registry (with `cache_dir` filled in) and the batch size.
     pub fn backbone_section(&self, cache: &Path) -> Result<(Component, usize), EvalError> {
         let mut c = self.backbone.clone();
@@ -158,6 +170,18 @@ impl EvalConfig {
         names.dedup();
         if names.len() != self.strategies.len() {
             return bad("two strategies have the same name; give them distinct `name`s".into());
+        }
+        if let Some(b) = &self.baseline {
+            if !names.contains(b) {
+                return bad(format!(
+                    "baseline = {b:?} names no strategy; the strategies are {}",
+                    self.strategies
+                        .iter()
+                        .map(|s| format!("{:?}", s.display()))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ));
+            }
         }
         Ok(())
     }

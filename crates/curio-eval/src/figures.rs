@@ -129,20 +129,106 @@ where
     Ok(())
 }
 
+/// The paired accuracy difference (strategy minus baseline) per increment, with its 95% band.
+fn paired_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, r: &Results) -> DrawResult
+where
+    DB::ErrorType: 'static,
+{
+    let n = r
+        .comparisons
+        .iter()
+        .map(|c| c.accuracy.len())
+        .max()
+        .unwrap_or(1)
+        .max(2);
+    let bound = |p: &crate::PairedDifference| p.ci95.map_or(p.mean.abs(), |[lo, hi]| lo.abs().max(hi.abs()));
+    let ymax = r
+        .comparisons
+        .iter()
+        .flat_map(|c| c.accuracy.iter().map(bound))
+        .fold(0.02, f64::max)
+        .min(1.0)
+        * 1.05;
+    let baseline = &r.comparisons[0].baseline;
+    let mut chart = ChartBuilder::on(area)
+        .caption(format!("Accuracy minus {baseline} (paired, 95% CI)"), ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(56)
+        .build_cartesian_2d(1f64..n as f64, -ymax..ymax)?;
+    chart
+        .configure_mesh()
+        .x_desc("increment")
+        .y_desc("accuracy difference")
+        .label_style(("sans-serif", 13))
+        .draw()?;
+    chart.draw_series(LineSeries::new([(1.0, 0.0), (n as f64, 0.0)], BLACK.stroke_width(1)))?;
+    for c in &r.comparisons {
+        let k = r
+            .summaries
+            .iter()
+            .position(|s| s.strategy == c.strategy)
+            .unwrap_or(0);
+        let col = COLORS[k % COLORS.len()];
+        let xs = (1..=c.accuracy.len()).map(|i| i as f64);
+        let (lo, hi): (Vec<f64>, Vec<f64>) = c
+            .accuracy
+            .iter()
+            .map(|p| {
+                let [lo, hi] = p.ci95.unwrap_or([p.mean, p.mean]);
+                (lo.max(-ymax), hi.min(ymax))
+            })
+            .unzip();
+        let mut band: Vec<(f64, f64)> = xs.clone().zip(hi).collect();
+        band.extend(xs.clone().zip(lo).collect::<Vec<_>>().into_iter().rev());
+        chart.draw_series(std::iter::once(Polygon::new(band, col.mix(0.15).filled())))?;
+        chart
+            .draw_series(LineSeries::new(
+                xs.zip(c.accuracy.iter().map(|p| p.mean)),
+                col.stroke_width(2),
+            ))?
+            .label(format!("{} (ΔAIA {:+.3})", c.strategy, c.aia.mean))
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], col.stroke_width(3)));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()?;
+    Ok(())
+}
+
+/// Figure size: two panels, three with paired comparisons.
+fn size(r: &Results) -> (u32, u32) {
+    if r.comparisons.is_empty() {
+        (1280, 520)
+    } else {
+        (1920, 520)
+    }
+}
+
 fn draw<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, r: &Results) -> DrawResult
 where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE)?;
-    let (a, b) = root.split_horizontally(640);
+    let (a, rest) = root.split_horizontally(640);
+    let (b, c) = rest.split_horizontally(640);
     panel(&a, r, true)?;
     panel(&b, r, false)?;
+    if !r.comparisons.is_empty() {
+        paired_panel(&c, r)?;
+    }
     root.present()?;
     Ok(())
 }
 
 /// Write `STEM.png` and `STEM.svg`: accuracy and classes learned per increment, mean with a
-/// standard-deviation band, one colour per strategy, average incremental accuracy in the legend.
+/// standard-deviation band, one colour per strategy, average incremental accuracy in the legend;
+/// and, when there are comparisons, each strategy's paired accuracy difference from the baseline
+/// with its 95% band.
 pub fn figure3(r: &Results, stem: &Path) -> Result<(), EvalError> {
     ensure_font();
     let png = stem.with_extension("png");
@@ -153,14 +239,14 @@ pub fn figure3(r: &Results, stem: &Path) -> Result<(), EvalError> {
     };
     let tmp_png = stem.with_extension("tmp.png");
     draw(
-        BitMapBackend::new(&tmp_png, (1280, 520)).into_drawing_area(),
+        BitMapBackend::new(&tmp_png, size(r)).into_drawing_area(),
         r,
     )
     .map_err(|e| err(&png, e))?;
     std::fs::rename(&tmp_png, &png).map_err(|e| err(&png, Box::new(e)))?;
     let tmp_svg = stem.with_extension("tmp.svg");
     draw(
-        SVGBackend::new(&tmp_svg, (1280, 520)).into_drawing_area(),
+        SVGBackend::new(&tmp_svg, size(r)).into_drawing_area(),
         r,
     )
     .map_err(|e| err(&svg, e))?;

@@ -1,25 +1,79 @@
 //! The markdown report and the CSV of per-increment results.
 
-use crate::Results;
+use sha2::Digest;
+
+use crate::{PairedDifference, Results};
 
 /// One row per (strategy, seed, increment).
 pub fn csv(r: &Results) -> String {
-    let mut s = String::from("strategy,seed,increment,accuracy,classes_learned,fallback\n");
+    let mut s = String::from(
+        "strategy,diagnostic,seed,increment,accuracy,classes_learned,fallback,novel_offered,novel_asked,gate\n",
+    );
     for run in &r.runs {
         for i in &run.increments {
             s.push_str(&format!(
-                "{},{},{},{:.6},{},{}\n",
-                run.strategy, run.seed, i.increment, i.accuracy, i.classes_learned, i.fallback
+                "{},{},{},{},{:.6},{},{},{},{},{}\n",
+                run.strategy,
+                run.diagnostic,
+                run.seed,
+                i.increment,
+                i.accuracy,
+                i.classes_learned,
+                i.fallback,
+                i.novel_offered,
+                i.novel_asked,
+                i.gate.map_or(String::new(), |g| g.to_string())
             ));
         }
     }
     s
 }
 
+/// `mean [lo, hi]` with `digits` decimals (signed).
+fn diff(p: &PairedDifference, digits: usize) -> String {
+    match p.ci95 {
+        Some([lo, hi]) => format!("{:+.digits$} [{lo:+.digits$}, {hi:+.digits$}]", p.mean),
+        None => format!("{:+.digits$} (one pair)", p.mean),
+    }
+}
+
+/// The paired comparisons with the baseline as markdown.
+pub fn paired_table(r: &Results) -> String {
+    let Some(first) = r.comparisons.first() else {
+        return String::new();
+    };
+    let mut s = format!(
+        "| strategy − {} | seeds paired | Δ average incremental accuracy [95% CI] | Δ all classes learned at [95% CI] |\n|---|---|---|---|\n",
+        first.baseline
+    );
+    for c in &r.comparisons {
+        s.push_str(&format!(
+            "| {} | {} | {} | {} |\n",
+            display(&c.strategy, c.diagnostic),
+            c.aia.pairs,
+            diff(&c.aia, 4),
+            diff(&c.all_classes, 1)
+        ));
+    }
+    s
+}
+
+fn display(name: &str, diagnostic: bool) -> String {
+    if diagnostic {
+        format!("{name} (diagnostic)")
+    } else {
+        name.to_string()
+    }
+}
+
+fn pct(v: Option<f64>) -> String {
+    v.map_or("-".into(), |v| format!("{:.0}%", 100.0 * v))
+}
+
 /// The summary table as markdown.
 pub fn table(r: &Results) -> String {
     let mut s = String::from(
-        "| strategy | runs | average incremental accuracy | all classes learned at (increment) | runs that learned all | final accuracy | random fallbacks |\n|---|---|---|---|---|---|---|\n",
+        "| strategy | runs | average incremental accuracy | all classes learned at (increment) | runs that learned all | final accuracy | random fallbacks | new-class picks | gate precision | gate recall |\n|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for x in &r.summaries {
         let all = match (x.all_classes_mean, x.all_classes_std) {
@@ -29,9 +83,10 @@ pub fn table(r: &Results) -> String {
         let fin = x.accuracy_mean.last().map_or("-".into(), |m| {
             format!("{:.4} ± {:.4}", m, x.accuracy_std.last().unwrap())
         });
+        let d = &x.discovery;
         s.push_str(&format!(
-            "| {} | {} | {:.4} ± {:.4} | {} | {}/{} | {} | {} |\n",
-            x.strategy,
+            "| {} | {} | {:.4} ± {:.4} | {} | {}/{} | {} | {} | {}/{} | {} | {} |\n",
+            display(&x.strategy, x.diagnostic),
             x.runs,
             x.aia_mean,
             x.aia_std,
@@ -39,7 +94,11 @@ pub fn table(r: &Results) -> String {
             x.all_classes_reached,
             x.runs,
             fin,
-            x.fallback_increments
+            x.fallback_increments,
+            d.novel_asked,
+            d.novel_offered,
+            pct(d.gate_precision),
+            pct(d.gate_recall)
         ));
     }
     s
@@ -49,6 +108,15 @@ pub fn table(r: &Results) -> String {
 pub fn markdown(r: &Results) -> String {
     let c = &r.config;
     let mut s = format!("# Curio evaluation: {}\n\n", c.name);
+    let hash: String = sha2::Sha256::digest(serde_json::to_string(c).unwrap_or_default())
+        .iter()
+        .take(8)
+        .map(|b| format!("{b:02x}"))
+        .collect();
+    s.push_str(&format!(
+        "Curio {}, config sha256 `{hash}` (of the config as run, in results.json).\n\n",
+        r.curio_version
+    ));
     if let Some((path, meta)) = &r.features {
         s.push_str(&format!(
             "Data set `{}` ({}), backbone `{}` at {}x{} (weights sha256 `{}`), features `{}`.\n\n",
@@ -76,6 +144,36 @@ pub fn markdown(r: &Results) -> String {
         s.push_str(&format!("Agg-Var threshold calibrated to D = {d:.4} (memory ratio {ratio:.3} on the calibration instances).\n\n"));
     }
     s.push_str(&table(r));
-    s.push_str("\nMean ± standard deviation over seeds. ![Figure 3](fig3.png)\n");
+    s.push_str(COLUMNS);
+    if !r.comparisons.is_empty() {
+        s.push_str(&format!(
+            "\n## Paired differences against `{}`\n\n",
+            r.comparisons[0].baseline
+        ));
+        s.push_str(&paired_table(r));
+        s.push_str(PAIRED);
+    }
+    s.push_str("\n![Figure 3](fig3.png)\n");
     s
 }
+
+const COLUMNS: &str = "
+Mean ± standard deviation over seeds (population). *Average incremental accuracy*: the mean test
+accuracy over the reported increments of a run. *All classes learned at*: the first increment by
+which every class of the data set had been asked about (mean over the runs that got there).
+*Random fallbacks*: increments, over all runs, in which the strategy had no information (nothing
+or, for classifier scores, one class learned) and chose at random. *New-class picks*: increments
+in which a candidate of a class not yet learned was asked about, out of those in which one was
+shown. *Gate precision*: of the increments in which a gated strategy's gate fired, the share whose
+pick really was of a new class; *gate recall*: of the increments in which a new-class candidate
+was shown, the share in which the gate fired and asked about one. Strategies marked
+*(diagnostic)* read the candidates' true labels: they are bounds, not strategies.
+";
+
+const PAIRED: &str = "
+Each seed fixes the candidate draws, so every strategy is compared with the baseline seed by
+seed: the mean of the per-seed differences (strategy minus baseline) with a two-sided 95% paired-t
+confidence interval, `mean ± t(0.975, n-1) · sd / sqrt(n)`. For the all-classes increment,
+negative is better (sooner); a run that never learned every class counts as `increments + 1`.
+An interval that excludes 0 is a difference the seeds support.
+";

@@ -122,19 +122,19 @@ impl QueryStrategy for DiverseCuriosity {
                     let div = if chosen.is_empty() { 0.0 } else { div };
                     (i, scaled[i] + self.weight * div)
                 })
-                .fold((usize::MAX, f64::NEG_INFINITY), |acc, x| {
-                    if x.1 > acc.1 {
-                        x
-                    } else {
-                        acc
-                    }
-                });
+                // NaN scores rank last; the earliest candidate wins ties, so one is always chosen.
+                .map(|(i, v)| (i, if v.is_nan() { f64::NEG_INFINITY } else { v }))
+                .fold(None, |acc: Option<(usize, f64)>, x| match acc {
+                    Some(a) if a.1 >= x.1 => Some(a),
+                    _ => Some(x),
+                })
+                .expect("a candidate is left to choose");
             chosen.push(best.0);
         }
         Ok(Selection {
             chosen,
-            fallback: false,
             scores: Some(scores),
+            ..Default::default()
         })
     }
 }
@@ -183,18 +183,9 @@ mod tests {
         let b = ndarray::array![[10.1f32, 0.0]];
         let up = ndarray::array![[0.0f32, 9.0]];
         let cands = [
-            Candidate {
-                id: 0,
-                features: a.view(),
-            },
-            Candidate {
-                id: 1,
-                features: b.view(),
-            },
-            Candidate {
-                id: 2,
-                features: up.view(),
-            },
+            Candidate::new(0, a.view()),
+            Candidate::new(1, b.view()),
+            Candidate::new(2, up.view()),
         ];
         let plain = Curiosity::clone(&CuriosityParams::default().check().unwrap())
             .select(&view, &cands, 2, &mut rand::thread_rng())

@@ -95,7 +95,7 @@ fn probability_name(p: Probability) -> &'static str {
 /// let seen = ndarray::array![[0.1f32, 0.0], [0.0, 0.1]];
 /// let novel = ndarray::array![[9.0f32, 9.0], [9.1, 9.0]];
 /// let c = curio_query::CuriosityParams::default().check().unwrap();
-/// let cands = [Candidate { id: 0, features: seen.view() }, Candidate { id: 1, features: novel.view() }];
+/// let cands = [Candidate::new(0, seen.view()), Candidate::new(1, novel.view())];
 /// let s = c.select(&view, &cands, 1, &mut rand::thread_rng()).unwrap();
 /// assert_eq!(s.chosen, vec![1]);
 /// ```
@@ -330,18 +330,9 @@ mod tests {
         let near1 = ndarray::array![[9.8f32, 0.1, 0.0], [10.1, 0.0, 0.2], [10.0, 0.2, 0.1]];
         let unseen = ndarray::array![[5.0f32, 6.0, -4.0], [5.5, 6.0, -4.0]];
         let cands = [
-            Candidate {
-                id: 0,
-                features: near0.view(),
-            },
-            Candidate {
-                id: 1,
-                features: unseen.view(),
-            },
-            Candidate {
-                id: 2,
-                features: near1.view(),
-            },
+            Candidate::new(0, near0.view()),
+            Candidate::new(1, unseen.view()),
+            Candidate::new(2, near1.view()),
         ];
         for p in [
             Probability::ChiSquare,
@@ -377,10 +368,7 @@ mod tests {
         assert_eq!(
             c.scores(
                 &view,
-                &[Candidate {
-                    id: 0,
-                    features: x.view()
-                }]
+                &[Candidate::new(0, x.view())]
             )
             .unwrap(),
             None
@@ -390,14 +378,8 @@ mod tests {
             .select(
                 &view,
                 &[
-                    Candidate {
-                        id: 0,
-                        features: x.view(),
-                    },
-                    Candidate {
-                        id: 1,
-                        features: x.view(),
-                    },
+                    Candidate::new(0, x.view()),
+                    Candidate::new(1, x.view()),
                 ],
                 1,
                 &mut rng,

@@ -5,6 +5,10 @@
 //! - [`Uncertainty`] — classifier-based scores: least confidence (the paper's softmax baseline,
 //!   or its literal "highest average" reading), entropy, margin.
 //! - [`RandomQuery`] — uniform.
+//! - [`OracleGate`] — diagnostics that read the true labels (`oracle-novel`, `oracle-gate`): an
+//!   unseen-class candidate whenever one is offered, else another strategy. They bound what
+//!   perfect novelty detection would give; [`gate_then`] is the "gate, then defer" rule they
+//!   share with label-free gated strategies.
 //!
 //! Before any class is learned (and, for the classifier scores, while fewer than two are), the
 //! scores carry no information: the strategies return no scores and selection falls back to
@@ -12,9 +16,11 @@
 #![deny(missing_docs)]
 
 mod curiosity;
+mod oracle;
 mod uncertainty;
 
 pub use curiosity::{cluster_log_probabilities, Curiosity, CuriosityParams, Probability};
+pub use oracle::{gate_then, unseen_class_candidates, OracleGate};
 pub use uncertainty::{RandomParams, RandomQuery, Uncertainty, UncertaintyKind, UncertaintyParams};
 
 /// `ln Σ exp(v)`, stable.

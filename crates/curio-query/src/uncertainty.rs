@@ -172,18 +172,9 @@ mod tests {
         let unsure = ndarray::array![[0.34f32, 0.33, 0.33], [0.4, 0.3, 0.3]];
         let torn = ndarray::array![[0.5f32, 0.5, 0.0], [0.49, 0.49, 0.02]];
         let c = [
-            Candidate {
-                id: 0,
-                features: sure.view(),
-            },
-            Candidate {
-                id: 1,
-                features: unsure.view(),
-            },
-            Candidate {
-                id: 2,
-                features: torn.view(),
-            },
+            Candidate::new(0, sure.view()),
+            Candidate::new(1, unsure.view()),
+            Candidate::new(2, torn.view()),
         ];
         let v = two_classes();
         let mut rng = rand::thread_rng();
@@ -208,14 +199,8 @@ mod tests {
         });
         let x = ndarray::array![[1.0f32]];
         let c = [
-            Candidate {
-                id: 0,
-                features: x.view(),
-            },
-            Candidate {
-                id: 1,
-                features: x.view(),
-            },
+            Candidate::new(0, x.view()),
+            Candidate::new(1, x.view()),
         ];
         let s = Uncertainty::new(UncertaintyKind::Entropy)
             .select(&v, &c, 1, &mut rand::thread_rng())

@@ -124,6 +124,12 @@ pub fn parse_params<P: DeserializeOwned + Checked>(
 /// A constructor of one role.
 pub type Ctor<T> = Box<dyn Fn(&Component) -> Result<Box<T>, RegistryError> + Send + Sync>;
 
+/// A constructor of a query strategy that wraps others: it is given the registry to build the
+/// strategies named in its section (e.g. `inner = { kind = "margin" }`).
+pub type CompositeCtor = Box<
+    dyn Fn(&Component, &Registry) -> Result<Box<dyn QueryStrategy>, RegistryError> + Send + Sync,
+>;
+
 struct Table<T: ?Sized> {
     role: &'static str,
     ctors: BTreeMap<String, Ctor<T>>,
@@ -155,6 +161,7 @@ pub struct Registry {
     rehearsal: Table<dyn RehearsalGenerator>,
     classifiers: Table<dyn Classifier>,
     queries: Table<dyn QueryStrategy>,
+    composites: BTreeMap<String, CompositeCtor>,
     backbones: Table<dyn FeatureExtractor>,
 }
 
@@ -258,6 +265,17 @@ impl Checked for SoftmaxParams {
 #[serde(deny_unknown_fields)]
 struct NoParams {}
 
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct OracleNovelParams {}
+
+impl Checked for OracleNovelParams {
+    type Output = curio_query::OracleGate;
+    fn check(&self) -> Result<Self::Output, curio_core::ParamError> {
+        Ok(curio_query::OracleGate::novel())
+    }
+}
+
 impl Registry {
     /// A registry with every component of Curio's own crates.
     pub fn with_builtins() -> Self {
@@ -280,6 +298,24 @@ impl Registry {
             "curiosity" => curio_query::CuriosityParams,
             "softmax" => SoftmaxParams,
             "random" => curio_query::RandomParams,
+            "novelty" => curio_novelty::NoveltyParams,
+            "oracle-novel" => OracleNovelParams,
+        );
+        r.register_composite_query(
+            "oracle-gate",
+            Box::new(|c, reg| {
+                let (inner, rest) = reg.inner_query(c, "inner", "margin")?;
+                deserialize_params::<NoParams>("query strategy", &rest)?;
+                Ok(Box::new(curio_query::OracleGate::new(inner)) as Box<dyn QueryStrategy>)
+            }),
+        );
+        r.register_composite_query(
+            "hybrid",
+            Box::new(|c, reg| {
+                let (inner, rest) = reg.inner_query(c, "inner", "margin")?;
+                let p: curio_novelty::HybridParams = deserialize_params("query strategy", &rest)?;
+                Ok(Box::new(p.build(inner)?) as Box<dyn QueryStrategy>)
+            }),
         );
         for kind in ["efficientnet-lite0", "mobilenet-v2", "resnet18"] {
             r.backbones
@@ -308,6 +344,7 @@ impl Registry {
             rehearsal: Table::new("rehearsal generator"),
             classifiers: Table::new("classifier"),
             queries: Table::new("query strategy"),
+            composites: BTreeMap::new(),
             backbones: Table::new("backbone"),
         }
     }
@@ -315,6 +352,10 @@ impl Registry {
     /// Register a query strategy kind.
     pub fn register_query(&mut self, kind: &str, ctor: Ctor<dyn QueryStrategy>) {
         self.queries.ctors.insert(kind.into(), ctor);
+    }
+    /// Register a query strategy kind that wraps other strategies (see [`CompositeCtor`]).
+    pub fn register_composite_query(&mut self, kind: &str, ctor: CompositeCtor) {
+        self.composites.insert(kind.into(), ctor);
     }
     /// Register a clusterer kind.
     pub fn register_clusterer(&mut self, kind: &str, ctor: Ctor<dyn Clusterer>) {
@@ -351,7 +392,47 @@ impl Registry {
     }
     /// Build a query strategy.
     pub fn query(&self, c: &Component) -> Result<Box<dyn QueryStrategy>, RegistryError> {
-        self.queries.build(c)
+        if let Some(f) = self.composites.get(&c.kind) {
+            return f(c, self);
+        }
+        self.queries.build(c).map_err(|e| match e {
+            RegistryError::UnknownKind { role, kind, .. } => {
+                let mut known: Vec<&String> =
+                    self.queries.ctors.keys().chain(self.composites.keys()).collect();
+                known.sort();
+                RegistryError::UnknownKind {
+                    role,
+                    kind,
+                    known: known.iter().map(|k| k.as_str()).collect::<Vec<_>>().join(", "),
+                }
+            }
+            other => other,
+        })
+    }
+
+    /// The strategy named by `section.params[key]` (a table with a `kind`), or `default` when
+    /// the key is absent; returns the section without that key.
+    fn inner_query(
+        &self,
+        section: &Component,
+        key: &str,
+        default: &str,
+    ) -> Result<(Box<dyn QueryStrategy>, Component), RegistryError> {
+        let mut rest = section.clone();
+        let inner = match rest.params.remove(key) {
+            None => Component::kind(default),
+            Some(v) => v.try_into().map_err(|e: toml::de::Error| RegistryError::Params {
+                role: "query strategy",
+                kind: section.kind.clone(),
+                message: format!("{key}: {}", e.message()),
+            })?,
+        };
+        let built = self.query(&inner).map_err(|e| RegistryError::Params {
+            role: "query strategy",
+            kind: section.kind.clone(),
+            message: format!("{key}: {e}"),
+        })?;
+        Ok((built, rest))
     }
 
     /// Build a learner from its config.
@@ -433,5 +514,33 @@ mod tests {
         assert!(e.contains("pick") && e.contains("middle"), "{e}");
         let l = r.learner(&LearnerConfig::default()).unwrap();
         assert_eq!(l.describe(), "agg-var/gaussian/linear");
+    }
+
+    #[test]
+    fn composite_strategies_build_their_inner_strategy() {
+        let r = Registry::with_builtins();
+        let name = |c: Component| r.query(&c).map(|q| (q.name().to_string(), q.reads_labels()));
+        assert_eq!(name(Component::kind("hybrid")).unwrap(), ("hybrid(margin)".into(), false));
+        let soft = toml::Table::from_iter([("kind".to_string(), toml::Value::from("softmax"))]);
+        assert_eq!(
+            name(Component::kind("hybrid").with("inner", soft.clone())).unwrap(),
+            ("hybrid(softmax)".into(), false)
+        );
+        assert_eq!(
+            name(Component::kind("oracle-gate").with("inner", soft)).unwrap(),
+            ("oracle-gate(softmax)".into(), true)
+        );
+        assert_eq!(name(Component::kind("oracle-novel")).unwrap(), ("oracle-novel".into(), true));
+        assert_eq!(name(Component::kind("novelty")).unwrap(), ("novelty".into(), false));
+        let bad = toml::Table::from_iter([("kind".to_string(), toml::Value::from("margn"))]);
+        let e = name(Component::kind("hybrid").with("inner", bad)).unwrap_err().to_string();
+        assert!(e.contains("inner") && e.contains("margn") && e.contains("margin"), "{e}");
+        let gate = toml::Table::from_iter([("quantile".to_string(), toml::Value::from(2.0))]);
+        let e = name(Component::kind("hybrid").with("gate", gate)).unwrap_err().to_string();
+        assert!(e.contains("gate.quantile") && e.contains('2'), "{e}");
+        let e = name(Component::kind("hybrid").with("gat", 1)).unwrap_err().to_string();
+        assert!(e.contains("gat"), "{e}");
+        let e = r.query(&Component::kind("orakel")).err().unwrap().to_string();
+        assert!(e.contains("hybrid") && e.contains("oracle-gate") && e.contains("margin"), "{e}");
     }
 }

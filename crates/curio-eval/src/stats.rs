@@ -1,0 +1,192 @@
+//! Paired statistics: the seed fixes the candidate draws, so two strategies run on the same seed
+//! face the same pool order and can be compared seed by seed. Every difference here is
+//! "strategy minus baseline" with a two-sided 95% paired-t confidence interval.
+
+use serde::{Deserialize, Serialize};
+use statrs::distribution::{ContinuousCDF, StudentsT};
+
+use crate::RunRecord;
+
+/// A mean paired difference with its 95% confidence interval.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PairedDifference {
+    /// Number of pairs (seeds run by both).
+    pub pairs: usize,
+    /// Mean of the differences.
+    pub mean: f64,
+    /// Sample standard deviation of the differences (n - 1).
+    pub sd: f64,
+    /// The 95% paired-t interval `mean ± t(0.975, n-1) sd / sqrt(n)`; absent for one pair.
+    pub ci95: Option<[f64; 2]>,
+}
+
+impl PairedDifference {
+    /// The interval lies entirely above 0.
+    pub fn above_zero(&self) -> bool {
+        self.ci95.is_some_and(|[lo, _]| lo > 0.0)
+    }
+
+    /// The interval lies entirely below 0.
+    pub fn below_zero(&self) -> bool {
+        self.ci95.is_some_and(|[_, hi]| hi < 0.0)
+    }
+}
+
+/// Paired t on the differences `a[i] - b[i]`; `None` when there are no pairs.
+pub fn paired_t(a: &[f64], b: &[f64]) -> Option<PairedDifference> {
+    let d: Vec<f64> = a.iter().zip(b).map(|(x, y)| x - y).collect();
+    let n = d.len();
+    if n == 0 {
+        return None;
+    }
+    let mean = d.iter().sum::<f64>() / n as f64;
+    if n == 1 {
+        return Some(PairedDifference {
+            pairs: 1,
+            mean,
+            sd: 0.0,
+            ci95: None,
+        });
+    }
+    let sd = (d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt();
+    let t = StudentsT::new(0.0, 1.0, (n - 1) as f64)
+        .expect("n - 1 >= 1 degrees of freedom")
+        .inverse_cdf(0.975);
+    let half = t * sd / (n as f64).sqrt();
+    Some(PairedDifference {
+        pairs: n,
+        mean,
+        sd,
+        ci95: Some([mean - half, mean + half]),
+    })
+}
+
+/// One strategy against the baseline, seed by seed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Comparison {
+    /// The strategy.
+    pub strategy: String,
+    /// The baseline.
+    pub baseline: String,
+    /// The strategy reads labels (a diagnostic bound).
+    pub diagnostic: bool,
+    /// Average incremental accuracy, strategy minus baseline.
+    pub aia: PairedDifference,
+    /// Increment at which all classes were learned, strategy minus baseline (negative = sooner).
+    /// A run that never learned every class counts as `increments + 1`.
+    pub all_classes: PairedDifference,
+    /// Test accuracy per reported increment, strategy minus baseline.
+    pub accuracy: Vec<PairedDifference>,
+}
+
+/// The increment at which all classes were learned, `censor` when never.
+fn all_at(r: &RunRecord, censor: usize) -> f64 {
+    r.all_classes_at.unwrap_or(censor) as f64
+}
+
+/// Compare every strategy in `order` but the baseline with `baseline`, over the first `report`
+/// increments (all when `None`); `increments` is the protocol's length (for censoring).
+pub fn compare(
+    runs: &[RunRecord],
+    order: &[String],
+    baseline: &str,
+    report: Option<usize>,
+    increments: usize,
+) -> Vec<Comparison> {
+    let base: Vec<&RunRecord> = runs.iter().filter(|r| r.strategy == baseline).collect();
+    let censor = increments + 1;
+    order
+        .iter()
+        .filter(|s| s.as_str() != baseline)
+        .filter_map(|name| {
+            let pairs: Vec<(&RunRecord, &RunRecord)> = runs
+                .iter()
+                .filter(|r| &r.strategy == name)
+                .filter_map(|r| base.iter().find(|b| b.seed == r.seed).map(|b| (r, *b)))
+                .collect();
+            let col = |f: &dyn Fn(&RunRecord) -> f64| -> (Vec<f64>, Vec<f64>) {
+                pairs.iter().map(|(a, b)| (f(a), f(b))).unzip()
+            };
+            let (a, b) = col(&|r| r.average_incremental_accuracy);
+            let aia = paired_t(&a, &b)?;
+            let (a, b) = col(&|r| all_at(r, censor));
+            let all_classes = paired_t(&a, &b)?;
+            let len = pairs
+                .iter()
+                .map(|(a, b)| a.increments.len().min(b.increments.len()))
+                .min()
+                .unwrap_or(0);
+            let len = report.unwrap_or(len).min(len);
+            let accuracy = (0..len)
+                .filter_map(|i| {
+                    let (a, b) = col(&|r| r.increments[i].accuracy);
+                    paired_t(&a, &b)
+                })
+                .collect();
+            Some(Comparison {
+                strategy: name.clone(),
+                baseline: baseline.to_string(),
+                diagnostic: pairs[0].0.diagnostic,
+                aia,
+                all_classes,
+                accuracy,
+            })
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paired_t_matches_a_hand_computed_example() {
+        // Differences 0.02, 0.01, 0.03, 0.00, 0.04: mean 0.02, sd sqrt(0.001 / 4) = 0.0158114,
+        // t(0.975, 4) = 2.776445, half width 2.776445 * 0.0158114 / sqrt(5) = 0.0196324.
+        let a = [0.82, 0.81, 0.83, 0.80, 0.84];
+        let b = [0.80; 5];
+        let p = paired_t(&a, &b).unwrap();
+        assert_eq!(p.pairs, 5);
+        assert!((p.mean - 0.02).abs() < 1e-12);
+        assert!((p.sd - 0.015_811_388).abs() < 1e-8);
+        let [lo, hi] = p.ci95.unwrap();
+        assert!((lo - (0.02 - 0.019_632_4)).abs() < 1e-6, "{lo}");
+        assert!((hi - (0.02 + 0.019_632_4)).abs() < 1e-6, "{hi}");
+        assert!(p.above_zero() && !p.below_zero());
+        // One pair: a mean, no interval; none: nothing.
+        assert_eq!(paired_t(&[1.0], &[0.5]).unwrap().ci95, None);
+        assert_eq!(paired_t(&[], &[]), None);
+    }
+
+    fn run(strategy: &str, seed: u64, aia: f64, all: Option<usize>) -> RunRecord {
+        RunRecord {
+            strategy: strategy.into(),
+            diagnostic: false,
+            seed,
+            fingerprint: String::new(),
+            increments: Vec::new(),
+            average_incremental_accuracy: aia,
+            all_classes_at: all,
+            fallback_increments: 0,
+            seconds: 0.0,
+        }
+    }
+
+    #[test]
+    fn comparisons_pair_by_seed_and_censor_runs_that_never_finish() {
+        let runs = vec![
+            run("base", 1, 0.70, Some(10)),
+            run("base", 2, 0.72, Some(12)),
+            run("new", 2, 0.75, Some(8)),
+            run("new", 1, 0.71, None),
+            run("new", 3, 0.99, Some(1)), // no baseline run for seed 3: not paired
+        ];
+        let order = vec!["base".to_string(), "new".to_string()];
+        let c = compare(&runs, &order, "base", None, 20);
+        assert_eq!(c.len(), 1);
+        assert_eq!(c[0].aia.pairs, 2);
+        assert!((c[0].aia.mean - 0.02).abs() < 1e-12); // (0.01 + 0.03) / 2
+        // Seed 1 never learned all: 21 - 10 = 11; seed 2: 8 - 12 = -4.
+        assert!((c[0].all_classes.mean - 3.5).abs() < 1e-12);
+    }
+}

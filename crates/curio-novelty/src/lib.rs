@@ -1,0 +1,210 @@
+//! Label-free novelty detection for Curio: scores computed from the learner's cluster memory
+//! alone (counts, means and variances; no stored image or feature), and the query strategies
+//! built on them.
+//!
+//! - [`NoveltyModel`] — one of four [`Score`]s: tied-covariance Mahalanobis (diagonal or shrunk
+//!   full, optionally on unit-length vectors), relative Mahalanobis, nearest-cluster distance over
+//!   the class's spread, and mean distance to the k nearest centroids. It also scores the
+//!   learner's own clusters with themselves or their class left out ([`References`]), which is
+//!   how a gate is calibrated without pool labels.
+//! - [`Novelty`] (`kind = "novelty"`) — always asks about the most novel candidate.
+//! - [`Hybrid`] (`kind = "hybrid"`) — asks about the most novel candidate when a
+//!   [`GateParams`] gate judges it to be of an unseen class, and otherwise defers to another
+//!   strategy (margin by default).
+//!
+//! docs/strategies.md gives the formulas.
+#![deny(missing_docs)]
+
+mod model;
+mod strategy;
+
+pub use model::{Covariance, Exclude, NoveltyModel, NoveltyParams, Point, References, Score};
+pub use strategy::{
+    candidate_scores, quantile, GateParams, GateRule, Hybrid, HybridParams, Novelty,
+};
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use curio_core::{Candidate, Checked, ClassClusters, Cluster, ClusterMemory, LearnerView, QueryStrategy};
+    use curio_query::{Uncertainty, UncertaintyKind};
+    use ndarray::{Array2, ArrayView2};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// A learner view whose "classifier" is a softmax over negative squared distances to the
+    /// class means (so the class boundary is where two means are equally near).
+    struct View(ClusterMemory);
+    impl LearnerView for View {
+        fn memory(&self) -> &ClusterMemory {
+            &self.0
+        }
+        fn predict_proba(&self, x: ArrayView2<'_, f32>) -> curio_core::Result<Array2<f32>> {
+            let means: Vec<Vec<f64>> = self
+                .0
+                .classes
+                .iter()
+                .map(|c| {
+                    let n = c.represented() as f64;
+                    (0..self.0.dim)
+                        .map(|k| c.clusters.iter().map(|cl| cl.count as f64 * cl.mean[k]).sum::<f64>() / n)
+                        .collect()
+                })
+                .collect();
+            let mut p = Array2::zeros((x.nrows(), means.len()));
+            for (i, row) in x.rows().into_iter().enumerate() {
+                let logits: Vec<f64> = means
+                    .iter()
+                    .map(|m| -row.iter().zip(m).map(|(&a, b)| (a as f64 - b).powi(2)).sum::<f64>())
+                    .collect();
+                let mx = logits.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let z: f64 = logits.iter().map(|l| (l - mx).exp()).sum();
+                for (j, l) in logits.iter().enumerate() {
+                    p[[i, j]] = ((l - mx).exp() / z) as f32;
+                }
+            }
+            Ok(p)
+        }
+        fn threshold(&self) -> Option<f64> {
+            None
+        }
+    }
+
+    /// One class per entry of `modes`, each mode (its first two coordinates) a cluster of 20
+    /// points of spread 0.3, built by pushing real points through Welford's update.
+    fn memory_at(rng: &mut ChaCha8Rng, dim: usize, modes: &[&[(f32, f32)]]) -> ClusterMemory {
+        let mut classes = Vec::new();
+        for (label, class_modes) in modes.iter().enumerate() {
+            let mut cc = ClassClusters::new(label);
+            for &(a, b) in class_modes.iter() {
+                let mut mode = vec![0.0f32; dim];
+                mode[dim - 1] = BASE;
+                mode[0] = a;
+                mode[1] = b;
+                let pts: Vec<Vec<f32>> = (0..20)
+                    .map(|_| mode.iter().map(|&v| v + rng.gen_range(-0.5..0.5)).collect())
+                    .collect();
+                let mut c = Cluster::from_point(&pts[0]);
+                pts[1..].iter().for_each(|p| c.push(p));
+                cc.clusters.push(c);
+            }
+            classes.push(cc);
+        }
+        ClusterMemory { dim, classes }
+    }
+
+    /// Two well separated classes (x near 0 and 4) of three modes each.
+    fn memory(rng: &mut ChaCha8Rng, dim: usize) -> ClusterMemory {
+        memory_at(rng, dim, &[&[(0.0, 0.0), (0.0, 0.8), (0.0, 1.6)], &[(4.0, 0.0), (4.0, 0.8), (4.0, 1.6)]])
+    }
+
+    /// Every vector sits `BASE` out along the last axis, so unit-length scaling is well defined
+    /// (CNN features are non-negative and far from the origin too).
+    const BASE: f32 = 10.0;
+
+    /// Ten images around `at` (its last coordinate shifted by `BASE`).
+    fn instance(rng: &mut ChaCha8Rng, at: &[f32]) -> Array2<f32> {
+        let n = at.len();
+        Array2::from_shape_fn((10, n), |(_, k)| {
+            at[k] + if k == n - 1 { BASE } else { 0.0 } + rng.gen_range(-0.5f32..0.5)
+        })
+    }
+
+    fn all_scores() -> Vec<NoveltyParams> {
+        let mut v = Vec::new();
+        for score in [Score::Mahalanobis, Score::RelativeMahalanobis, Score::NormalizedDistance, Score::KNearest] {
+            for covariance in [Covariance::Diagonal, Covariance::Full] {
+                if covariance == Covariance::Full && !matches!(score, Score::Mahalanobis | Score::RelativeMahalanobis) {
+                    continue;
+                }
+                v.push(NoveltyParams { score, covariance, normalize: false, ..Default::default() });
+            }
+        }
+        v.push(NoveltyParams::default());
+        v
+    }
+
+    #[test]
+    fn a_far_candidate_is_judged_novel_by_every_score() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let view = View(memory(&mut rng, 6));
+        let near0 = instance(&mut rng, &[0.1, 0.8, 0.0, 0.0, 0.0, 0.0]);
+        let near1 = instance(&mut rng, &[4.0, 1.6, 0.0, 0.0, 0.0, 0.0]);
+        let far = instance(&mut rng, &[2.0, 0.0, 9.0, -6.0, 0.0, 0.0]);
+        let cands = [Candidate::new(0, near0.view()), Candidate::new(1, far.view()), Candidate::new(2, near1.view())];
+        for p in all_scores() {
+            let model = NoveltyModel::fit(view.memory(), &p).unwrap();
+            let s = candidate_scores(&model, &cands);
+            assert!(s[1] > s[0] && s[1] > s[2], "{p:?}: {s:?}");
+            let novelty = p.check().unwrap();
+            let sel = novelty.select(&view, &cands, 1, &mut rng).unwrap();
+            assert_eq!(sel.chosen, vec![1], "{p:?}");
+            // The gate, calibrated on the memory alone, fires for the far candidate only.
+            let refs = model.references(64);
+            assert_eq!(refs.known.len(), 6, "{p:?}");
+            assert_eq!(refs.unseen.len(), 6, "{p:?}");
+            let t = GateParams { quantile: 1.0, ..Default::default() }.threshold(&refs).unwrap();
+            assert!(s[1] > t && s[0] <= t && s[2] <= t, "{p:?}: {s:?} vs {t}");
+            // A class left out scores as more novel than a mode left out, on median.
+            assert!(quantile(&refs.unseen, 0.5) > quantile(&refs.known, 0.5), "{p:?}: {refs:?}");
+        }
+    }
+
+    #[test]
+    fn hybrid_takes_the_novel_candidate_else_the_boundary_one() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        // Two classes that meet: modes at x = 0, 1.5, 3 and x = 2, 3.5, 5 (class means 1.5 and
+        // 3.5). A candidate at x = 2.5 lies inside both classes' spread, on the boundary.
+        let view = View(memory_at(&mut rng, 4, &[&[(0.0, 0.0), (1.5, 0.0), (3.0, 0.0)], &[(2.0, 0.0), (3.5, 0.0), (5.0, 0.0)]]));
+        let inside0 = instance(&mut rng, &[0.0, 0.0, 0.0, 0.0]);
+        let boundary = instance(&mut rng, &[2.5, 0.0, 0.0, 0.0]);
+        let inside1 = instance(&mut rng, &[5.0, 0.0, 0.0, 0.0]);
+        let far = instance(&mut rng, &[2.5, 0.0, 12.0, 0.0]);
+        let margin = || Box::new(Uncertainty::new(UncertaintyKind::Margin)) as Box<dyn QueryStrategy>;
+        let hybrid = HybridParams::default().build(margin()).unwrap();
+        assert_eq!(hybrid.name(), "hybrid(margin)");
+        assert!(!hybrid.reads_labels());
+        // Known classes only: the gate stays shut and margin picks the boundary candidate.
+        let known = [
+            Candidate::new(0, inside0.view()),
+            Candidate::new(1, inside1.view()),
+            Candidate::new(2, boundary.view()),
+        ];
+        let sel = hybrid.select(&view, &known, 1, &mut rng).unwrap();
+        assert_eq!((sel.chosen.clone(), sel.gate), (vec![2], Some(false)), "{sel:?}");
+        // A far candidate among them: the gate fires and it is asked about.
+        let mixed = [known[0], known[1], Candidate::new(3, far.view()), known[2]];
+        let sel = hybrid.select(&view, &mixed, 1, &mut rng).unwrap();
+        assert_eq!((sel.chosen.clone(), sel.gate), (vec![2], Some(true)), "{sel:?}");
+        // k = 2: the novel one first, then margin's boundary pick.
+        let sel = hybrid.select(&view, &mixed, 2, &mut rng).unwrap();
+        assert_eq!(sel.chosen, vec![2, 3]);
+        // Nothing learned: random, flagged as a fallback.
+        let empty = View(ClusterMemory::default());
+        assert!(hybrid.select(&empty, &mixed, 1, &mut rng).unwrap().fallback);
+    }
+
+    #[test]
+    fn mahalanobis_matches_a_direct_computation() {
+        // One class, two clusters in 2-D: class mean, pooled variance and distance by hand.
+        let a = Cluster::from_stats(4, vec![0.0, 0.0], &[1.0, 4.0]);
+        let b = Cluster::from_stats(2, vec![3.0, 0.0], &[1.0, 2.0]);
+        let mem = ClusterMemory { dim: 2, classes: vec![ClassClusters { label: 0, clusters: vec![a, b] }] };
+        let p = NoveltyParams { normalize: false, shrinkage: 0.0, ..Default::default() };
+        let m = NoveltyModel::fit(&mem, &p).unwrap();
+        // mean = (4*0 + 2*3)/6 = 1; scatter x = 3*1 + 1*1 + 4*1 + 2*4 = 16, y = 3*4 + 1*2 = 14; dof 5.
+        let (vx, vy) = (16.0 / 5.0, 14.0 / 5.0);
+        let want = ((2.0f64 - 1.0).powi(2) / vx + 1.0 / vy) / 2.0;
+        let got = m.score(&m.point(&[2.0, 1.0]), Exclude::Nothing).unwrap();
+        assert!((got - want).abs() < 1e-12, "{got} vs {want}");
+        // Leaving cluster b out moves the class mean to a's: (3-0)^2/vx / 2.
+        let b_out = m.score(&m.point(&[3.0, 0.0]), Exclude::Cluster(0, 1)).unwrap();
+        assert!((b_out - 9.0 / vx / 2.0).abs() < 1e-12);
+        assert_eq!(m.score(&m.point(&[0.0, 0.0]), Exclude::Class(0)), None);
+        let bad = NoveltyParams { covariance: Covariance::Full, shrinkage: 0.0, ..Default::default() };
+        let e = bad.check().unwrap_err().to_string();
+        assert!(e.contains("shrinkage"), "{e}");
+        let e = GateParams { quantile: 1.5, ..Default::default() }.check().unwrap_err().to_string();
+        assert!(e.contains("gate.quantile") && e.contains("1.5"), "{e}");
+    }
+}

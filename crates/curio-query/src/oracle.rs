@@ -1,0 +1,189 @@
+//! Diagnostic strategies that read the candidates' true labels: upper bounds on what perfect
+//! novelty detection would give, never a real strategy.
+
+use curio_core::{Candidate, CurioError, LearnerView, QueryStrategy, Result, Selection};
+use rand::RngCore;
+
+use crate::RandomQuery;
+
+/// Choose `first` (positions, in order, at most `k`), then let `inner` choose the rest of the `k`
+/// among the other candidates, with their labels hidden. `gate` records whether `first` was
+/// non-empty; the selection is a fallback only when `inner` fell back for every pick.
+pub fn gate_then(
+    first: Vec<usize>,
+    inner: &dyn QueryStrategy,
+    learner: &dyn LearnerView,
+    candidates: &[Candidate<'_>],
+    k: usize,
+    rng: &mut dyn RngCore,
+) -> Result<Selection> {
+    let k = k.min(candidates.len());
+    let mut chosen: Vec<usize> = first.into_iter().take(k).collect();
+    let gate = !chosen.is_empty();
+    let mut fallback = false;
+    if chosen.len() < k {
+        let rest: Vec<usize> = (0..candidates.len())
+            .filter(|i| !chosen.contains(i))
+            .collect();
+        let shown: Vec<Candidate<'_>> = rest.iter().map(|&i| candidates[i].unlabeled()).collect();
+        let sel = inner.select(learner, &shown, k - chosen.len(), rng)?;
+        fallback = sel.fallback && !gate;
+        chosen.extend(sel.chosen.iter().map(|&j| rest[j]));
+    }
+    Ok(Selection {
+        chosen,
+        fallback,
+        scores: None,
+        gate: Some(gate),
+    })
+}
+
+/// Positions of the candidates whose class the learner has not learned, one per unseen class, in
+/// candidate order. Errors when a label is missing (the caller did not give them).
+pub fn unseen_class_candidates(
+    who: &str,
+    learner: &dyn LearnerView,
+    candidates: &[Candidate<'_>],
+) -> Result<Vec<usize>> {
+    let memory = learner.memory();
+    let mut classes = Vec::new();
+    let mut out = Vec::new();
+    for (i, c) in candidates.iter().enumerate() {
+        let label = c.label.ok_or_else(|| {
+            CurioError::Other(format!(
+                "{who} is a diagnostic that reads the candidates' true labels, and candidate {} has none",
+                c.id
+            ))
+        })?;
+        if memory.index_of(label).is_none() && !classes.contains(&label) {
+            classes.push(label);
+            out.push(i);
+        }
+    }
+    Ok(out)
+}
+
+/// Diagnostic: ask about a candidate of an unseen class whenever one is offered, otherwise let
+/// `inner` choose (random for `oracle-novel`). Reads the true labels.
+#[derive(Debug)]
+pub struct OracleGate {
+    inner: Box<dyn QueryStrategy>,
+    name: String,
+}
+
+impl OracleGate {
+    /// `oracle-novel`: an unseen-class candidate if offered, else random.
+    pub fn novel() -> Self {
+        Self {
+            inner: Box::new(RandomQuery),
+            name: "oracle-novel".into(),
+        }
+    }
+
+    /// `oracle-gate`: an unseen-class candidate if offered, else `inner`'s choice.
+    pub fn new(inner: Box<dyn QueryStrategy>) -> Self {
+        let name = format!("oracle-gate({})", inner.name());
+        Self { inner, name }
+    }
+}
+
+impl QueryStrategy for OracleGate {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn reads_labels(&self) -> bool {
+        true
+    }
+
+    fn scores(
+        &self,
+        _learner: &dyn LearnerView,
+        _candidates: &[Candidate<'_>],
+    ) -> Result<Option<Vec<f64>>> {
+        Ok(None)
+    }
+
+    fn select(
+        &self,
+        learner: &dyn LearnerView,
+        candidates: &[Candidate<'_>],
+        k: usize,
+        rng: &mut dyn RngCore,
+    ) -> Result<Selection> {
+        let first = unseen_class_candidates(&self.name, learner, candidates)?;
+        gate_then(first, self.inner.as_ref(), learner, candidates, k, rng)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{Uncertainty, UncertaintyKind};
+    use curio_core::{ClassClusters, Cluster, ClusterMemory};
+    use ndarray::{Array2, ArrayView2};
+    use rand::SeedableRng;
+
+    struct View(ClusterMemory);
+    impl LearnerView for View {
+        fn memory(&self) -> &ClusterMemory {
+            &self.0
+        }
+        fn predict_proba(&self, x: ArrayView2<'_, f32>) -> Result<Array2<f32>> {
+            Ok(x.to_owned())
+        }
+        fn threshold(&self) -> Option<f64> {
+            None
+        }
+    }
+
+    fn learned(labels: &[usize]) -> View {
+        View(ClusterMemory {
+            dim: 3,
+            classes: labels
+                .iter()
+                .map(|&l| ClassClusters {
+                    label: l,
+                    clusters: vec![Cluster::from_point(&[0.0, 0.0, 0.0])],
+                })
+                .collect(),
+        })
+    }
+
+    #[test]
+    fn oracles_pick_the_unseen_class_and_defer_otherwise() {
+        // Features double as probabilities: candidate 1 is the margin pick (0.5 vs 0.5).
+        let sure = ndarray::array![[0.9f32, 0.05, 0.05]];
+        let torn = ndarray::array![[0.5f32, 0.5, 0.0]];
+        let mid = ndarray::array![[0.7f32, 0.2, 0.1]];
+        let cands = |labels: [usize; 3]| {
+            vec![
+                Candidate { label: Some(labels[0]), ..Candidate::new(10, sure.view()) },
+                Candidate { label: Some(labels[1]), ..Candidate::new(11, torn.view()) },
+                Candidate { label: Some(labels[2]), ..Candidate::new(12, mid.view()) },
+            ]
+        };
+        let view = learned(&[0, 1]);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let margin = || Box::new(Uncertainty::new(UncertaintyKind::Margin)) as Box<dyn QueryStrategy>;
+        let gated = OracleGate::new(margin());
+        assert!(gated.reads_labels());
+        // Class 7 is unseen: both oracles take candidate 2, whatever margin prefers.
+        for s in [&gated as &dyn QueryStrategy, &OracleGate::novel()] {
+            let sel = s.select(&view, &cands([0, 1, 7]), 1, &mut rng).unwrap();
+            assert_eq!(sel.chosen, vec![2], "{}", s.name());
+            assert_eq!(sel.gate, Some(true));
+            assert!(!sel.fallback);
+        }
+        // Nothing unseen: the gate stays shut and margin picks the torn candidate.
+        let sel = gated.select(&view, &cands([0, 1, 1]), 1, &mut rng).unwrap();
+        assert_eq!((sel.chosen, sel.gate), (vec![1], Some(false)));
+        // Two candidates of one unseen class and k = 2: one of them, then margin's pick.
+        let sel = gated.select(&view, &cands([5, 1, 5]), 2, &mut rng).unwrap();
+        assert_eq!(sel.chosen, vec![0, 1]);
+        // Without labels the oracle refuses, naming itself.
+        let plain = [Candidate::new(3, sure.view())];
+        let e = gated.select(&view, &plain, 1, &mut rng).unwrap_err().to_string();
+        assert!(e.contains("oracle-gate(margin)") && e.contains("labels"), "{e}");
+    }
+}
