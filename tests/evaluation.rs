@@ -3,7 +3,6 @@
 //! third-party strategy is used from a config with no change to Curio's crates.
 
 use curio_eval::{evaluate, EvalConfig, EvalOptions, Prepared};
-use curio_tests::{mnist, Digits};
 
 const CONFIG: &str = r#"
 name = "mnist-pixels"
@@ -34,29 +33,7 @@ weight = 0.5
 "#;
 
 fn prepared() -> Option<Prepared> {
-    let train = mnist(curio_data::mnist::Split::Train, Some(100))?;
-    let test = mnist(curio_data::mnist::Split::Test, None)?.only(&[0, 1, 2, 3, 4, 5, 6, 7, 8, 9]);
-    // Instances: 10 groups of 10 same-digit images per digit.
-    let mut instances = Vec::new();
-    let mut labels = Vec::new();
-    for d in 0..10 {
-        let Digits { x, .. } = train.only(&[d]);
-        for g in 0..10 {
-            instances.push(x.slice(ndarray::s![g * 10..(g + 1) * 10, ..]).to_owned());
-            labels.push(d);
-        }
-    }
-    let sub: Vec<usize> = (0..test.y.len()).step_by(10).collect();
-    Some(Prepared {
-        names: (0..instances.len()).map(|i| format!("g{i}")).collect(),
-        sources: vec![Vec::new(); instances.len()],
-        instances,
-        labels,
-        test_x: test.x.select(ndarray::Axis(0), &sub),
-        test_y: sub.iter().map(|&i| test.y[i]).collect(),
-        n_classes: 10,
-        features: None,
-    })
+    curio_tests::mnist_instances(10)
 }
 
 fn registry() -> curio_registry::Registry {

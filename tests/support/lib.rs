@@ -6,21 +6,29 @@ use std::path::PathBuf;
 use curio_core::Label;
 use ndarray::Array2;
 
-/// `../shared` beside the repository, if present.
-pub fn shared_dir() -> Option<PathBuf> {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared");
-    p.is_dir().then_some(p)
+/// Set to skip (not fail) the real-data tests when `../shared` or a file in it is absent.
+pub const SKIP_VAR: &str = "CURIO_SKIP_MISSING_DATA";
+
+/// `../shared` beside the repository.
+pub fn shared_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared")
 }
 
-/// A path under `../shared`, or `None` with a message on stderr saying what is missing.
+/// A path under `../shared`. When it is absent the test fails saying what is missing, unless
+/// `CURIO_SKIP_MISSING_DATA` is set: then it prints that the test was skipped and returns `None`.
 pub fn shared_path(rel: &str) -> Option<PathBuf> {
-    let p = shared_dir()?.join(rel);
+    let p = shared_dir().join(rel);
     if p.exists() {
-        Some(p)
-    } else {
-        eprintln!("skipping: {} is absent", p.display());
-        None
+        return Some(p);
     }
+    if std::env::var_os(SKIP_VAR).is_some() {
+        eprintln!("skipped: {} is absent ({SKIP_VAR} is set)", p.display());
+        return None;
+    }
+    panic!(
+        "{} is absent: the real-data tests need ../shared beside the repository (set {SKIP_VAR}=1 to skip them instead)",
+        p.display()
+    );
 }
 
 /// MNIST pixels scaled to [0, 1] with labels.
@@ -88,4 +96,31 @@ pub fn read_f32(path: &std::path::Path) -> Vec<f32> {
     b.chunks_exact(4)
         .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
         .collect()
+}
+
+/// MNIST pixels as a protocol input: `per_digit` instances per digit, each 10 consecutive
+/// training images of that digit, and every 10th test image as the test set.
+pub fn mnist_instances(per_digit: usize) -> Option<curio_eval::Prepared> {
+    let train = mnist(curio_data::mnist::Split::Train, Some(10 * per_digit))?;
+    let test = mnist(curio_data::mnist::Split::Test, None)?;
+    let mut instances = Vec::new();
+    let mut labels = Vec::new();
+    for d in 0..10 {
+        let Digits { x, .. } = train.only(&[d]);
+        for g in 0..per_digit {
+            instances.push(x.slice(ndarray::s![g * 10..(g + 1) * 10, ..]).to_owned());
+            labels.push(d);
+        }
+    }
+    let sub: Vec<usize> = (0..test.y.len()).step_by(10).collect();
+    Some(curio_eval::Prepared {
+        names: (0..instances.len()).map(|i| format!("g{i}")).collect(),
+        sources: vec![Vec::new(); instances.len()],
+        instances,
+        labels,
+        test_x: test.x.select(ndarray::Axis(0), &sub),
+        test_y: sub.iter().map(|&i| test.y[i]).collect(),
+        n_classes: 10,
+        features: None,
+    })
 }

@@ -31,8 +31,14 @@ kind = "curiosity"
 fn features(dir: &Path) -> Option<PathBuf> {
     let mnist = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/mnist");
     if !mnist.is_dir() {
-        eprintln!("skipping: {} is absent", mnist.display());
-        return None;
+        if std::env::var_os("CURIO_SKIP_MISSING_DATA").is_some() {
+            eprintln!("skipped: {} is absent (CURIO_SKIP_MISSING_DATA is set)", mnist.display());
+            return None;
+        }
+        panic!(
+            "{} is absent: the real-data tests need ../shared beside the repository (set CURIO_SKIP_MISSING_DATA=1 to skip them instead)",
+            mnist.display()
+        );
     }
     let d = curio_data::mnist::load(&mnist, curio_data::mnist::Split::Train).unwrap();
     let (mut rows, mut labels, mut instance, mut sources, mut names) =

@@ -12,6 +12,11 @@ pub struct Cluster {
     pub mean: Vec<f64>,
     /// Per dimension, the sum of squared deviations from the mean (Welford's `M2`).
     pub m2: Vec<f64>,
+    /// The increment (1-based) whose instance created this cluster, as the learner tags it;
+    /// `None` when unknown (e.g. a cluster merged by a memory budget). Novelty gates use it to
+    /// score a past instance against the rest of the memory.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub origin: Option<u64>,
 }
 
 impl Cluster {
@@ -21,6 +26,7 @@ impl Cluster {
             count: 1,
             mean: x.iter().map(|&v| v as f64).collect(),
             m2: vec![0.0; x.len()],
+            origin: None,
         }
     }
 
@@ -28,7 +34,12 @@ impl Cluster {
     pub fn from_stats(count: u64, mean: Vec<f64>, variance: &[f64]) -> Self {
         let scale = count.saturating_sub(1) as f64;
         let m2 = variance.iter().map(|v| v * scale).collect();
-        Self { count, mean, m2 }
+        Self {
+            count,
+            mean,
+            m2,
+            origin: None,
+        }
     }
 
     /// The dimension of the cluster.

@@ -112,10 +112,21 @@ impl Learner {
             parts.push(p);
         }
         // 2. Cluster the new features; 4. they are trained on as they are.
+        let increment = self.increments as u64 + 1;
         for b in batch {
             let i = self.memory.index_or_insert(b.label);
-            self.clusterer
-                .update(&mut self.memory.classes[i], b.features, rng)?;
+            let class = &mut self.memory.classes[i];
+            let had: Vec<Option<u64>> = class.clusters.iter().map(|c| c.origin).collect();
+            self.clusterer.update(class, b.features, rng)?;
+            // Clusters appended by this update were created by this increment's instance,
+            // unless the clusterer rebuilt the class (then the old tags are gone: leave none).
+            let kept = class.clusters.len() >= had.len()
+                && class.clusters.iter().zip(&had).all(|(c, o)| c.origin == *o);
+            if kept {
+                for c in class.clusters.iter_mut().skip(had.len()) {
+                    c.origin.get_or_insert(increment);
+                }
+            }
             y.extend(std::iter::repeat_n(i, b.features.nrows()));
             parts.push(b.features.to_owned());
         }
@@ -259,5 +270,14 @@ mod tests {
         assert!(l
             .learn(ndarray::array![[1.0f32]].view(), 3, &mut rng)
             .is_err());
+        // Each cluster is tagged with the increment whose instance created it; the third
+        // increment merged into increment 1's cluster and created none.
+        let origin = |l: &Learner, c: usize| -> Vec<Option<u64>> {
+            l.memory().classes[c].clusters.iter().map(|k| k.origin).collect()
+        };
+        assert_eq!((origin(&l, 0), origin(&l, 1)), (vec![Some(1)], vec![Some(2)]));
+        l.learn(ndarray::array![[9.0f32, 0.0]].view(), 7, &mut rng)
+            .unwrap();
+        assert_eq!(origin(&l, 0), vec![Some(1), Some(4)]);
     }
 }

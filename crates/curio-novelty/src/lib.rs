@@ -18,9 +18,11 @@
 mod model;
 mod strategy;
 
-pub use model::{Covariance, Exclude, NoveltyModel, NoveltyParams, Point, References, Score};
+pub use model::{
+    Covariance, Exclude, NoveltyModel, NoveltyParams, Point, Reference, References, Score,
+};
 pub use strategy::{
-    candidate_scores, quantile, GateParams, GateRule, Hybrid, HybridParams, Novelty,
+    candidate_scores, equal_error, quantile, GateParams, GateRule, Hybrid, HybridParams, Novelty,
 };
 
 #[cfg(test)]
@@ -140,7 +142,7 @@ mod tests {
             let sel = novelty.select(&view, &cands, 1, &mut rng).unwrap();
             assert_eq!(sel.chosen, vec![1], "{p:?}");
             // The gate, calibrated on the memory alone, fires for the far candidate only.
-            let refs = model.references(64);
+            let refs = model.references(Reference::Clusters, 64);
             assert_eq!(refs.known.len(), 6, "{p:?}");
             assert_eq!(refs.unseen.len(), 6, "{p:?}");
             let t = GateParams { quantile: 1.0, ..Default::default() }.threshold(&refs).unwrap();
@@ -148,6 +150,22 @@ mod tests {
             // A class left out scores as more novel than a mode left out, on median.
             assert!(quantile(&refs.unseen, 0.5) > quantile(&refs.known, 0.5), "{p:?}: {refs:?}");
         }
+        // Instances: tag the clusters as if modes 0-1 came from one increment and mode 2 from
+        // another; each class then has two reference units, scored by their weighted means.
+        let mut mem = view.memory().clone();
+        for class in &mut mem.classes {
+            for (m, c) in class.clusters.iter_mut().enumerate() {
+                c.origin = Some(if m < 2 { 1 } else { 2 });
+            }
+        }
+        let model = NoveltyModel::fit(&mem, &NoveltyParams::default()).unwrap();
+        let refs = model.references(Reference::Instances, 64);
+        assert_eq!((refs.known.len(), refs.unseen.len()), (4, 4));
+        assert_eq!(model.references(Reference::Clusters, 64).known.len(), 6);
+        // Untagged clusters count one by one, and the cap bounds the units per class.
+        let plain = NoveltyModel::fit(view.memory(), &NoveltyParams::default()).unwrap();
+        assert_eq!(plain.references(Reference::Instances, 64).known.len(), 6);
+        assert_eq!(plain.references(Reference::Instances, 2).known.len(), 4);
     }
 
     #[test]
@@ -185,6 +203,50 @@ mod tests {
     }
 
     #[test]
+    fn full_covariance_by_woodbury_equals_the_dense_solve() {
+        use linfa_linalg::cholesky::SolveCInplace;
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        // 6 clusters in 8 dimensions: fewer clusters than dimensions, so the low-rank path runs.
+        let mem = memory_at(&mut rng, 8, &[&[(0.0, 0.0), (1.0, 0.5), (0.5, 2.0)], &[(4.0, 0.0), (3.0, 1.0), (5.0, 1.5)]]);
+        let p = NoveltyParams { covariance: Covariance::Full, normalize: false, shrinkage: 0.2, ..Default::default() };
+        let m = NoveltyModel::fit(&mem, &p).unwrap();
+        // The dense covariance: (1 - a) S / (N - K) + a tr(S) / ((N - K) d) I.
+        let d = 8;
+        let (mut s, mut means) = (Array2::<f64>::zeros((d, d)), Vec::new());
+        for class in &mem.classes {
+            let n: f64 = class.represented() as f64;
+            let mu: Vec<f64> = (0..d).map(|k| class.clusters.iter().map(|c| c.count as f64 * c.mean[k]).sum::<f64>() / n).collect();
+            for c in &class.clusters {
+                for a in 0..d {
+                    s[[a, a]] += c.m2[a];
+                    for b in 0..d {
+                        s[[a, b]] += c.count as f64 * (c.mean[a] - mu[a]) * (c.mean[b] - mu[b]);
+                    }
+                }
+            }
+            means.push(mu);
+        }
+        let dof = (mem.represented() - 2) as f64;
+        let tr: f64 = (0..d).map(|k| s[[k, k]]).sum();
+        let mut cov = s * (0.8 / dof);
+        for k in 0..d {
+            cov[[k, k]] += 0.2 * tr / dof / d as f64;
+        }
+        let x = [2.0, 3.0, -1.0, 0.5, 0.0, 1.0, 2.0, 10.5];
+        let want = means
+            .iter()
+            .map(|mu| {
+                let r: Vec<f64> = x.iter().zip(mu).map(|(a, b)| a - b).collect();
+                let mut y = ndarray::Array2::from_shape_vec((d, 1), r.clone()).unwrap();
+                cov.clone().solvec_inplace(&mut y).unwrap();
+                r.iter().zip(y.iter()).map(|(a, b)| a * b).sum::<f64>() / d as f64
+            })
+            .fold(f64::INFINITY, f64::min);
+        let got = m.score(&m.point(&x), Exclude::Nothing).unwrap();
+        assert!((got - want).abs() < 1e-9 * want.max(1.0), "{got} vs {want}");
+    }
+
+    #[test]
     fn mahalanobis_matches_a_direct_computation() {
         // One class, two clusters in 2-D: class mean, pooled variance and distance by hand.
         let a = Cluster::from_stats(4, vec![0.0, 0.0], &[1.0, 4.0]);
@@ -198,12 +260,16 @@ mod tests {
         let got = m.score(&m.point(&[2.0, 1.0]), Exclude::Nothing).unwrap();
         assert!((got - want).abs() < 1e-12, "{got} vs {want}");
         // Leaving cluster b out moves the class mean to a's: (3-0)^2/vx / 2.
-        let b_out = m.score(&m.point(&[3.0, 0.0]), Exclude::Cluster(0, 1)).unwrap();
+        let b_out = m.score(&m.point(&[3.0, 0.0]), Exclude::Clusters(0, &[1])).unwrap();
         assert!((b_out - 9.0 / vx / 2.0).abs() < 1e-12);
         assert_eq!(m.score(&m.point(&[0.0, 0.0]), Exclude::Class(0)), None);
         let bad = NoveltyParams { covariance: Covariance::Full, shrinkage: 0.0, ..Default::default() };
         let e = bad.check().unwrap_err().to_string();
         assert!(e.contains("shrinkage"), "{e}");
+        // Equal error: known {1, 2, 3, 10}, unseen {4, 5, 6, 0.5}: at t = 3 one known of four is
+        // above and one unseen of four is at or below.
+        assert_eq!(equal_error(&[1.0, 2.0, 3.0, 10.0], &[4.0, 5.0, 6.0, 0.5]), Some(3.0));
+        assert_eq!(equal_error(&[1.0], &[]), None);
         let e = GateParams { quantile: 1.5, ..Default::default() }.check().unwrap_err().to_string();
         assert!(e.contains("gate.quantile") && e.contains("1.5"), "{e}");
     }

@@ -56,7 +56,7 @@ impl Default for NoveltyParams {
             score: Score::Mahalanobis,
             covariance: Covariance::Diagonal,
             shrinkage: 0.1,
-            normalize: true,
+            normalize: false,
             k: 3,
         }
     }
@@ -81,68 +81,134 @@ impl NoveltyParams {
 
 /// What to leave out of the memory when scoring (for self-calibration).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Exclude {
+pub enum Exclude<'a> {
     /// Nothing.
     Nothing,
-    /// Cluster `.1` of class `.0`: its class mean moves to the mean of its other clusters.
-    Cluster(usize, usize),
+    /// These clusters (positions) of class `.0`: its class mean moves to the mean of the rest.
+    Clusters(usize, &'a [usize]),
     /// The whole class: scores it as if it had never been learned.
     Class(usize),
 }
 
-/// Maps a vector into the space where the Mahalanobis distance is Euclidean.
+/// Which units of the memory the gate's references are.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Reference {
+    /// Past instances: the clusters each increment's instance created (`Cluster::origin`),
+    /// scored by their count-weighted mean, like a candidate. Clusters without an origin are
+    /// used one by one.
+    Instances,
+    /// Single clusters.
+    Clusters,
+}
+
+/// Maps vectors so that the (shrunk) Mahalanobis distance becomes a sum of squares.
 #[derive(Debug, Clone)]
 enum Whitening {
+    /// `z = x / σ` per dimension.
     Diagonal(Vec<f64>),
     /// Lower Cholesky factor `L` of the covariance: `z = L^-1 x`.
     Full(Array2<f64>),
+    /// Diagonal plus low rank `Σ = D + c U Uᵀ` (fewer clusters than dimensions), by Woodbury:
+    /// `xᵀ Σ⁻¹ y = a(x)·a(y) − w(x)·w(y)` with `a = D^-1/2 x` and `w = G x`,
+    /// `G = L⁻¹ √c U D⁻¹`, `L Lᵀ = I + c Uᵀ D⁻¹ U`. `z = [a, w]`; the `w` part counts negatively.
+    LowRank { inv_sd: Vec<f64>, g: Array2<f64> },
 }
 
 impl Whitening {
-    /// From a symmetric scatter matrix given as its diagonal plus optional full part, divided by
-    /// `dof`, and shrunk.
-    fn fit(diag: &[f64], full: Option<Array2<f64>>, dof: f64, shrinkage: f64) -> Self {
-        let d = diag.len();
+    /// The shrunk covariance `(1 - a) S / dof + a (tr S / (dof d)) I` of the scatter
+    /// `S = diag(m2) + Uᵀ U`, where the rows of `u` are `sqrt(n_c) (μ_c − centre)`: diagonal
+    /// only, or in full when `full`.
+    fn fit(m2: &[f64], u: &Array2<f64>, dof: f64, shrinkage: f64, full: bool) -> Self {
+        let d = m2.len();
         let dof = dof.max(1.0);
-        let mean_var = (diag.iter().sum::<f64>() / dof / d as f64).max(1e-12);
-        let target = shrinkage * mean_var;
-        match full {
-            None => Whitening::Diagonal(
-                diag.iter()
-                    .map(|s| 1.0 / ((1.0 - shrinkage) * s / dof + target).max(1e-12).sqrt())
+        let between: Vec<f64> = (0..d).map(|k| u.column(k).iter().map(|v| v * v).sum()).collect();
+        let trace: f64 = m2.iter().zip(&between).map(|(a, b)| a + b).sum();
+        let target = shrinkage * (trace / dof / d as f64).max(1e-12);
+        let c = (1.0 - shrinkage) / dof;
+        if !full {
+            return Whitening::Diagonal(
+                (0..d)
+                    .map(|k| 1.0 / (c * (m2[k] + between[k]) + target).max(1e-12).sqrt())
                     .collect(),
-            ),
-            Some(mut m) => {
-                m.mapv_inplace(|v| (1.0 - shrinkage) * v / dof);
-                for i in 0..d {
-                    m[[i, i]] += target;
-                }
-                match m.cholesky_inplace() {
-                    Ok(l) => Whitening::Full(l.to_owned()),
-                    // Not positive definite in floating point: fall back to the diagonal.
-                    Err(_) => Whitening::fit(diag, None, dof, shrinkage),
-                }
+            );
+        }
+        let dvec: Vec<f64> = m2.iter().map(|m| (c * m + target).max(1e-12)).collect();
+        let diagonal = || Whitening::fit(m2, u, dof, shrinkage, false);
+        if u.nrows() < d {
+            let mut ud = u.clone();
+            for mut row in ud.rows_mut() {
+                row.iter_mut().zip(&dvec).for_each(|(v, s)| *v /= s);
+            }
+            let mut m = ud.dot(&u.t()) * c;
+            for i in 0..m.nrows() {
+                m[[i, i]] += 1.0;
+            }
+            let Ok(l) = m.cholesky_inplace().map(|l| l.to_owned()) else {
+                return diagonal();
+            };
+            let mut g = ud * c.sqrt();
+            if l.solve_triangular_inplace(&mut g, UPLO::Lower).is_err() {
+                return diagonal();
+            }
+            Whitening::LowRank {
+                inv_sd: dvec.iter().map(|v| 1.0 / v.sqrt()).collect(),
+                g,
+            }
+        } else {
+            let mut s = u.t().dot(u) * c;
+            for k in 0..d {
+                s[[k, k]] += dvec[k];
+            }
+            match s.cholesky_inplace() {
+                Ok(l) => Whitening::Full(l.to_owned()),
+                // Not positive definite in floating point: fall back to the diagonal.
+                Err(_) => diagonal(),
             }
         }
     }
 
     /// Whitened copies of the rows of `x` (n x d).
     fn apply(&self, x: &Array2<f64>) -> Array2<f64> {
-        match self {
-            Whitening::Diagonal(w) => {
-                let mut z = x.clone();
-                for mut row in z.rows_mut() {
-                    row.iter_mut().zip(w).for_each(|(v, s)| *v *= s);
-                }
-                z
+        let scale = |w: &[f64]| {
+            let mut z = x.clone();
+            for mut row in z.rows_mut() {
+                row.iter_mut().zip(w).for_each(|(v, s)| *v *= s);
             }
+            z
+        };
+        match self {
+            Whitening::Diagonal(w) => scale(w),
             Whitening::Full(l) => {
                 let mut b = x.t().to_owned();
                 l.solve_triangular_inplace(&mut b, UPLO::Lower)
                     .expect("a Cholesky factor is square and non-singular");
                 b.t().to_owned()
             }
+            Whitening::LowRank { inv_sd, g } => {
+                let a = scale(inv_sd);
+                let w = x.dot(&g.t());
+                ndarray::concatenate(ndarray::Axis(1), &[a.view(), w.view()]).expect("same rows")
+            }
         }
+    }
+
+    /// The squared Mahalanobis distance between two whitened vectors.
+    fn dist2<'a>(
+        &self,
+        a: impl IntoIterator<Item = &'a f64>,
+        b: impl IntoIterator<Item = f64>,
+    ) -> f64 {
+        let split = match self {
+            Whitening::LowRank { inv_sd, .. } => inv_sd.len(),
+            _ => usize::MAX,
+        };
+        let mut s = 0.0;
+        for (i, (x, y)) in a.into_iter().zip(b).enumerate() {
+            let d2 = (x - y) * (x - y);
+            s += if i < split { d2 } else { -d2 };
+        }
+        s.max(0.0)
     }
 }
 
@@ -164,6 +230,8 @@ pub struct NoveltyModel {
     dim: usize,
     classes: Vec<ClassStat>,
     counts: Vec<f64>,
+    /// Each cluster's `origin` (the increment that created it).
+    origins: Vec<Option<u64>>,
     /// Cluster means (one row per cluster, class order), in the model's space.
     means: Array2<f64>,
     /// Class means.
@@ -217,6 +285,7 @@ impl NoveltyModel {
             }
             counts.push(cl.count as f64);
         }
+        let origins: Vec<Option<u64>> = memory.iter_clusters().map(|(_, c)| c.origin).collect();
         let mut classes = Vec::new();
         let mut class_means = Array2::zeros((memory.n_classes(), d));
         let mut start = 0;
@@ -260,31 +329,28 @@ impl NoveltyModel {
         let n_total: f64 = counts.iter().sum();
         let k_classes = classes.len() as f64;
         let mahalanobis = matches!(params.score, Score::Mahalanobis | Score::RelativeMahalanobis);
-        // Full scatter of the cluster means around `centers[at(r)]`, plus the diagonal M2.
-        let full_scatter = |centers: &Array2<f64>, at: &dyn Fn(usize) -> usize| {
-            let mut s = Array2::<f64>::zeros((d, d));
-            for k in 0..d {
-                s[[k, k]] += m2.column(k).sum();
+        let m2sum: Vec<f64> = (0..d).map(|k| m2.column(k).sum()).collect();
+        // Rows sqrt(n_c) (μ_c − centre of c): the between-cluster part of a scatter.
+        let deviations = |centres: &Array2<f64>, at: &dyn Fn(usize) -> usize| {
+            let mut u = means.clone();
+            for (r, mut row) in u.rows_mut().into_iter().enumerate() {
+                let w = counts[r].sqrt();
+                row.iter_mut().zip(centres.row(at(r))).for_each(|(v, m)| *v = w * (*v - m));
             }
-            for (r, &n) in counts.iter().enumerate() {
-                let dev = &means.row(r) - &centers.row(at(r));
-                let dv = dev.view().insert_axis(ndarray::Axis(1));
-                s.scaled_add(n, &dv.dot(&dv.t()));
-            }
-            s
+            u
         };
         let owner: Vec<usize> = classes
             .iter()
             .enumerate()
             .flat_map(|(j, c)| c.clusters.clone().map(move |_| j))
             .collect();
+        let full = params.covariance == Covariance::Full;
         let white = mahalanobis.then(|| {
-            let full = (params.covariance == Covariance::Full)
-                .then(|| full_scatter(&class_means, &|r| owner[r]));
+            let u = deviations(&class_means, &|r| owner[r]);
             let dof = n_total - k_classes;
             // No within-class spread yet (one vector per class): Euclidean distances.
             let w = if dof >= 1.0 && within.iter().any(|&v| v > 0.0) {
-                Whitening::fit(&within, full, dof, params.shrinkage)
+                Whitening::fit(&m2sum, &u, dof, params.shrinkage, full)
             } else {
                 Whitening::Diagonal(vec![1.0; d])
             };
@@ -292,29 +358,19 @@ impl NoveltyModel {
             (w, zm, zc)
         });
         let background = (params.score == Score::RelativeMahalanobis).then(|| {
-            let mut g = vec![0.0; d];
+            let mut g = ndarray::Array1::<f64>::zeros(d);
             for (r, &n) in counts.iter().enumerate() {
-                for k in 0..d {
-                    g[k] += n * means[[r, k]] / n_total;
-                }
+                g.scaled_add(n / n_total, &means.row(r));
             }
-            let garr = ndarray::Array1::from(g.clone());
-            let mut total = vec![0.0; d];
-            for (r, &n) in counts.iter().enumerate() {
-                for k in 0..d {
-                    let dev = means[[r, k]] - g[k];
-                    total[k] += m2[[r, k]] + n * dev * dev;
-                }
-            }
-            let g2 = garr.clone().insert_axis(ndarray::Axis(0));
-            let full = (params.covariance == Covariance::Full).then(|| full_scatter(&g2, &|_| 0));
-            let w = if n_total > 1.0 && total.iter().any(|&v| v > 0.0) {
-                Whitening::fit(&total, full, n_total - 1.0, params.shrinkage)
+            let g = g.insert_axis(ndarray::Axis(0));
+            let u = deviations(&g, &|_| 0);
+            let w = if n_total > 1.0 && (m2sum.iter().any(|&v| v > 0.0) || u.iter().any(|&v| v != 0.0)) {
+                Whitening::fit(&m2sum, &u, n_total - 1.0, params.shrinkage, full)
             } else {
                 Whitening::Diagonal(vec![1.0; d])
             };
             let zm = w.apply(&means);
-            let zg = w.apply(&garr.insert_axis(ndarray::Axis(0))).row(0).to_vec();
+            let zg = w.apply(&g).row(0).to_vec();
             (w, zm, zg)
         });
         Some(Self {
@@ -322,6 +378,7 @@ impl NoveltyModel {
             dim: d,
             classes,
             counts,
+            origins,
             means,
             class_means,
             white,
@@ -353,33 +410,46 @@ impl NoveltyModel {
         }
     }
 
-    /// Cluster `c` of class `j`'s mean as a point.
-    fn cluster_point(&self, j: usize, c: usize) -> Point {
-        let r = self.classes[j].clusters.start + c;
+    /// The count-weighted mean of clusters `cs` (positions) of class `j`, as a point.
+    fn group_point(&self, j: usize, cs: &[usize]) -> Point {
+        let start = self.classes[j].clusters.start;
+        let total: f64 = cs.iter().map(|&c| self.counts[start + c]).sum();
+        let mix = |m: &Array2<f64>| -> Vec<f64> {
+            let mut v = vec![0.0; m.ncols()];
+            for &c in cs {
+                let w = self.counts[start + c] / total;
+                v.iter_mut().zip(m.row(start + c)).for_each(|(a, b)| *a += w * b);
+            }
+            v
+        };
         Point {
-            raw: self.means.row(r).to_vec(),
-            white: self.white.as_ref().map(|(_, zm, _)| zm.row(r).to_vec()),
-            background: self.background.as_ref().map(|(_, zm, _)| zm.row(r).to_vec()),
+            raw: mix(&self.means),
+            white: self.white.as_ref().map(|(_, zm, _)| mix(zm)),
+            background: self.background.as_ref().map(|(_, zm, _)| mix(zm)),
         }
     }
 
     /// Mahalanobis score of `z` (whitened) to class `j` with `ex` applied; None if `j` is gone.
     fn class_md(&self, z: &[f64], j: usize, ex: Exclude) -> Option<f64> {
-        let (_, zm, zc) = self.white.as_ref()?;
+        let (w, zm, zc) = self.white.as_ref()?;
         let d = self.dim as f64;
         match ex {
             Exclude::Class(e) if e == j => None,
-            Exclude::Cluster(e, c) if e == j => {
-                let r = self.classes[j].clusters.start + c;
-                let (n, nc) = (self.classes[j].n, self.counts[r]);
-                if n - nc <= 0.0 {
+            Exclude::Clusters(e, cs) if e == j => {
+                let start = self.classes[j].clusters.start;
+                let n = self.classes[j].n;
+                let out: f64 = cs.iter().map(|&c| self.counts[start + c]).sum();
+                if n - out <= 0.0 {
                     return None;
                 }
-                let (zj, zr) = (zc.row(j), zm.row(r));
-                let moved = zj.iter().zip(zr).map(|(m, x)| (n * m - nc * x) / (n - nc));
-                Some(sq_dist(z.iter().copied(), moved) / d)
+                let mut moved: Vec<f64> = zc.row(j).iter().map(|m| n * m).collect();
+                for &c in cs {
+                    let nc = self.counts[start + c];
+                    moved.iter_mut().zip(zm.row(start + c)).for_each(|(a, x)| *a -= nc * x);
+                }
+                Some(w.dist2(z, moved.into_iter().map(|a| a / (n - out))) / d)
             }
-            _ => Some(sq_dist(z.iter().copied(), zc.row(j).iter().copied()) / d),
+            _ => Some(w.dist2(z, zc.row(j).iter().copied()) / d),
         }
     }
 
@@ -388,7 +458,7 @@ impl NoveltyModel {
         match ex {
             Exclude::Nothing => false,
             Exclude::Class(e) => e == j,
-            Exclude::Cluster(e, k) => e == j && k == c,
+            Exclude::Clusters(e, cs) => e == j && cs.contains(&c),
         }
     }
 
@@ -403,8 +473,8 @@ impl NoveltyModel {
             }
             Score::RelativeMahalanobis => {
                 let z = p.white.as_ref()?;
-                let (_, _, zg) = self.background.as_ref()?;
-                let b = sq_dist(p.background.as_ref()?.iter().copied(), zg.iter().copied()) / d;
+                let (w, _, zg) = self.background.as_ref()?;
+                let b = w.dist2(p.background.as_ref()?, zg.iter().copied()) / d;
                 classes
                     .filter_map(|j| self.class_md(z, j, ex))
                     .reduce(f64::min)
@@ -441,20 +511,41 @@ impl NoveltyModel {
         }
     }
 
-    /// Scores of the learner's own clusters that it can judge: each cluster of a class with at
-    /// least two clusters, scored with that cluster left out (`known`), and each cluster of every
-    /// class scored with its whole class left out (`unseen`, needs two classes). At most
-    /// `max_per_class` clusters of each class are used (evenly spaced), to bound the cost.
-    pub fn references(&self, max_per_class: usize) -> References {
+    /// The reference units of class `j`: groups of cluster positions. With
+    /// [`Reference::Instances`], the clusters sharing an origin form one group (in order of
+    /// origin) and untagged clusters are groups of one; with [`Reference::Clusters`], every
+    /// cluster is a group. At most `max` groups, evenly spaced.
+    fn units(&self, j: usize, by: Reference, max: usize) -> Vec<Vec<usize>> {
+        let n = self.n_clusters(j);
+        let start = self.classes[j].clusters.start;
+        let mut groups: Vec<(Option<u64>, Vec<usize>)> = Vec::new();
+        for c in 0..n {
+            match (by, self.origins[start + c]) {
+                (Reference::Instances, Some(o)) => match groups.iter_mut().find(|g| g.0 == Some(o)) {
+                    Some(g) => g.1.push(c),
+                    None => groups.push((Some(o), vec![c])),
+                },
+                _ => groups.push((None, vec![c])),
+            }
+        }
+        let step = groups.len().div_ceil(max.max(1)).max(1);
+        groups.into_iter().step_by(step).map(|g| g.1).collect()
+    }
+
+    /// Scores of the learner's own memory that calibrate a gate without pool labels. `known`:
+    /// each unit (see [`Reference`]) of a class with at least two units, scored with that unit
+    /// left out. `unseen`: each unit scored with its whole class left out (needs two classes).
+    /// At most `max_per_class` units of each class are used (evenly spaced), to bound the cost.
+    pub fn references(&self, by: Reference, max_per_class: usize) -> References {
         let mut known = Vec::new();
         let mut unseen = Vec::new();
         for j in 0..self.classes.len() {
-            let n = self.n_clusters(j);
-            let step = n.div_ceil(max_per_class.max(1)).max(1);
-            for c in (0..n).step_by(step) {
-                let p = self.cluster_point(j, c);
-                if n >= 2 {
-                    known.extend(self.score(&p, Exclude::Cluster(j, c)));
+            let units = self.units(j, by, usize::MAX);
+            let step = units.len().div_ceil(max_per_class.max(1)).max(1);
+            for g in units.iter().step_by(step) {
+                let p = self.group_point(j, g);
+                if units.len() >= 2 {
+                    known.extend(self.score(&p, Exclude::Clusters(j, g)));
                 }
                 if self.classes.len() >= 2 {
                     unseen.extend(self.score(&p, Exclude::Class(j)));

@@ -9,7 +9,7 @@ use ndarray::Axis;
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
-use crate::{NoveltyModel, NoveltyParams, References};
+use crate::{NoveltyModel, NoveltyParams, Reference, References};
 
 /// How the gate's threshold is set from the learner's own clusters (never from pool labels).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -20,6 +20,10 @@ pub enum GateRule {
     /// Halfway between the `quantile` of the known-class references and the median of the
     /// unseen-class references (each cluster scored with its whole class left out).
     Midpoint,
+    /// The equal-error point of the two reference sets: the threshold at which the share of
+    /// known-class references above it equals the share of unseen-class references below it.
+    /// Needs no quantile.
+    EqualError,
 }
 
 /// Parameters of the gate.
@@ -30,6 +34,8 @@ pub struct GateParams {
     pub rule: GateRule,
     /// The quantile of the known-class references.
     pub quantile: f64,
+    /// What the references are: past instances (default) or single clusters.
+    pub reference: Reference,
     /// Reference clusters used per class at most (evenly spaced), bounding the cost.
     pub max_references: usize,
 }
@@ -39,6 +45,7 @@ impl Default for GateParams {
         Self {
             rule: GateRule::KnownQuantile,
             quantile: 0.9,
+            reference: Reference::Instances,
             max_references: 64,
         }
     }
@@ -62,10 +69,12 @@ impl GateParams {
     /// The threshold for these references; `None` when they cannot set one (then the gate is
     /// open: the learner knows too little to tell a new mode of a known class from a new class).
     pub fn threshold(&self, r: &References) -> Option<f64> {
-        let known = quantile(&r.known, self.quantile)?;
         match self.rule {
-            GateRule::KnownQuantile => Some(known),
-            GateRule::Midpoint => Some(0.5 * (known + quantile(&r.unseen, 0.5)?)),
+            GateRule::KnownQuantile => quantile(&r.known, self.quantile),
+            GateRule::Midpoint => {
+                Some(0.5 * (quantile(&r.known, self.quantile)? + quantile(&r.unseen, 0.5)?))
+            }
+            GateRule::EqualError => equal_error(&r.known, &r.unseen),
         }
     }
 }
@@ -80,6 +89,26 @@ pub fn quantile(v: &[f64], q: f64) -> Option<f64> {
     let pos = q.clamp(0.0, 1.0) * (s.len() - 1) as f64;
     let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
     Some(s[lo] + (s[hi] - s[lo]) * (pos - lo as f64))
+}
+
+/// The threshold `t` among the reference values that best balances the share of `known` above
+/// `t` against the share of `unseen` at or below it; `None` unless both are non-empty.
+pub fn equal_error(known: &[f64], unseen: &[f64]) -> Option<f64> {
+    let finite = |v: &[f64]| -> Vec<f64> {
+        let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+        s.sort_by(f64::total_cmp);
+        s
+    };
+    let (k, u) = (finite(known), finite(unseen));
+    if k.is_empty() || u.is_empty() {
+        return None;
+    }
+    let share = |s: &[f64], t: f64| s.partition_point(|&x| x <= t) as f64 / s.len() as f64;
+    k.iter()
+        .chain(&u)
+        .map(|&t| (t, ((1.0 - share(&k, t)) - share(&u, t)).abs()))
+        .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.total_cmp(&b.0)))
+        .map(|(t, _)| t)
 }
 
 /// Each candidate's novelty: the score of the mean of its images' features.
@@ -191,7 +220,8 @@ impl QueryStrategy for Hybrid {
         };
         let scores = candidate_scores(&model, candidates);
         let order = top_k(&scores, candidates.len());
-        let first = match self.gate.threshold(&model.references(self.gate.max_references)) {
+        let refs = model.references(self.gate.reference, self.gate.max_references);
+        let first = match self.gate.threshold(&refs) {
             Some(t) => order.into_iter().filter(|&i| scores[i] > t).collect(),
             None => order.into_iter().take(1).collect(),
         };

@@ -411,8 +411,8 @@ impl Registry {
     }
 
     /// The strategy named by `section.params[key]` (a table with a `kind`), or `default` when
-    /// the key is absent; returns the section without that key.
-    fn inner_query(
+    /// the key is absent; returns it with the section less that key. Errors name the key.
+    pub fn inner_query(
         &self,
         section: &Component,
         key: &str,
