@@ -117,6 +117,10 @@ fn eval(
     };
     let res = curio_eval::evaluate(&cfg, &prep, out, &registry(), &opts)?;
     println!("\n{}", curio_eval::report::table(&res));
+    let paired = curio_eval::report::paired_table(&res);
+    if !paired.is_empty() {
+        println!("Paired differences (seed by seed, 95% paired-t CI):\n\n{paired}");
+    }
     for f in [
         "report.md",
         "results.json",
