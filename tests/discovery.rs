@@ -57,12 +57,21 @@ fn oracles_hybrid_and_paired_statistics_on_real_data() {
         let mut learned = 0;
         for i in &run.increments {
             // Classes learned grow by exactly the new-class picks (one pick per increment).
-            assert_eq!(i.classes_learned, learned + i.novel_asked, "{} {i:?}", run.strategy);
+            assert_eq!(
+                i.classes_learned,
+                learned + i.novel_asked,
+                "{} {i:?}",
+                run.strategy
+            );
             assert!(i.novel_asked <= 1 && (i.novel_asked == 0 || i.novel_offered));
             learned = i.classes_learned;
             if oracle {
                 // A perfect novelty detector: a new class whenever one is shown.
-                assert_eq!(i.novel_asked, i.novel_offered as usize, "{} {i:?}", run.strategy);
+                assert_eq!(
+                    i.novel_asked, i.novel_offered as usize,
+                    "{} {i:?}",
+                    run.strategy
+                );
                 assert_eq!(i.gate, Some(i.novel_offered));
             }
             match run.strategy.as_str() {
@@ -84,15 +93,27 @@ fn oracles_hybrid_and_paired_statistics_on_real_data() {
             .sum::<usize>()
     };
     let total = |name: &str| (0..3).map(|seed| area(name, seed)).sum::<usize>();
-    assert!(total("oracle-gate") > total("margin"), "{} vs {}", total("oracle-gate"), total("margin"));
+    assert!(
+        total("oracle-gate") > total("margin"),
+        "{} vs {}",
+        total("oracle-gate"),
+        total("margin")
+    );
     let s = |name: &str| res.summaries.iter().find(|s| s.strategy == name).unwrap();
     assert!(s("oracle-gate").diagnostic && !s("hybrid").diagnostic);
     assert_eq!(s("oracle-gate").discovery.gate_precision, Some(1.0));
     assert_eq!(s("oracle-gate").discovery.gate_recall, Some(1.0));
     let h = &s("hybrid").discovery;
-    assert!(h.gate_fired > 0 && h.gate_precision.is_some() && h.gate_recall.is_some(), "{h:?}");
+    assert!(
+        h.gate_fired > 0 && h.gate_precision.is_some() && h.gate_recall.is_some(),
+        "{h:?}"
+    );
     // Paired comparisons: one per strategy but the baseline, equal to the per-seed differences.
-    let names: Vec<&str> = res.comparisons.iter().map(|c| c.strategy.as_str()).collect();
+    let names: Vec<&str> = res
+        .comparisons
+        .iter()
+        .map(|c| c.strategy.as_str())
+        .collect();
     assert_eq!(names, ["oracle-gate", "oracle-novel", "hybrid"]);
     for c in &res.comparisons {
         assert_eq!((c.baseline.as_str(), c.aia.pairs), ("margin", 3));
@@ -103,7 +124,9 @@ fn oracles_hybrid_and_paired_statistics_on_real_data() {
                 .unwrap()
                 .average_incremental_accuracy
         };
-        let d: Vec<f64> = (0..3).map(|seed| aia(&c.strategy, seed) - aia("margin", seed)).collect();
+        let d: Vec<f64> = (0..3)
+            .map(|seed| aia(&c.strategy, seed) - aia("margin", seed))
+            .collect();
         let mean = d.iter().sum::<f64>() / 3.0;
         let sd = (d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 2.0).sqrt();
         let half = 4.302_652_7 * sd / 3f64.sqrt(); // t(0.975, 2)
@@ -114,12 +137,21 @@ fn oracles_hybrid_and_paired_statistics_on_real_data() {
     }
     let report = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
     assert!(report.contains("oracle-gate (diagnostic)"), "{report}");
-    assert!(report.contains("Paired differences against `margin`"), "{report}");
+    assert!(
+        report.contains("Paired differences against `margin`"),
+        "{report}"
+    );
     let csv = std::fs::read_to_string(dir.path().join("results.csv")).unwrap();
     assert!(csv.starts_with("strategy,diagnostic,seed,increment"));
     // A baseline that names no strategy is refused before anything runs.
-    let e = EvalConfig::parse(&CONFIG.replace("baseline = \"margin\"", "baseline = \"margn\""), "d.toml".as_ref())
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("d.toml") && e.contains("margn") && e.contains("\"hybrid\""), "{e}");
+    let e = EvalConfig::parse(
+        &CONFIG.replace("baseline = \"margin\"", "baseline = \"margn\""),
+        "d.toml".as_ref(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("d.toml") && e.contains("margn") && e.contains("\"hybrid\""),
+        "{e}"
+    );
 }

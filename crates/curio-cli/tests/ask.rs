@@ -32,7 +32,10 @@ fn features(dir: &Path) -> Option<PathBuf> {
     let mnist = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/mnist");
     if !mnist.is_dir() {
         if std::env::var_os("CURIO_SKIP_MISSING_DATA").is_some() {
-            eprintln!("skipped: {} is absent (CURIO_SKIP_MISSING_DATA is set)", mnist.display());
+            eprintln!(
+                "skipped: {} is absent (CURIO_SKIP_MISSING_DATA is set)",
+                mnist.display()
+            );
             return None;
         }
         panic!(

@@ -150,7 +150,10 @@ impl<'a> Candidate<'a> {
 
     /// The same candidate with its label hidden.
     pub fn unlabeled(self) -> Self {
-        Self { label: None, ..self }
+        Self {
+            label: None,
+            ..self
+        }
     }
 }
 

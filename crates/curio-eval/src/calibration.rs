@@ -22,4 +22,3 @@ pub fn calibrate(cfg: &mut EvalConfig, prep: &Prepared) -> Result<Option<(f64, f
         .insert("threshold".into(), toml::Value::Float(d));
     Ok(Some((d, r)))
 }
-

@@ -141,7 +141,10 @@ where
         .max()
         .unwrap_or(1)
         .max(2);
-    let bound = |p: &crate::PairedDifference| p.ci95.map_or(p.mean.abs(), |[lo, hi]| lo.abs().max(hi.abs()));
+    let bound = |p: &crate::PairedDifference| {
+        p.ci95
+            .map_or(p.mean.abs(), |[lo, hi]| lo.abs().max(hi.abs()))
+    };
     let ymax = r
         .comparisons
         .iter()
@@ -151,7 +154,10 @@ where
         * 1.05;
     let baseline = &r.comparisons[0].baseline;
     let mut chart = ChartBuilder::on(area)
-        .caption(format!("Accuracy minus {baseline} (paired, 95% CI)"), ("sans-serif", 20))
+        .caption(
+            format!("Accuracy minus {baseline} (paired, 95% CI)"),
+            ("sans-serif", 20),
+        )
         .margin(12)
         .x_label_area_size(36)
         .y_label_area_size(56)
@@ -162,7 +168,10 @@ where
         .y_desc("accuracy difference")
         .label_style(("sans-serif", 13))
         .draw()?;
-    chart.draw_series(LineSeries::new([(1.0, 0.0), (n as f64, 0.0)], BLACK.stroke_width(1)))?;
+    chart.draw_series(LineSeries::new(
+        [(1.0, 0.0), (n as f64, 0.0)],
+        BLACK.stroke_width(1),
+    ))?;
     for c in &r.comparisons {
         let k = r
             .summaries
@@ -238,18 +247,10 @@ pub fn figure3(r: &Results, stem: &Path) -> Result<(), EvalError> {
         message: e.to_string(),
     };
     let tmp_png = stem.with_extension("tmp.png");
-    draw(
-        BitMapBackend::new(&tmp_png, size(r)).into_drawing_area(),
-        r,
-    )
-    .map_err(|e| err(&png, e))?;
+    draw(BitMapBackend::new(&tmp_png, size(r)).into_drawing_area(), r).map_err(|e| err(&png, e))?;
     std::fs::rename(&tmp_png, &png).map_err(|e| err(&png, Box::new(e)))?;
     let tmp_svg = stem.with_extension("tmp.svg");
-    draw(
-        SVGBackend::new(&tmp_svg, size(r)).into_drawing_area(),
-        r,
-    )
-    .map_err(|e| err(&svg, e))?;
+    draw(SVGBackend::new(&tmp_svg, size(r)).into_drawing_area(), r).map_err(|e| err(&svg, e))?;
     std::fs::rename(&tmp_svg, &svg).map_err(|e| err(&svg, Box::new(e)))?;
     Ok(())
 }

@@ -130,4 +130,3 @@ pub fn prepare(
     let (file, path) = curio_features::cached(&ex.job(), cache, &opts)?;
     Ok(Prepared::from_features(&file, Some(path)))
 }
-

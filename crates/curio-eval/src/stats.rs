@@ -186,7 +186,7 @@ mod tests {
         assert_eq!(c.len(), 1);
         assert_eq!(c[0].aia.pairs, 2);
         assert!((c[0].aia.mean - 0.02).abs() < 1e-12); // (0.01 + 0.03) / 2
-        // Seed 1 never learned all: 21 - 10 = 11; seed 2: 8 - 12 = -4.
+                                                       // Seed 1 never learned all: 21 - 10 = 11; seed 2: 8 - 12 = -4.
         assert!((c[0].all_classes.mean - 3.5).abs() < 1e-12);
     }
 }

@@ -138,4 +138,3 @@ pub fn summarise(
         })
         .collect()
 }
-

@@ -273,9 +273,16 @@ mod tests {
         // Each cluster is tagged with the increment whose instance created it; the third
         // increment merged into increment 1's cluster and created none.
         let origin = |l: &Learner, c: usize| -> Vec<Option<u64>> {
-            l.memory().classes[c].clusters.iter().map(|k| k.origin).collect()
+            l.memory().classes[c]
+                .clusters
+                .iter()
+                .map(|k| k.origin)
+                .collect()
         };
-        assert_eq!((origin(&l, 0), origin(&l, 1)), (vec![Some(1)], vec![Some(2)]));
+        assert_eq!(
+            (origin(&l, 0), origin(&l, 1)),
+            (vec![Some(1)], vec![Some(2)])
+        );
         l.learn(ndarray::array![[9.0f32, 0.0]].view(), 7, &mut rng)
             .unwrap();
         assert_eq!(origin(&l, 0), vec![Some(1), Some(4)]);

@@ -28,7 +28,9 @@ pub use strategy::{
 #[cfg(test)]
 mod tests {
     use super::*;
-    use curio_core::{Candidate, Checked, ClassClusters, Cluster, ClusterMemory, LearnerView, QueryStrategy};
+    use curio_core::{
+        Candidate, Checked, ClassClusters, Cluster, ClusterMemory, LearnerView, QueryStrategy,
+    };
     use curio_query::{Uncertainty, UncertaintyKind};
     use ndarray::{Array2, ArrayView2};
     use rand::{Rng, SeedableRng};
@@ -49,7 +51,13 @@ mod tests {
                 .map(|c| {
                     let n = c.represented() as f64;
                     (0..self.0.dim)
-                        .map(|k| c.clusters.iter().map(|cl| cl.count as f64 * cl.mean[k]).sum::<f64>() / n)
+                        .map(|k| {
+                            c.clusters
+                                .iter()
+                                .map(|cl| cl.count as f64 * cl.mean[k])
+                                .sum::<f64>()
+                                / n
+                        })
                         .collect()
                 })
                 .collect();
@@ -57,7 +65,12 @@ mod tests {
             for (i, row) in x.rows().into_iter().enumerate() {
                 let logits: Vec<f64> = means
                     .iter()
-                    .map(|m| -row.iter().zip(m).map(|(&a, b)| (a as f64 - b).powi(2)).sum::<f64>())
+                    .map(|m| {
+                        -row.iter()
+                            .zip(m)
+                            .map(|(&a, b)| (a as f64 - b).powi(2))
+                            .sum::<f64>()
+                    })
                     .collect();
                 let mx = logits.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
                 let z: f64 = logits.iter().map(|l| (l - mx).exp()).sum();
@@ -97,7 +110,14 @@ mod tests {
 
     /// Two well separated classes (x near 0 and 4) of three modes each.
     fn memory(rng: &mut ChaCha8Rng, dim: usize) -> ClusterMemory {
-        memory_at(rng, dim, &[&[(0.0, 0.0), (0.0, 0.8), (0.0, 1.6)], &[(4.0, 0.0), (4.0, 0.8), (4.0, 1.6)]])
+        memory_at(
+            rng,
+            dim,
+            &[
+                &[(0.0, 0.0), (0.0, 0.8), (0.0, 1.6)],
+                &[(4.0, 0.0), (4.0, 0.8), (4.0, 1.6)],
+            ],
+        )
     }
 
     /// Every vector sits `BASE` out along the last axis, so unit-length scaling is well defined
@@ -114,12 +134,24 @@ mod tests {
 
     fn all_scores() -> Vec<NoveltyParams> {
         let mut v = Vec::new();
-        for score in [Score::Mahalanobis, Score::RelativeMahalanobis, Score::NormalizedDistance, Score::KNearest] {
+        for score in [
+            Score::Mahalanobis,
+            Score::RelativeMahalanobis,
+            Score::NormalizedDistance,
+            Score::KNearest,
+        ] {
             for covariance in [Covariance::Diagonal, Covariance::Full] {
-                if covariance == Covariance::Full && !matches!(score, Score::Mahalanobis | Score::RelativeMahalanobis) {
+                if covariance == Covariance::Full
+                    && !matches!(score, Score::Mahalanobis | Score::RelativeMahalanobis)
+                {
                     continue;
                 }
-                v.push(NoveltyParams { score, covariance, normalize: false, ..Default::default() });
+                v.push(NoveltyParams {
+                    score,
+                    covariance,
+                    normalize: false,
+                    ..Default::default()
+                });
             }
         }
         v.push(NoveltyParams::default());
@@ -133,7 +165,11 @@ mod tests {
         let near0 = instance(&mut rng, &[0.1, 0.8, 0.0, 0.0, 0.0, 0.0]);
         let near1 = instance(&mut rng, &[4.0, 1.6, 0.0, 0.0, 0.0, 0.0]);
         let far = instance(&mut rng, &[2.0, 0.0, 9.0, -6.0, 0.0, 0.0]);
-        let cands = [Candidate::new(0, near0.view()), Candidate::new(1, far.view()), Candidate::new(2, near1.view())];
+        let cands = [
+            Candidate::new(0, near0.view()),
+            Candidate::new(1, far.view()),
+            Candidate::new(2, near1.view()),
+        ];
         for p in all_scores() {
             let model = NoveltyModel::fit(view.memory(), &p).unwrap();
             let s = candidate_scores(&model, &cands);
@@ -145,10 +181,18 @@ mod tests {
             let refs = model.references(Reference::Clusters, 64);
             assert_eq!(refs.known.len(), 6, "{p:?}");
             assert_eq!(refs.unseen.len(), 6, "{p:?}");
-            let t = GateParams { quantile: 1.0, ..Default::default() }.threshold(&refs).unwrap();
+            let t = GateParams {
+                quantile: 1.0,
+                ..Default::default()
+            }
+            .threshold(&refs)
+            .unwrap();
             assert!(s[1] > t && s[0] <= t && s[2] <= t, "{p:?}: {s:?} vs {t}");
             // A class left out scores as more novel than a mode left out, on median.
-            assert!(quantile(&refs.unseen, 0.5) > quantile(&refs.known, 0.5), "{p:?}: {refs:?}");
+            assert!(
+                quantile(&refs.unseen, 0.5) > quantile(&refs.known, 0.5),
+                "{p:?}: {refs:?}"
+            );
         }
         // Instances: tag the clusters as if modes 0-1 came from one increment and mode 2 from
         // another; each class then has two reference units, scored by their weighted means.
@@ -173,12 +217,20 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         // Two classes that meet: modes at x = 0, 1.5, 3 and x = 2, 3.5, 5 (class means 1.5 and
         // 3.5). A candidate at x = 2.5 lies inside both classes' spread, on the boundary.
-        let view = View(memory_at(&mut rng, 4, &[&[(0.0, 0.0), (1.5, 0.0), (3.0, 0.0)], &[(2.0, 0.0), (3.5, 0.0), (5.0, 0.0)]]));
+        let view = View(memory_at(
+            &mut rng,
+            4,
+            &[
+                &[(0.0, 0.0), (1.5, 0.0), (3.0, 0.0)],
+                &[(2.0, 0.0), (3.5, 0.0), (5.0, 0.0)],
+            ],
+        ));
         let inside0 = instance(&mut rng, &[0.0, 0.0, 0.0, 0.0]);
         let boundary = instance(&mut rng, &[2.5, 0.0, 0.0, 0.0]);
         let inside1 = instance(&mut rng, &[5.0, 0.0, 0.0, 0.0]);
         let far = instance(&mut rng, &[2.5, 0.0, 12.0, 0.0]);
-        let margin = || Box::new(Uncertainty::new(UncertaintyKind::Margin)) as Box<dyn QueryStrategy>;
+        let margin =
+            || Box::new(Uncertainty::new(UncertaintyKind::Margin)) as Box<dyn QueryStrategy>;
         let hybrid = HybridParams::default().build(margin()).unwrap();
         assert_eq!(hybrid.name(), "hybrid(margin)");
         assert!(!hybrid.reads_labels());
@@ -189,11 +241,19 @@ mod tests {
             Candidate::new(2, boundary.view()),
         ];
         let sel = hybrid.select(&view, &known, 1, &mut rng).unwrap();
-        assert_eq!((sel.chosen.clone(), sel.gate), (vec![2], Some(false)), "{sel:?}");
+        assert_eq!(
+            (sel.chosen.clone(), sel.gate),
+            (vec![2], Some(false)),
+            "{sel:?}"
+        );
         // A far candidate among them: the gate fires and it is asked about.
         let mixed = [known[0], known[1], Candidate::new(3, far.view()), known[2]];
         let sel = hybrid.select(&view, &mixed, 1, &mut rng).unwrap();
-        assert_eq!((sel.chosen.clone(), sel.gate), (vec![2], Some(true)), "{sel:?}");
+        assert_eq!(
+            (sel.chosen.clone(), sel.gate),
+            (vec![2], Some(true)),
+            "{sel:?}"
+        );
         // k = 2: the novel one first, then margin's boundary pick.
         let sel = hybrid.select(&view, &mixed, 2, &mut rng).unwrap();
         assert_eq!(sel.chosen, vec![2, 3]);
@@ -207,15 +267,36 @@ mod tests {
         use linfa_linalg::cholesky::SolveCInplace;
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         // 6 clusters in 8 dimensions: fewer clusters than dimensions, so the low-rank path runs.
-        let mem = memory_at(&mut rng, 8, &[&[(0.0, 0.0), (1.0, 0.5), (0.5, 2.0)], &[(4.0, 0.0), (3.0, 1.0), (5.0, 1.5)]]);
-        let p = NoveltyParams { covariance: Covariance::Full, normalize: false, shrinkage: 0.2, ..Default::default() };
+        let mem = memory_at(
+            &mut rng,
+            8,
+            &[
+                &[(0.0, 0.0), (1.0, 0.5), (0.5, 2.0)],
+                &[(4.0, 0.0), (3.0, 1.0), (5.0, 1.5)],
+            ],
+        );
+        let p = NoveltyParams {
+            covariance: Covariance::Full,
+            normalize: false,
+            shrinkage: 0.2,
+            ..Default::default()
+        };
         let m = NoveltyModel::fit(&mem, &p).unwrap();
         // The dense covariance: (1 - a) S / (N - K) + a tr(S) / ((N - K) d) I.
         let d = 8;
         let (mut s, mut means) = (Array2::<f64>::zeros((d, d)), Vec::new());
         for class in &mem.classes {
             let n: f64 = class.represented() as f64;
-            let mu: Vec<f64> = (0..d).map(|k| class.clusters.iter().map(|c| c.count as f64 * c.mean[k]).sum::<f64>() / n).collect();
+            let mu: Vec<f64> = (0..d)
+                .map(|k| {
+                    class
+                        .clusters
+                        .iter()
+                        .map(|c| c.count as f64 * c.mean[k])
+                        .sum::<f64>()
+                        / n
+                })
+                .collect();
             for c in &class.clusters {
                 for a in 0..d {
                     s[[a, a]] += c.m2[a];
@@ -251,8 +332,18 @@ mod tests {
         // One class, two clusters in 2-D: class mean, pooled variance and distance by hand.
         let a = Cluster::from_stats(4, vec![0.0, 0.0], &[1.0, 4.0]);
         let b = Cluster::from_stats(2, vec![3.0, 0.0], &[1.0, 2.0]);
-        let mem = ClusterMemory { dim: 2, classes: vec![ClassClusters { label: 0, clusters: vec![a, b] }] };
-        let p = NoveltyParams { normalize: false, shrinkage: 0.0, ..Default::default() };
+        let mem = ClusterMemory {
+            dim: 2,
+            classes: vec![ClassClusters {
+                label: 0,
+                clusters: vec![a, b],
+            }],
+        };
+        let p = NoveltyParams {
+            normalize: false,
+            shrinkage: 0.0,
+            ..Default::default()
+        };
         let m = NoveltyModel::fit(&mem, &p).unwrap();
         // mean = (4*0 + 2*3)/6 = 1; scatter x = 3*1 + 1*1 + 4*1 + 2*4 = 16, y = 3*4 + 1*2 = 14; dof 5.
         let (vx, vy) = (16.0 / 5.0, 14.0 / 5.0);
@@ -260,17 +351,32 @@ mod tests {
         let got = m.score(&m.point(&[2.0, 1.0]), Exclude::Nothing).unwrap();
         assert!((got - want).abs() < 1e-12, "{got} vs {want}");
         // Leaving cluster b out moves the class mean to a's: (3-0)^2/vx / 2.
-        let b_out = m.score(&m.point(&[3.0, 0.0]), Exclude::Clusters(0, &[1])).unwrap();
+        let b_out = m
+            .score(&m.point(&[3.0, 0.0]), Exclude::Clusters(0, &[1]))
+            .unwrap();
         assert!((b_out - 9.0 / vx / 2.0).abs() < 1e-12);
         assert_eq!(m.score(&m.point(&[0.0, 0.0]), Exclude::Class(0)), None);
-        let bad = NoveltyParams { covariance: Covariance::Full, shrinkage: 0.0, ..Default::default() };
+        let bad = NoveltyParams {
+            covariance: Covariance::Full,
+            shrinkage: 0.0,
+            ..Default::default()
+        };
         let e = bad.check().unwrap_err().to_string();
         assert!(e.contains("shrinkage"), "{e}");
         // Equal error: known {1, 2, 3, 10}, unseen {4, 5, 6, 0.5}: at t = 3 one known of four is
         // above and one unseen of four is at or below.
-        assert_eq!(equal_error(&[1.0, 2.0, 3.0, 10.0], &[4.0, 5.0, 6.0, 0.5]), Some(3.0));
+        assert_eq!(
+            equal_error(&[1.0, 2.0, 3.0, 10.0], &[4.0, 5.0, 6.0, 0.5]),
+            Some(3.0)
+        );
         assert_eq!(equal_error(&[1.0], &[]), None);
-        let e = GateParams { quantile: 1.5, ..Default::default() }.check().unwrap_err().to_string();
+        let e = GateParams {
+            quantile: 1.5,
+            ..Default::default()
+        }
+        .check()
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("gate.quantile") && e.contains("1.5"), "{e}");
     }
 }

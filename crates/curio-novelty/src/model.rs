@@ -122,7 +122,9 @@ impl Whitening {
     fn fit(m2: &[f64], u: &Array2<f64>, dof: f64, shrinkage: f64, full: bool) -> Self {
         let d = m2.len();
         let dof = dof.max(1.0);
-        let between: Vec<f64> = (0..d).map(|k| u.column(k).iter().map(|v| v * v).sum()).collect();
+        let between: Vec<f64> = (0..d)
+            .map(|k| u.column(k).iter().map(|v| v * v).sum())
+            .collect();
         let trace: f64 = m2.iter().zip(&between).map(|(a, b)| a + b).sum();
         let target = shrinkage * (trace / dof / d as f64).max(1e-12);
         let c = (1.0 - shrinkage) / dof;
@@ -318,7 +320,11 @@ impl NoveltyModel {
             }
             cs.radius = if cs.n > 1.0 { (s / cs.n).sqrt() } else { 0.0 };
         }
-        let mut radii: Vec<f64> = classes.iter().map(|c| c.radius).filter(|&r| r > 0.0).collect();
+        let mut radii: Vec<f64> = classes
+            .iter()
+            .map(|c| c.radius)
+            .filter(|&r| r > 0.0)
+            .collect();
         radii.sort_by(f64::total_cmp);
         let pooled = radii.get(radii.len() / 2).copied().unwrap_or(1.0);
         for cs in &mut classes {
@@ -328,14 +334,19 @@ impl NoveltyModel {
         }
         let n_total: f64 = counts.iter().sum();
         let k_classes = classes.len() as f64;
-        let mahalanobis = matches!(params.score, Score::Mahalanobis | Score::RelativeMahalanobis);
+        let mahalanobis = matches!(
+            params.score,
+            Score::Mahalanobis | Score::RelativeMahalanobis
+        );
         let m2sum: Vec<f64> = (0..d).map(|k| m2.column(k).sum()).collect();
         // Rows sqrt(n_c) (μ_c − centre of c): the between-cluster part of a scatter.
         let deviations = |centres: &Array2<f64>, at: &dyn Fn(usize) -> usize| {
             let mut u = means.clone();
             for (r, mut row) in u.rows_mut().into_iter().enumerate() {
                 let w = counts[r].sqrt();
-                row.iter_mut().zip(centres.row(at(r))).for_each(|(v, m)| *v = w * (*v - m));
+                row.iter_mut()
+                    .zip(centres.row(at(r)))
+                    .for_each(|(v, m)| *v = w * (*v - m));
             }
             u
         };
@@ -364,7 +375,9 @@ impl NoveltyModel {
             }
             let g = g.insert_axis(ndarray::Axis(0));
             let u = deviations(&g, &|_| 0);
-            let w = if n_total > 1.0 && (m2sum.iter().any(|&v| v > 0.0) || u.iter().any(|&v| v != 0.0)) {
+            let w = if n_total > 1.0
+                && (m2sum.iter().any(|&v| v > 0.0) || u.iter().any(|&v| v != 0.0))
+            {
                 Whitening::fit(&m2sum, &u, n_total - 1.0, params.shrinkage, full)
             } else {
                 Whitening::Diagonal(vec![1.0; d])
@@ -404,8 +417,14 @@ impl NoveltyModel {
         }
         let row = ndarray::Array2::from_shape_vec((1, self.dim), raw.clone()).expect("dim");
         Point {
-            white: self.white.as_ref().map(|(w, _, _)| w.apply(&row).row(0).to_vec()),
-            background: self.background.as_ref().map(|(w, _, _)| w.apply(&row).row(0).to_vec()),
+            white: self
+                .white
+                .as_ref()
+                .map(|(w, _, _)| w.apply(&row).row(0).to_vec()),
+            background: self
+                .background
+                .as_ref()
+                .map(|(w, _, _)| w.apply(&row).row(0).to_vec()),
             raw,
         }
     }
@@ -418,7 +437,9 @@ impl NoveltyModel {
             let mut v = vec![0.0; m.ncols()];
             for &c in cs {
                 let w = self.counts[start + c] / total;
-                v.iter_mut().zip(m.row(start + c)).for_each(|(a, b)| *a += w * b);
+                v.iter_mut()
+                    .zip(m.row(start + c))
+                    .for_each(|(a, b)| *a += w * b);
             }
             v
         };
@@ -445,7 +466,10 @@ impl NoveltyModel {
                 let mut moved: Vec<f64> = zc.row(j).iter().map(|m| n * m).collect();
                 for &c in cs {
                     let nc = self.counts[start + c];
-                    moved.iter_mut().zip(zm.row(start + c)).for_each(|(a, x)| *a -= nc * x);
+                    moved
+                        .iter_mut()
+                        .zip(zm.row(start + c))
+                        .for_each(|(a, x)| *a -= nc * x);
                 }
                 Some(w.dist2(z, moved.into_iter().map(|a| a / (n - out))) / d)
             }
@@ -469,7 +493,9 @@ impl NoveltyModel {
         match self.params.score {
             Score::Mahalanobis => {
                 let z = p.white.as_ref()?;
-                classes.filter_map(|j| self.class_md(z, j, ex)).reduce(f64::min)
+                classes
+                    .filter_map(|j| self.class_md(z, j, ex))
+                    .reduce(f64::min)
             }
             Score::RelativeMahalanobis => {
                 let z = p.white.as_ref()?;
@@ -487,7 +513,9 @@ impl NoveltyModel {
                         .clone()
                         .enumerate()
                         .filter(|&(c, _)| !Self::excluded(ex, j, c))
-                        .map(|(_, r)| sq_dist(p.raw.iter().copied(), self.means.row(r).iter().copied()))
+                        .map(|(_, r)| {
+                            sq_dist(p.raw.iter().copied(), self.means.row(r).iter().copied())
+                        })
                         .reduce(f64::min)
                         .map(|s| s.sqrt() / cs.radius)
                 })
@@ -497,7 +525,10 @@ impl NoveltyModel {
                 for (j, cs) in self.classes.iter().enumerate() {
                     for (c, r) in cs.clusters.clone().enumerate() {
                         if !Self::excluded(ex, j, c) {
-                            ds.push(sq_dist(p.raw.iter().copied(), self.means.row(r).iter().copied()).sqrt());
+                            ds.push(
+                                sq_dist(p.raw.iter().copied(), self.means.row(r).iter().copied())
+                                    .sqrt(),
+                            );
                         }
                     }
                 }
@@ -521,7 +552,8 @@ impl NoveltyModel {
         let mut groups: Vec<(Option<u64>, Vec<usize>)> = Vec::new();
         for c in 0..n {
             match (by, self.origins[start + c]) {
-                (Reference::Instances, Some(o)) => match groups.iter_mut().find(|g| g.0 == Some(o)) {
+                (Reference::Instances, Some(o)) => match groups.iter_mut().find(|g| g.0 == Some(o))
+                {
                     Some(g) => g.1.push(c),
                     None => groups.push((Some(o), vec![c])),
                 },

@@ -366,21 +366,14 @@ mod tests {
         let x = ndarray::array![[1.0f32]];
         let c = CuriosityParams::default().check().unwrap();
         assert_eq!(
-            c.scores(
-                &view,
-                &[Candidate::new(0, x.view())]
-            )
-            .unwrap(),
+            c.scores(&view, &[Candidate::new(0, x.view())]).unwrap(),
             None
         );
         let mut rng = rand::thread_rng();
         let s = c
             .select(
                 &view,
-                &[
-                    Candidate::new(0, x.view()),
-                    Candidate::new(1, x.view()),
-                ],
+                &[Candidate::new(0, x.view()), Candidate::new(1, x.view())],
                 1,
                 &mut rng,
             )

@@ -158,14 +158,24 @@ mod tests {
         let mid = ndarray::array![[0.7f32, 0.2, 0.1]];
         let cands = |labels: [usize; 3]| {
             vec![
-                Candidate { label: Some(labels[0]), ..Candidate::new(10, sure.view()) },
-                Candidate { label: Some(labels[1]), ..Candidate::new(11, torn.view()) },
-                Candidate { label: Some(labels[2]), ..Candidate::new(12, mid.view()) },
+                Candidate {
+                    label: Some(labels[0]),
+                    ..Candidate::new(10, sure.view())
+                },
+                Candidate {
+                    label: Some(labels[1]),
+                    ..Candidate::new(11, torn.view())
+                },
+                Candidate {
+                    label: Some(labels[2]),
+                    ..Candidate::new(12, mid.view())
+                },
             ]
         };
         let view = learned(&[0, 1]);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-        let margin = || Box::new(Uncertainty::new(UncertaintyKind::Margin)) as Box<dyn QueryStrategy>;
+        let margin =
+            || Box::new(Uncertainty::new(UncertaintyKind::Margin)) as Box<dyn QueryStrategy>;
         let gated = OracleGate::new(margin());
         assert!(gated.reads_labels());
         // Class 7 is unseen: both oracles take candidate 2, whatever margin prefers.
@@ -183,7 +193,13 @@ mod tests {
         assert_eq!(sel.chosen, vec![0, 1]);
         // Without labels the oracle refuses, naming itself.
         let plain = [Candidate::new(3, sure.view())];
-        let e = gated.select(&view, &plain, 1, &mut rng).unwrap_err().to_string();
-        assert!(e.contains("oracle-gate(margin)") && e.contains("labels"), "{e}");
+        let e = gated
+            .select(&view, &plain, 1, &mut rng)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("oracle-gate(margin)") && e.contains("labels"),
+            "{e}"
+        );
     }
 }

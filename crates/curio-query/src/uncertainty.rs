@@ -198,10 +198,7 @@ mod tests {
             classes: vec![ClassClusters::new(0)],
         });
         let x = ndarray::array![[1.0f32]];
-        let c = [
-            Candidate::new(0, x.view()),
-            Candidate::new(1, x.view()),
-        ];
+        let c = [Candidate::new(0, x.view()), Candidate::new(1, x.view())];
         let s = Uncertainty::new(UncertaintyKind::Entropy)
             .select(&v, &c, 1, &mut rand::thread_rng())
             .unwrap();

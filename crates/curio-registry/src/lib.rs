@@ -397,13 +397,21 @@ impl Registry {
         }
         self.queries.build(c).map_err(|e| match e {
             RegistryError::UnknownKind { role, kind, .. } => {
-                let mut known: Vec<&String> =
-                    self.queries.ctors.keys().chain(self.composites.keys()).collect();
+                let mut known: Vec<&String> = self
+                    .queries
+                    .ctors
+                    .keys()
+                    .chain(self.composites.keys())
+                    .collect();
                 known.sort();
                 RegistryError::UnknownKind {
                     role,
                     kind,
-                    known: known.iter().map(|k| k.as_str()).collect::<Vec<_>>().join(", "),
+                    known: known
+                        .iter()
+                        .map(|k| k.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", "),
                 }
             }
             other => other,
@@ -421,11 +429,13 @@ impl Registry {
         let mut rest = section.clone();
         let inner = match rest.params.remove(key) {
             None => Component::kind(default),
-            Some(v) => v.try_into().map_err(|e: toml::de::Error| RegistryError::Params {
-                role: "query strategy",
-                kind: section.kind.clone(),
-                message: format!("{key}: {}", e.message()),
-            })?,
+            Some(v) => v
+                .try_into()
+                .map_err(|e: toml::de::Error| RegistryError::Params {
+                    role: "query strategy",
+                    kind: section.kind.clone(),
+                    message: format!("{key}: {}", e.message()),
+                })?,
         };
         let built = self.query(&inner).map_err(|e| RegistryError::Params {
             role: "query strategy",
@@ -519,8 +529,14 @@ mod tests {
     #[test]
     fn composite_strategies_build_their_inner_strategy() {
         let r = Registry::with_builtins();
-        let name = |c: Component| r.query(&c).map(|q| (q.name().to_string(), q.reads_labels()));
-        assert_eq!(name(Component::kind("hybrid")).unwrap(), ("hybrid(margin)".into(), false));
+        let name = |c: Component| {
+            r.query(&c)
+                .map(|q| (q.name().to_string(), q.reads_labels()))
+        };
+        assert_eq!(
+            name(Component::kind("hybrid")).unwrap(),
+            ("hybrid(margin)".into(), false)
+        );
         let soft = toml::Table::from_iter([("kind".to_string(), toml::Value::from("softmax"))]);
         assert_eq!(
             name(Component::kind("hybrid").with("inner", soft.clone())).unwrap(),
@@ -530,17 +546,39 @@ mod tests {
             name(Component::kind("oracle-gate").with("inner", soft)).unwrap(),
             ("oracle-gate(softmax)".into(), true)
         );
-        assert_eq!(name(Component::kind("oracle-novel")).unwrap(), ("oracle-novel".into(), true));
-        assert_eq!(name(Component::kind("novelty")).unwrap(), ("novelty".into(), false));
+        assert_eq!(
+            name(Component::kind("oracle-novel")).unwrap(),
+            ("oracle-novel".into(), true)
+        );
+        assert_eq!(
+            name(Component::kind("novelty")).unwrap(),
+            ("novelty".into(), false)
+        );
         let bad = toml::Table::from_iter([("kind".to_string(), toml::Value::from("margn"))]);
-        let e = name(Component::kind("hybrid").with("inner", bad)).unwrap_err().to_string();
-        assert!(e.contains("inner") && e.contains("margn") && e.contains("margin"), "{e}");
+        let e = name(Component::kind("hybrid").with("inner", bad))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("inner") && e.contains("margn") && e.contains("margin"),
+            "{e}"
+        );
         let gate = toml::Table::from_iter([("quantile".to_string(), toml::Value::from(2.0))]);
-        let e = name(Component::kind("hybrid").with("gate", gate)).unwrap_err().to_string();
+        let e = name(Component::kind("hybrid").with("gate", gate))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("gate.quantile") && e.contains('2'), "{e}");
-        let e = name(Component::kind("hybrid").with("gat", 1)).unwrap_err().to_string();
+        let e = name(Component::kind("hybrid").with("gat", 1))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("gat"), "{e}");
-        let e = r.query(&Component::kind("orakel")).err().unwrap().to_string();
-        assert!(e.contains("hybrid") && e.contains("oracle-gate") && e.contains("margin"), "{e}");
+        let e = r
+            .query(&Component::kind("orakel"))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            e.contains("hybrid") && e.contains("oracle-gate") && e.contains("margin"),
+            "{e}"
+        );
     }
 }
