@@ -58,14 +58,23 @@ fn interrupted_evaluation_resumes_to_identical_results() {
     let out = dir.path().join("b");
     let stop = EvalOptions {
         stop_after_runs: Some(2),
-        verbose: false,
+        ..Default::default()
     };
     assert!(evaluate(&cfg, &prep, &out, &registry(), &stop).is_err());
     let done = std::fs::read_dir(out.join("runs")).unwrap().count();
-    assert!(
-        (1..6).contains(&done),
-        "{done} runs finished before the stop"
+    assert_eq!(done, 2, "exactly the runs before the stop are kept");
+    // A stop request (what Ctrl-C sets) starts no new run and says how far it got.
+    let flag = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
+    let asked = EvalOptions {
+        stop: Some(flag),
+        ..Default::default()
+    };
+    let e = evaluate(&cfg, &prep, &out, &registry(), &asked).unwrap_err();
+    assert_eq!(
+        e.to_string(),
+        "interrupted: 2 of 6 runs finished; run the same command to resume"
     );
+    assert_eq!(std::fs::read_dir(out.join("runs")).unwrap().count(), 2);
     let resumed = evaluate(&cfg, &prep, &out, &registry(), &EvalOptions::default()).unwrap();
     let strip = |r: &curio_eval::Results| {
         r.runs
@@ -148,4 +157,46 @@ fn unknown_strategy_or_key_is_a_clear_error() {
     .unwrap()
     .to_string();
     assert!(e.contains("weight") && e.contains("-1"), "{e}");
+    // Values are named as written, before anything runs.
+    for (from, to, want) in [
+        (
+            "seeds = [0, 1]",
+            "seeds = [0, 1]\nreport_first = 0",
+            "protocol.report_first = 0",
+        ),
+        (
+            "[protocol]",
+            "[calibrate]\nmemory_ratio = 1.5\n[protocol]",
+            "calibrate.memory_ratio = 1.5",
+        ),
+        (
+            "rehearsal = {",
+            "max_clusters = 0\nrehearsal = {",
+            "learner.max_clusters = 0",
+        ),
+    ] {
+        let e = EvalConfig::parse(&CONFIG.replace(from, to), "bad.toml".as_ref())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("bad.toml") && e.contains(want), "{e}");
+    }
+    // A negative threshold is an error even though calibration would replace it.
+    let bad = CONFIG
+        .replace("threshold = 5.0", "threshold = -2.0")
+        .replace("[protocol]", "[calibrate]\nmemory_ratio = 0.3\n[protocol]");
+    let cfg = EvalConfig::parse(&bad, "bad.toml".as_ref()).unwrap();
+    let e = evaluate(
+        &cfg,
+        &prep,
+        dir.path(),
+        &registry(),
+        &EvalOptions::default(),
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(
+        e.contains("[learner]") && e.contains("threshold") && e.contains("-2"),
+        "{e}"
+    );
 }

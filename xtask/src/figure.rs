@@ -116,6 +116,11 @@ pub fn run(config: &Path, root: Option<PathBuf>, out: &Path) -> Result<()> {
             &format!("pseudo-exemplars from {clusters} clusters"),
             &pseudo,
         ),
+        ("principal component 1", "principal component 2"),
+        &cfg.digits
+            .iter()
+            .map(|d| format!("digit {d}"))
+            .collect::<Vec<_>>(),
     )?;
     println!(
         "{}\n{}",

@@ -80,6 +80,30 @@ enum Cmd {
     },
 }
 
+/// A flag set by Ctrl-C or SIGTERM (the handler is installed once): evaluations stop starting
+/// runs, finish the ones under way and report how many are done.
+pub fn stop_flag() -> std::sync::Arc<std::sync::atomic::AtomicBool> {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::{Arc, OnceLock};
+    static FLAG: OnceLock<Arc<AtomicBool>> = OnceLock::new();
+    FLAG.get_or_init(|| {
+        let flag = Arc::new(AtomicBool::new(false));
+        let f = flag.clone();
+        // Without a handler (e.g. one is already installed) Ctrl-C simply ends the process.
+        let _ = ctrlc::set_handler(move || {
+            if !f.swap(true, Ordering::SeqCst) {
+                eprintln!(
+                    "\nstopping: finishing the runs under way (Ctrl-C again to leave at once)"
+                );
+            } else {
+                std::process::exit(130);
+            }
+        });
+        flag
+    })
+    .clone()
+}
+
 /// The registry used by xtask: Curio's components plus the worked third-party example.
 pub fn registry() -> curio_registry::Registry {
     let mut r = curio_registry::Registry::with_builtins();
@@ -113,6 +137,7 @@ fn eval(
     );
     let opts = curio_eval::EvalOptions {
         verbose: true,
+        stop: Some(stop_flag()),
         ..Default::default()
     };
     let res = curio_eval::evaluate(&cfg, &prep, out, &registry(), &opts)?;

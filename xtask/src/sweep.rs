@@ -167,7 +167,10 @@ pub fn run(
             &prepared[&key],
             &out.join("cells").join(slug),
             &registry,
-            &Default::default(),
+            &curio_eval::EvalOptions {
+                stop: Some(crate::stop_flag()),
+                ..Default::default()
+            },
         )?;
         for s in res.summaries {
             rows.push((values.clone(), s));

@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use curio_data::DatasetSpec;
-use curio_registry::{Component, LearnerConfig};
+use curio_registry::{Component, LearnerConfig, Registry};
 use serde::{Deserialize, Serialize};
 
 use crate::EvalError;
@@ -120,6 +120,21 @@ impl EvalConfig {
         Ok((c, batch))
     }
 
+    /// Build the learner and every strategy through `registry`, so that an unknown kind or a
+    /// bad parameter is reported before any data is loaded or feature extracted. The learner is
+    /// built with the thresholds as written, even where `[calibrate]` will replace them.
+    pub fn check_components(&self, registry: &Registry) -> Result<(), EvalError> {
+        registry
+            .learner(&self.learner)
+            .map_err(|e| EvalError::Other(format!("[learner]: {e}")))?;
+        for (i, s) in self.strategies.iter().enumerate() {
+            registry.query(&s.component).map_err(|e| {
+                EvalError::Other(format!("strategies[{i}] (`{}`): {e}", s.display()))
+            })?;
+        }
+        Ok(())
+    }
+
     /// Parse TOML text; `origin` names the file in errors.
     pub fn parse(text: &str, origin: &Path) -> Result<Self, EvalError> {
         let cfg: EvalConfig = toml::from_str(text).map_err(|e| EvalError::Config {
@@ -161,6 +176,31 @@ impl EvalConfig {
         }
         if p.seeds.is_empty() {
             return bad("protocol.seeds is empty".into());
+        }
+        if let Some(r) = p.report_first {
+            if r == 0 || r > p.increments {
+                return bad(format!(
+                    "protocol.report_first = {r}: expected an integer in 1..=increments ({}), or leave it out to report all",
+                    p.increments
+                ));
+            }
+        }
+        if let Some(c) = &self.calibrate {
+            if !(c.memory_ratio.is_finite() && c.memory_ratio > 0.0 && c.memory_ratio <= 1.0) {
+                return bad(format!(
+                    "calibrate.memory_ratio = {}: expected a number in (0, 1] (clusters per image)",
+                    c.memory_ratio
+                ));
+            }
+            if c.instances == 0 {
+                return bad("calibrate.instances = 0: expected an integer >= 1".into());
+            }
+        }
+        if self.learner.max_clusters == Some(0) {
+            return bad(
+                "learner.max_clusters = 0: expected an integer >= 1 (leave it out for no budget)"
+                    .into(),
+            );
         }
         if self.strategies.is_empty() {
             return bad("no [[strategies]] given".into());

@@ -32,6 +32,17 @@ pub fn ensure_font() {
 
 type DrawResult = Result<(), Box<dyn std::error::Error>>;
 
+/// The marker of strategy `k`: circle, triangle, cross or square, in its colour.
+fn marker<DB: DrawingBackend>(k: usize, c: RGBColor) -> DynElement<'static, DB, (i32, i32)> {
+    let style = c.filled();
+    match k % 4 {
+        0 => Circle::new((0, 0), 4, style).into_dyn(),
+        1 => TriangleMarker::new((0, 0), 5, style).into_dyn(),
+        2 => Cross::new((0, 0), 4, c.stroke_width(2)).into_dyn(),
+        _ => Rectangle::new([(-3, -3), (3, 3)], style).into_dyn(),
+    }
+}
+
 /// A titled scatter panel: points `(x, y, class)`.
 type Panel<'a> = (&'a str, &'a [(f64, f64, usize)]);
 
@@ -50,21 +61,18 @@ where
         .max()
         .unwrap_or(1)
         .max(2);
-    let ymax = if accuracy {
+    // Nothing can exceed all the classes learned in any run: bands are clipped to that.
+    let cap = if accuracy {
         1.0
     } else {
-        r.summaries
+        r.runs
             .iter()
-            .flat_map(|s| {
-                s.classes_mean
-                    .iter()
-                    .zip(&s.classes_std)
-                    .map(|(m, sd)| m + sd)
-            })
-            .fold(1.0, f64::max)
-            .ceil()
-            + 0.5
+            .flat_map(|x| x.increments.iter().map(|i| i.classes_learned))
+            .max()
+            .unwrap_or(1)
+            .max(1) as f64
     };
+    let ymax = if accuracy { 1.0 } else { cap + 0.5 };
     let title = if accuracy {
         "Test accuracy per increment"
     } else {
@@ -76,16 +84,21 @@ where
         .x_label_area_size(36)
         .y_label_area_size(48)
         .build_cartesian_2d(1f64..n as f64, 0f64..ymax)?;
-    chart
-        .configure_mesh()
-        .x_desc("increment")
+    let mut mesh = chart.configure_mesh();
+    mesh.x_desc("increment")
+        .x_labels(n.min(10))
+        .x_label_formatter(&|x| format!("{}", x.round() as i64))
         .y_desc(if accuracy {
             "accuracy"
         } else {
             "classes learned"
         })
-        .label_style(("sans-serif", 13))
-        .draw()?;
+        .label_style(("sans-serif", 13));
+    if !accuracy {
+        mesh.y_labels(cap as usize + 1)
+            .y_label_formatter(&|y| format!("{}", y.round() as i64));
+    }
+    mesh.draw()?;
     for (k, s) in r.summaries.iter().enumerate() {
         let c = COLORS[k % COLORS.len()];
         let (mean, std) = if accuracy {
@@ -97,7 +110,7 @@ where
         let upper: Vec<(f64, f64)> = xs
             .clone()
             .zip(mean.iter().zip(std))
-            .map(|(x, (m, sd))| (x, (m + sd).min(ymax)))
+            .map(|(x, (m, sd))| (x, (m + sd).min(cap)))
             .collect();
         let lower: Vec<(f64, f64)> = xs
             .clone()
@@ -113,11 +126,23 @@ where
         };
         chart
             .draw_series(LineSeries::new(
-                xs.zip(mean.iter().cloned()),
+                xs.clone().zip(mean.iter().cloned()),
                 c.stroke_width(2),
             ))?
             .label(label)
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3)));
+            .legend(move |(x, y)| {
+                EmptyElement::at((x, y))
+                    + PathElement::new(vec![(-10, 0), (10, 0)], c.stroke_width(3))
+                    + marker(k, c)
+            });
+        // Markers, staggered per strategy, keep overlapping curves apart.
+        let every = (mean.len() / 8).max(1);
+        chart.draw_series(
+            xs.zip(mean.iter().cloned())
+                .enumerate()
+                .filter(|(i, _)| (i + k) % every == 0)
+                .map(|(_, p)| EmptyElement::at(p) + marker(k, c)),
+        )?;
     }
     chart
         .configure_series_labels()
@@ -165,6 +190,8 @@ where
     chart
         .configure_mesh()
         .x_desc("increment")
+        .x_labels(n.min(10))
+        .x_label_formatter(&|x| format!("{}", x.round() as i64))
         .y_desc("accuracy difference")
         .label_style(("sans-serif", 13))
         .draw()?;
@@ -256,11 +283,14 @@ pub fn figure3(r: &Results, stem: &Path) -> Result<(), EvalError> {
 }
 
 /// Two scatter plots side by side (e.g. original 2-D points and pseudo-exemplars), coloured by
-/// class, written as PNG and SVG at `stem`.
+/// class, with axis labels `axes` and a legend naming class `c` as `classes[c]`, written as PNG
+/// and SVG at `stem`.
 pub fn scatter_pair(
     stem: &Path,
     left: (&str, &[(f64, f64, usize)]),
     right: (&str, &[(f64, f64, usize)]),
+    axes: (&str, &str),
+    classes: &[String],
 ) -> Result<(), EvalError> {
     ensure_font();
     let all: Vec<&(f64, f64, usize)> = left.1.iter().chain(right.1).collect();
@@ -278,6 +308,8 @@ pub fn scatter_pair(
         root: DrawingArea<DB, Shift>,
         parts: [Panel<'_>; 2],
         range: (f64, f64, f64, f64),
+        axes: (&str, &str),
+        classes: &[String],
     ) -> DrawResult
     where
         DB::ErrorType: 'static,
@@ -288,16 +320,38 @@ pub fn scatter_pair(
             let mut chart = ChartBuilder::on(area)
                 .caption(title, ("sans-serif", 18))
                 .margin(10)
-                .x_label_area_size(30)
-                .y_label_area_size(40)
+                .x_label_area_size(36)
+                .y_label_area_size(48)
                 .build_cartesian_2d(range.0..range.1, range.2..range.3)?;
             chart
                 .configure_mesh()
+                .x_desc(axes.0)
+                .y_desc(axes.1)
                 .label_style(("sans-serif", 12))
                 .draw()?;
-            chart.draw_series(pts.iter().map(|&(x, y, c)| {
-                Circle::new((x, y), 1, COLORS[c % COLORS.len()].mix(0.6).filled())
-            }))?;
+            let n_classes = pts.iter().map(|p| p.2 + 1).max().unwrap_or(0);
+            for k in 0..n_classes {
+                let col = COLORS[k % COLORS.len()];
+                let name = classes
+                    .get(k)
+                    .cloned()
+                    .unwrap_or_else(|| format!("class {k}"));
+                chart
+                    .draw_series(
+                        pts.iter()
+                            .filter(|p| p.2 == k)
+                            .map(|&(x, y, _)| Circle::new((x, y), 1, col.mix(0.6).filled())),
+                    )?
+                    .label(name)
+                    .legend(move |(x, y)| Circle::new((x, y), 4, col.filled()));
+            }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 13))
+                .draw()?;
         }
         root.present()?;
         Ok(())
@@ -313,6 +367,8 @@ pub fn scatter_pair(
         BitMapBackend::new(&png, (1200, 560)).into_drawing_area(),
         [left, right],
         range,
+        axes,
+        classes,
     )
     .map_err(|e| err(&png, e))?;
     let svg = stem.with_extension("svg");
@@ -320,6 +376,8 @@ pub fn scatter_pair(
         SVGBackend::new(&svg, (1200, 560)).into_drawing_area(),
         [left, right],
         range,
+        axes,
+        classes,
     )
     .map_err(|e| err(&svg, e))?;
     Ok(())

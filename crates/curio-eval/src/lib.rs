@@ -69,6 +69,15 @@ pub enum EvalError {
         /// The cause.
         message: String,
     },
+    /// Stopped on request (Ctrl-C, SIGTERM) before every run finished; the finished runs are
+    /// on disk and the same command resumes.
+    #[error("interrupted: {finished} of {total} runs finished; run the same command to resume")]
+    Interrupted {
+        /// Runs finished (computed or reused).
+        finished: usize,
+        /// Runs in the evaluation.
+        total: usize,
+    },
     /// Anything else.
     #[error("{0}")]
     Other(String),
@@ -124,8 +133,11 @@ pub struct Results {
 pub struct EvalOptions {
     /// Test hook: stop after this many newly computed runs (as if interrupted).
     pub stop_after_runs: Option<usize>,
-    /// Print a line per finished run.
+    /// Report progress on stderr: a progress bar on a terminal, a line per finished run otherwise.
     pub verbose: bool,
+    /// When this becomes true (e.g. set by a Ctrl-C handler), no new run starts; runs already
+    /// started finish and are written, and the evaluation returns [`EvalError::Interrupted`].
+    pub stop: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
 }
 
 /// Run every strategy x seed (in parallel; finished runs in `out/runs/` are reused), then write
@@ -137,9 +149,35 @@ pub fn evaluate(
     registry: &Registry,
     opts: &EvalOptions,
 ) -> Result<Results, EvalError> {
+    cfg.check_components(registry)?;
     let mut cfg = cfg.clone();
     let calibration = calibrate(&mut cfg, prep)?;
+    if let (Some((d, reached)), Some(cal), true) = (calibration, &cfg.calibrate, opts.verbose) {
+        if (reached - cal.memory_ratio).abs() > 0.05 * cal.memory_ratio {
+            eprintln!(
+                "warning: calibration could not reach calibrate.memory_ratio = {}: D = {d:.4} gives {reached:.3} clusters per image",
+                cal.memory_ratio
+            );
+        }
+    }
     let runs_dir = out.join("runs");
+    if opts.verbose {
+        let reusable = cfg
+            .strategies
+            .iter()
+            .flat_map(|s| cfg.protocol.seeds.iter().map(move |&seed| (s, seed)))
+            .filter(|(s, seed)| {
+                let fp = resume::fingerprint(&cfg, prep, &s.component, *seed);
+                resume::finished(&resume::run_path(&runs_dir, &s.display(), *seed), &fp).is_some()
+            })
+            .count();
+        if reusable > 0 {
+            eprintln!(
+                "reusing {reusable} finished runs from {}",
+                runs_dir.display()
+            );
+        }
+    }
     let strategies: Vec<(String, Box<dyn QueryStrategy>, &StrategyConfig)> = cfg
         .strategies
         .iter()
@@ -149,6 +187,19 @@ pub fn evaluate(
         .flat_map(|s| cfg.protocol.seeds.iter().map(move |&seed| (s, seed)))
         .collect();
     let computed = std::sync::atomic::AtomicUsize::new(0);
+    let stopped = || {
+        opts.stop
+            .as_ref()
+            .is_some_and(|s| s.load(std::sync::atomic::Ordering::SeqCst))
+    };
+    let bar = (opts.verbose && std::io::IsTerminal::is_terminal(&std::io::stderr())).then(|| {
+        let b = indicatif::ProgressBar::new(jobs.len() as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} runs, {elapsed} {msg}")
+                .expect("a valid template"),
+        );
+        b
+    });
     let results: Vec<Result<RunRecord, EvalError>> = jobs
         .par_iter()
         .map(|&(s, seed)| {
@@ -156,27 +207,74 @@ pub fn evaluate(
             let fp = resume::fingerprint(&cfg, prep, &sc.component, seed);
             let path = resume::run_path(&runs_dir, name, seed);
             if let Some(r) = resume::finished(&path, &fp) {
+                if let Some(b) = &bar {
+                    b.inc(1);
+                }
                 return Ok(r);
+            }
+            if stopped() {
+                return Err(EvalError::Interrupted {
+                    finished: 0,
+                    total: 0,
+                });
             }
             if let Some(limit) = opts.stop_after_runs {
                 if computed.fetch_add(1, std::sync::atomic::Ordering::SeqCst) >= limit {
                     return Err(EvalError::Other("stopped by the test hook".into()));
                 }
             }
-            let r = run_protocol(prep, &cfg.learner, strat.as_ref(), name, &cfg.protocol, seed, registry, fp)?;
-            write_atomic(&path, serde_json::to_string_pretty(&r).expect("json").as_bytes())?;
-            if opts.verbose {
-                eprintln!(
-                    "  {name} seed {seed}: average incremental accuracy {:.4}, all classes at {}, {:.1}s",
-                    r.average_incremental_accuracy,
-                    r.all_classes_at.map_or("-".to_string(), |a| a.to_string()),
-                    r.seconds
-                );
+            let r = run_protocol(
+                prep,
+                &cfg.learner,
+                strat.as_ref(),
+                name,
+                &cfg.protocol,
+                seed,
+                registry,
+                fp,
+            )?;
+            write_atomic(
+                &path,
+                serde_json::to_string_pretty(&r).expect("json").as_bytes(),
+            )?;
+            let line = format!(
+                "{name} seed {seed}: average incremental accuracy {:.4}, all classes at {}, {:.1}s",
+                r.average_incremental_accuracy,
+                r.all_classes_at.map_or("-".to_string(), |a| a.to_string()),
+                r.seconds
+            );
+            if let Some(b) = &bar {
+                b.inc(1);
+                b.set_message(line);
+            } else if opts.verbose {
+                eprintln!("  {line}");
             }
             Ok(r)
         })
         .collect();
+    if let Some(b) = &bar {
+        b.finish();
+    }
+    if results
+        .iter()
+        .any(|r| matches!(r, Err(EvalError::Interrupted { .. })))
+    {
+        return Err(EvalError::Interrupted {
+            finished: results.iter().filter(|r| r.is_ok()).count(),
+            total: results.len(),
+        });
+    }
     let runs: Vec<RunRecord> = results.into_iter().collect::<Result<_, _>>()?;
+    if opts.verbose {
+        if let Some(short) = runs.iter().map(|r| r.increments.len()).min() {
+            if short < cfg.protocol.increments {
+                eprintln!(
+                    "warning: the pool ran out: some runs stopped after {short} of protocol.increments = {} increments",
+                    cfg.protocol.increments
+                );
+            }
+        }
+    }
     let order: Vec<String> = strategies.iter().map(|s| s.0.clone()).collect();
     let summaries = summarise(&runs, &order, cfg.protocol.report_first);
     let baseline = cfg.baseline_name();

@@ -121,6 +121,7 @@ pub fn prepare(
     registry: &Registry,
     progress: bool,
 ) -> Result<Prepared, EvalError> {
+    cfg.check_components(registry)?;
     let ex = Extraction::new(cfg, cache, registry)?;
     let opts = curio_features::ExtractOptions {
         batch_size: ex.batch_size,

@@ -140,6 +140,13 @@ pub fn markdown(r: &Results) -> String {
         c.learner.rehearsal.label(),
         c.learner.classifier.label()
     ));
+    let ran = r.runs.iter().map(|x| x.increments.len()).min().unwrap_or(0);
+    if ran < c.protocol.increments {
+        s.push_str(&format!(
+            "The pool of unlabeled instances ran out: runs stopped after {ran} of the {} increments asked for; every figure covers the increments actually run.\n\n",
+            c.protocol.increments
+        ));
+    }
     if let Some((d, ratio)) = r.calibration {
         s.push_str(&format!("Agg-Var threshold calibrated to D = {d:.4} (memory ratio {ratio:.3} on the calibration instances).\n\n"));
     }

@@ -19,7 +19,8 @@ mod model;
 mod strategy;
 
 pub use model::{
-    Covariance, Exclude, NoveltyModel, NoveltyParams, Point, Reference, References, Score,
+    Aggregate, Covariance, Exclude, NoveltyModel, NoveltyParams, Point, Reference, References,
+    Score,
 };
 pub use strategy::{
     candidate_scores, equal_error, quantile, GateParams, GateRule, Hybrid, HybridParams, Novelty,

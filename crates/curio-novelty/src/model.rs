@@ -48,6 +48,19 @@ pub struct NoveltyParams {
     pub normalize: bool,
     /// Neighbours of the `k-nearest` score.
     pub k: usize,
+    /// How a candidate's images make one score.
+    pub aggregate: Aggregate,
+}
+
+/// How the images of an instance make its novelty score.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Aggregate {
+    /// The score of the mean of its images' vectors.
+    MeanVector,
+    /// The smallest score of its images: an instance is only as novel as its most familiar view.
+    /// Past instances (gate references) take the smallest score of their clusters.
+    Min,
 }
 
 impl Default for NoveltyParams {
@@ -58,6 +71,7 @@ impl Default for NoveltyParams {
             shrinkage: 0.1,
             normalize: false,
             k: 3,
+            aggregate: Aggregate::MeanVector,
         }
     }
 }
@@ -399,6 +413,11 @@ impl NoveltyModel {
         })
     }
 
+    /// The parameters it was fitted with.
+    pub fn params(&self) -> &NoveltyParams {
+        &self.params
+    }
+
     /// Number of classes in the model.
     pub fn n_classes(&self) -> usize {
         self.classes.len()
@@ -575,12 +594,18 @@ impl NoveltyModel {
             let units = self.units(j, by, usize::MAX);
             let step = units.len().div_ceil(max_per_class.max(1)).max(1);
             for g in units.iter().step_by(step) {
-                let p = self.group_point(j, g);
+                let unit = |ex: Exclude<'_>| match self.params.aggregate {
+                    Aggregate::MeanVector => self.score(&self.group_point(j, g), ex),
+                    Aggregate::Min => g
+                        .iter()
+                        .filter_map(|&c| self.score(&self.group_point(j, &[c]), ex))
+                        .reduce(f64::min),
+                };
                 if units.len() >= 2 {
-                    known.extend(self.score(&p, Exclude::Clusters(j, g)));
+                    known.extend(unit(Exclude::Clusters(j, g)));
                 }
                 if self.classes.len() >= 2 {
-                    unseen.extend(self.score(&p, Exclude::Class(j)));
+                    unseen.extend(unit(Exclude::Class(j)));
                 }
             }
         }

@@ -9,7 +9,7 @@ use ndarray::Axis;
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
-use crate::{NoveltyModel, NoveltyParams, Reference, References};
+use crate::{Aggregate, NoveltyModel, NoveltyParams, Reference, References};
 
 /// How the gate's threshold is set from the learner's own clusters (never from pool labels).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -111,19 +111,28 @@ pub fn equal_error(known: &[f64], unseen: &[f64]) -> Option<f64> {
         .map(|(t, _)| t)
 }
 
-/// Each candidate's novelty: the score of the mean of its images' features.
+/// Each candidate's novelty, its images combined as `aggregate` says.
 pub fn candidate_scores(model: &NoveltyModel, candidates: &[Candidate<'_>]) -> Vec<f64> {
+    let score = |x: Vec<f64>| {
+        model
+            .score(&model.point(&x), crate::Exclude::Nothing)
+            .unwrap_or(f64::NAN)
+    };
     candidates
         .iter()
-        .map(|c| {
-            let mean: Vec<f64> = c
+        .map(|c| match model.params().aggregate {
+            Aggregate::MeanVector => c
                 .features
                 .mean_axis(Axis(0))
-                .map(|m| m.iter().map(|&v| v as f64).collect())
-                .unwrap_or_default();
-            model
-                .score(&model.point(&mean), crate::Exclude::Nothing)
-                .unwrap_or(f64::NAN)
+                .map(|m| score(m.iter().map(|&v| v as f64).collect()))
+                .unwrap_or(f64::NAN),
+            Aggregate::Min => c
+                .features
+                .rows()
+                .into_iter()
+                .map(|r| score(r.iter().map(|&v| v as f64).collect()))
+                .reduce(f64::min)
+                .unwrap_or(f64::NAN),
         })
         .collect()
 }

@@ -207,6 +207,20 @@ fn build_backbone(c: &Component) -> Result<Box<dyn FeatureExtractor>, RegistryEr
         )
         .into());
     }
+    if let Some(r) = p.resize_shorter {
+        if r < p.input_size {
+            return Err(curio_core::ParamError::new(
+                &c.kind,
+                "resize_shorter",
+                r,
+                format!(
+                    "an integer >= input_size ({}): the centre crop must fit inside the resized image",
+                    p.input_size
+                ),
+            )
+            .into());
+        }
+    }
     let kind = curio_backbone::BackboneKind::parse(&c.kind).map_err(|e| fail(e.to_string()))?;
     let weights = match p.weights {
         Some(w) => w,
@@ -447,6 +461,15 @@ impl Registry {
 
     /// Build a learner from its config.
     pub fn learner(&self, cfg: &LearnerConfig) -> Result<Learner, RegistryError> {
+        if cfg.max_clusters == Some(0) {
+            return Err(curio_core::ParamError::new(
+                "learner",
+                "max_clusters",
+                0,
+                "an integer >= 1 (leave it out for no budget)",
+            )
+            .into());
+        }
         let threshold = cfg
             .clusterer
             .params
@@ -495,9 +518,17 @@ mod tests {
     #[test]
     fn builds_every_builtin_and_names_bad_input() {
         let r = Registry::with_builtins();
-        for k in ["curiosity", "softmax", "random", "entropy", "margin"] {
-            assert!(r.query(&Component::kind(k)).is_ok(), "{k}");
+        for (k, name) in [
+            ("curiosity", "curiosity-distance"),
+            ("softmax", "softmax"),
+            ("random", "random"),
+            ("entropy", "entropy"),
+            ("margin", "margin"),
+        ] {
+            assert_eq!(r.query(&Component::kind(k)).unwrap().name(), name);
         }
+        let highest = r.query(&Component::kind("softmax").with("pick", "highest"));
+        assert_eq!(highest.unwrap().name(), "softmax-highest");
         let e = r
             .query(&Component::kind("oracle"))
             .err()
@@ -524,6 +555,26 @@ mod tests {
         assert!(e.contains("pick") && e.contains("middle"), "{e}");
         let l = r.learner(&LearnerConfig::default()).unwrap();
         assert_eq!(l.describe(), "agg-var/gaussian/linear");
+        let zero = LearnerConfig {
+            max_clusters: Some(0),
+            ..Default::default()
+        };
+        let e = r.learner(&zero).err().unwrap().to_string();
+        assert!(e.contains("max_clusters") && e.contains('0'), "{e}");
+        // A crop larger than the resized image is refused before any weights are fetched.
+        let e = r
+            .backbone(
+                &Component::kind("mobilenet-v2")
+                    .with("input_size", 224)
+                    .with("resize_shorter", 200),
+            )
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            e.contains("resize_shorter") && e.contains("200") && e.contains("224"),
+            "{e}"
+        );
     }
 
     #[test]
