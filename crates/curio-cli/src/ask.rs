@@ -19,6 +19,21 @@ fn extra_u64(s: &LearnerState, key: &str) -> Option<u64> {
     s.extra.get(key).and_then(|v| v.as_u64())
 }
 
+/// What the features are: backbone, weights, data set and split, and the instances.
+fn features_id(prep: &curio_eval::Prepared) -> String {
+    let what = match &prep.features {
+        Some((_, m)) => format!(
+            "{} features (weights {}) of {} ({})",
+            m.backbone,
+            &m.weight_sha256[..12.min(m.weight_sha256.len())],
+            m.dataset,
+            m.split
+        ),
+        None => "features".to_string(),
+    };
+    format!("{what}, {} instances", prep.instances.len())
+}
+
 /// Ask up to `rounds` questions, learning every answer and saving `state_path` after each.
 pub fn run(
     cfg: &mut curio_eval::EvalConfig,
@@ -29,12 +44,35 @@ pub fn run(
     seed: u64,
 ) -> Result<()> {
     let registry = Registry::with_builtins();
+    let config_learner = serde_json::to_value(&cfg.learner)?;
+    let features = features_id(prep);
     let mut state = if state_path.exists() {
-        LearnerState::load(state_path)?
+        let s = LearnerState::load(state_path)?;
+        // Never mix: the state must come from this learner config and these features.
+        if let Some(theirs) = s.extra.get("config_learner") {
+            if theirs != &config_learner {
+                bail!(
+                    "{}: this state was made with the learner config {theirs}, but the config gives {config_learner}; use another --state or the config it was made with",
+                    state_path.display()
+                );
+            }
+        }
+        if let Some(theirs) = s.extra.get("features").and_then(|v| v.as_str()) {
+            if theirs != features {
+                bail!(
+                    "{}: this state was made from {theirs}, but these are {features}; use another --state or the features it was made from",
+                    state_path.display()
+                );
+            }
+        }
+        s
     } else {
         curio_eval::calibrate(cfg, prep)?;
         let learner = registry.learner(&cfg.learner)?;
         let mut s = LearnerState::capture(&learner, &cfg.learner, Vec::new());
+        s.extra
+            .insert("config_learner".into(), config_learner.clone());
+        s.extra.insert("features".into(), features.clone().into());
         s.extra.insert("seed".into(), seed.into());
         s.extra.insert("round".into(), 0u64.into());
         s.extra
@@ -77,11 +115,11 @@ pub fn run(
             &mut seeded_rng(seed, ASK_STREAM + round),
         )?;
         let i = ids[sel.chosen[0]];
+        // An opaque id: instance names may carry the class (e.g. the folder name).
         writeln!(
             out,
-            "question {}: what is instance `{}`? ({} images{})",
+            "question {}: what is instance #{i}? ({} images{})",
             round + 1,
-            prep.names[i],
             prep.instances[i].nrows(),
             if sel.fallback {
                 ", chosen at random: nothing learned yet"
@@ -100,15 +138,35 @@ pub fn run(
         if !state.class_names.is_empty() {
             writeln!(out, "  known classes: {}", state.class_names.join(", "))?;
         }
+        let labels = learner.labels();
+        if !labels.is_empty() {
+            let p = learner.predict_proba(prep.instances[i].view())?;
+            let mean = p
+                .mean_axis(ndarray::Axis(0))
+                .expect("an instance has images");
+            let best = (0..mean.len()).fold(0, |b, j| if mean[j] > mean[b] { j } else { b });
+            let name = state
+                .class_names
+                .get(labels[best])
+                .map_or("?", |n| n.as_str());
+            writeln!(out, "  my guess: `{name}` ({:.0}%)", 100.0 * mean[best])?;
+        }
         write!(out, "> ")?;
         out.flush()?;
         let mut line = String::new();
         if answers.read_line(&mut line)? == 0 {
             writeln!(out)?;
+            writeln!(
+                out,
+                "no more answers; {} rounds so far, state in {}",
+                round,
+                state_path.display()
+            )?;
             break;
         }
         let answer = line.trim();
-        if !(answer.is_empty() || answer == "skip") {
+        let skipped = answer.is_empty() || answer == "skip";
+        if !skipped {
             let label = match state.class_names.iter().position(|c| c == answer) {
                 Some(l) => l,
                 None => {
@@ -137,7 +195,8 @@ pub fn run(
         state.save(state_path)?;
         writeln!(
             out,
-            "  learned; {} classes, {} clusters; state saved to {}",
+            "  {}; {} classes, {} clusters; state saved to {}",
+            if skipped { "skipped" } else { "learned" },
             learner.labels().len(),
             learner.memory().n_clusters(),
             state_path.display()

@@ -95,8 +95,21 @@ fn features(dir: &Path) -> Option<PathBuf> {
 }
 
 fn ask(dir: &Path, feats: &Path, answers: &str, rounds: usize) -> String {
+    let (ok, out, err) = ask_with(dir, feats, CONFIG, answers, rounds);
+    assert!(ok, "{out}\n{err}");
+    out
+}
+
+/// Run `curio ask` with `config`; (success, stdout, stderr).
+fn ask_with(
+    dir: &Path,
+    feats: &Path,
+    config: &str,
+    answers: &str,
+    rounds: usize,
+) -> (bool, String, String) {
     let cfg = dir.join("ask.toml");
-    std::fs::write(&cfg, CONFIG).unwrap();
+    std::fs::write(&cfg, config).unwrap();
     let ans = dir.join("answers.txt");
     std::fs::write(&ans, answers).unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_curio"))
@@ -111,13 +124,11 @@ fn ask(dir: &Path, feats: &Path, answers: &str, rounds: usize) -> String {
         .arg(&ans)
         .output()
         .unwrap();
-    let text = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(
+    (
         out.status.success(),
-        "{text}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    text
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 #[test]
@@ -131,10 +142,45 @@ fn ask_rounds_equal_learning_in_one_program() {
         first.contains("question 1:") && first.contains("new class `zero`"),
         "{first}"
     );
+    // Round 3 was skipped: said so, not "learned".
+    assert_eq!(first.matches("  learned;").count(), 2, "{first}");
+    assert_eq!(first.matches("  skipped;").count(), 1, "{first}");
     let second = ask(dir.path(), &feats, "zero\neight\n", 2);
     assert!(
         second.contains("question 4:") && second.contains("known classes: zero, seven"),
         "{second}"
+    );
+    // The question names an opaque id and the learner's guess, never the instance's name (which
+    // here carries the digit).
+    let file = curio_features::load(&feats).unwrap();
+    assert!(
+        second.contains("what is instance #") && second.contains("my guess: `"),
+        "{second}"
+    );
+    assert!(
+        file.meta
+            .instances
+            .iter()
+            .all(|n| !second.contains(n.as_str())),
+        "{second}"
+    );
+    // The end of the answers file closes with the state's path.
+    let third = ask(dir.path(), &feats, "", 1);
+    assert!(
+        third.contains("no more answers") && third.contains("state.json"),
+        "{third}"
+    );
+    // Another learner config is refused, naming both, and the state is left as it was.
+    let before = std::fs::read(dir.path().join("state.json")).unwrap();
+    let other = CONFIG.replace("threshold = 5.0", "threshold = 6.0");
+    let (ok, _, err) = ask_with(dir.path(), &feats, &other, "one\n", 1);
+    assert!(
+        !ok && err.contains("state.json") && err.contains("5.0") && err.contains("6.0"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(dir.path().join("state.json")).unwrap(),
+        before
     );
     let state = LearnerState::load(&dir.path().join("state.json")).unwrap();
     assert_eq!(state.class_names, vec!["zero", "seven", "eight"]);
@@ -144,7 +190,6 @@ fn ask_rounds_equal_learning_in_one_program() {
 
     // The same learning in one program: the asked instances, in order, with the same answers and
     // the same per-round generators (round 3 was skipped).
-    let file = curio_features::load(&feats).unwrap();
     let prep = curio_eval::Prepared::from_features(&file, None);
     let registry = Registry::with_builtins();
     let mut learner = registry.learner(&state.learner).unwrap();
