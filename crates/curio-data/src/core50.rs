@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::index::{image_files, DatasetIndex, Instance, Item, Source};
+use crate::index::{files_in, DatasetIndex, Instance, Item, Source};
 use crate::DataError;
 
 /// The ten CORe50 categories, in label order.
@@ -66,6 +66,7 @@ pub fn load(root: &Path, split: &Core50Split) -> Result<DatasetIndex, DataError>
     }
     let dir = images_dir(root)?;
     let mut idx = DatasetIndex {
+        not_images: Vec::new(),
         name: "core50".into(),
         root: root.to_path_buf(),
         classes: CATEGORIES.iter().map(|s| s.to_string()).collect(),
@@ -94,7 +95,8 @@ pub fn load(root: &Path, split: &Core50Split) -> Result<DatasetIndex, DataError>
             } else {
                 split.train_stride
             };
-            let files = image_files(&odir)?;
+            let (files, others) = files_in(&odir)?;
+            idx.not_images.extend(others);
             for f in &files {
                 let ok = f
                     .file_name()

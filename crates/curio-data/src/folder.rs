@@ -5,7 +5,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::index::{image_files, sub_dirs, DatasetIndex, Instance, Item, Source};
+use crate::index::{files_in, sub_dirs, DatasetIndex, Instance, Item, Source};
 use crate::DataError;
 
 /// How an object's views are split (SPEC section 7, ETH-80 protocol).
@@ -56,6 +56,7 @@ pub fn load(name: &str, root: &Path, split: &FolderSplit) -> Result<DatasetIndex
         ));
     }
     let mut idx = DatasetIndex {
+        not_images: Vec::new(),
         name: name.to_string(),
         root: root.to_path_buf(),
         classes: Vec::new(),
@@ -79,7 +80,8 @@ pub fn load(name: &str, root: &Path, split: &FolderSplit) -> Result<DatasetIndex
             ));
         }
         for obj in objects {
-            let files = image_files(&obj)?;
+            let (files, others) = files_in(&obj)?;
+            idx.not_images.extend(others);
             if files.len() < split.test_every {
                 return Err(DataError::malformed(
                     &obj,
@@ -152,5 +154,34 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("nope") && e.contains("CATEGORY"), "{e}");
+        // Through the config: a missing root is "not found".
+        let spec = crate::DatasetSpec::Eth80 {
+            root: dir.path().join("nope"),
+            split: FolderSplit::default(),
+        };
+        let e = spec.load().unwrap_err().to_string();
+        assert!(e.contains("nope") && e.contains("not found"), "{e}");
+        // Files that are not images are counted and listed, not silently dropped.
+        std::fs::write(dir.path().join("cup/cup1/notes.txt"), "x").unwrap();
+        std::fs::write(dir.path().join("dog/dog1/Thumbs.db"), "x").unwrap();
+        let idx = load(
+            "t",
+            dir.path(),
+            &FolderSplit {
+                test_every: 3,
+                instances_per_object: 2,
+            },
+        )
+        .unwrap();
+        assert_eq!(idx.not_images.len(), 2);
+        let s = idx.summary();
+        assert!(
+            s.contains("2 files that are not images") && s.contains("notes.txt"),
+            "{s}"
+        );
+        assert!(
+            s.contains("6 training instances") && s.contains("9 test images"),
+            "{s}"
+        );
     }
 }

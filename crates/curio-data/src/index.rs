@@ -67,9 +67,43 @@ pub struct DatasetIndex {
     pub test: Vec<usize>,
     /// How the split was made, in words (recorded with results).
     pub split: String,
+    /// Files in instance folders that are not images (`png`, `jpg`, `jpeg`) and were left out.
+    #[serde(default)]
+    pub not_images: Vec<PathBuf>,
 }
 
 impl DatasetIndex {
+    /// One line: classes, training instances, images, and any files left out as not images.
+    pub fn summary(&self) -> String {
+        let mut s = format!(
+            "{}: {} classes, {} training instances, {} test images, {} images in all",
+            self.name,
+            self.classes.len(),
+            self.train.len(),
+            self.test.len(),
+            self.items.len()
+        );
+        if !self.not_images.is_empty() {
+            let shown: Vec<String> = self
+                .not_images
+                .iter()
+                .take(5)
+                .map(|p| p.display().to_string())
+                .collect();
+            s.push_str(&format!(
+                "; {} files that are not images were left out: {}{}",
+                self.not_images.len(),
+                shown.join(", "),
+                if self.not_images.len() > 5 {
+                    ", …"
+                } else {
+                    ""
+                }
+            ));
+        }
+        s
+    }
+
     /// Decode image `i` as RGB (grey images are expanded to three channels).
     pub fn load_image(&self, i: usize, idx_cache: &IdxCache) -> Result<image::RgbImage, DataError> {
         match &self.items[i].source {
@@ -122,18 +156,23 @@ impl IdxCache {
 
 /// Sorted image files (`png`, `jpg`, `jpeg`) directly inside `dir`.
 pub fn image_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
-    let mut out: Vec<PathBuf> = std::fs::read_dir(dir)
+    Ok(files_in(dir)?.0)
+}
+
+/// The sorted image files directly inside `dir`, and the other files there.
+pub fn files_in(dir: &Path) -> Result<(Vec<PathBuf>, Vec<PathBuf>), DataError> {
+    let (mut images, mut others): (Vec<PathBuf>, Vec<PathBuf>) = std::fs::read_dir(dir)
         .map_err(|e| DataError::io(dir, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.is_file()
-                && p.extension().and_then(|e| e.to_str()).is_some_and(|e| {
-                    matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg")
-                })
-        })
-        .collect();
-    out.sort();
-    Ok(out)
+        .filter(|p| p.is_file())
+        .partition(|p| {
+            p.extension()
+                .and_then(|e| e.to_str())
+                .is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
+        });
+    images.sort();
+    others.sort();
+    Ok((images, others))
 }
 
 /// Sorted sub-directories of `dir`.

@@ -14,7 +14,7 @@ pub mod folder;
 mod index;
 pub mod mnist;
 
-pub use index::{image_files, sub_dirs, DatasetIndex, IdxCache, Instance, Item, Source};
+pub use index::{files_in, image_files, sub_dirs, DatasetIndex, IdxCache, Instance, Item, Source};
 
 /// A data set and its split, as written in a config (`kind = "core50" | "eth80" | "folder" | "mnist"`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -84,6 +84,13 @@ impl DatasetSpec {
 
     /// Index the data set.
     pub fn load(&self) -> Result<DatasetIndex, DataError> {
+        let root = self.root();
+        if !root.exists() {
+            return Err(DataError::NotFound {
+                path: root.to_path_buf(),
+                what: "the data set root (dataset.root, or --root)".into(),
+            });
+        }
         match self {
             DatasetSpec::Core50 { root, split } => core50::load(root, split),
             DatasetSpec::Eth80 { root, split } => folder::load("eth80", root, split),
@@ -106,6 +113,14 @@ pub enum DataError {
         path: PathBuf,
         /// The cause.
         source: std::io::Error,
+    },
+    /// A file or directory that should be there is not.
+    #[error("{path}: not found: {what}")]
+    NotFound {
+        /// The path.
+        path: PathBuf,
+        /// What it should be.
+        what: String,
     },
     /// A file or directory does not have the expected shape.
     #[error("{path}: {message}")]

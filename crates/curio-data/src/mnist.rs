@@ -228,6 +228,7 @@ pub fn index(name: &str, dir: &Path, split: &MnistSplit) -> Result<crate::Datase
     let ifile = |s: &str| find(dir, &format!("{s}-images-idx3-ubyte"));
     let (trf, tef) = (ifile("train")?, ifile("t10k")?);
     let mut idx = crate::DatasetIndex {
+        not_images: Vec::new(),
         name: name.to_string(),
         root: dir.to_path_buf(),
         classes,

@@ -123,6 +123,9 @@ pub fn prepare(
 ) -> Result<Prepared, EvalError> {
     cfg.check_components(registry)?;
     let ex = Extraction::new(cfg, cache, registry)?;
+    if progress {
+        eprintln!("{}", ex.index.summary());
+    }
     let opts = curio_features::ExtractOptions {
         batch_size: ex.batch_size,
         progress,
