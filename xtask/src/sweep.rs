@@ -67,6 +67,7 @@ pub fn run(
     config: &Path,
     out: &Path,
     root: Option<std::path::PathBuf>,
+    prepare: &curio_eval::PrepareOptions,
 ) -> Result<()> {
     let text = std::fs::read_to_string(config).with_context(|| config.display().to_string())?;
     let mut base: Value = toml::from_str(&text).with_context(|| config.display().to_string())?;
@@ -144,7 +145,7 @@ pub fn run(
         if !prepared.contains_key(&key) {
             prepared.insert(
                 key.clone(),
-                curio_eval::prepare(&cfg, cache, &registry, true)?,
+                curio_eval::prepare_with(&cfg, cache, &registry, prepare)?,
             );
         }
         let values: Vec<String> = keys

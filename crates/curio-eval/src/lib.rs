@@ -28,7 +28,7 @@ use thiserror::Error;
 
 pub use calibration::calibrate;
 pub use config::{EvalConfig, ProtocolConfig, StrategyConfig};
-pub use prepare::{draw_candidates, prepare, Extraction, Prepared};
+pub use prepare::{draw_candidates, prepare, prepare_with, Extraction, PrepareOptions, Prepared};
 pub use protocol::{run_protocol, IncrementRecord, RunRecord};
 pub use stats::{paired_t, Comparison, PairedDifference};
 pub use summary::{summarise, Discovery, StrategySummary};

@@ -104,6 +104,47 @@ impl Extraction {
         })
     }
 
+    /// Check that a feature file was made by this backbone from this data set and split.
+    pub fn check(&self, meta: &curio_features::FeatureMeta, path: &Path) -> Result<(), EvalError> {
+        let names: Vec<String> = self.index.train.iter().map(|i| i.name.clone()).collect();
+        let checks = [
+            (
+                "backbone",
+                meta.backbone.clone(),
+                self.net.name().to_string(),
+            ),
+            (
+                "weights sha256",
+                meta.weight_sha256.clone(),
+                self.fingerprint.clone(),
+            ),
+            (
+                "preprocessing",
+                format!("{:?}", meta.preprocessing),
+                format!("{:?}", self.net.preprocessing()),
+            ),
+            ("data set", meta.dataset.clone(), self.index.name.clone()),
+            ("split", meta.split.clone(), self.index.split.clone()),
+        ];
+        let instances = |v: &[String]| format!("{} training instances", v.len());
+        let checks = checks.into_iter().chain((meta.instances != names).then(|| {
+            (
+                "instances",
+                instances(&meta.instances),
+                instances(&names) + " (or other names)",
+            )
+        }));
+        for (what, theirs, ours) in checks {
+            if theirs != ours {
+                return Err(EvalError::Other(format!(
+                    "{}: made with {what} `{theirs}`, but the config gives `{ours}`; re-create it with `curio extract --config ...`",
+                    path.display()
+                )));
+            }
+        }
+        Ok(())
+    }
+
     /// The extraction job.
     pub fn job(&self) -> curio_features::Job<'_> {
         curio_features::Job {
@@ -114,6 +155,18 @@ impl Extraction {
     }
 }
 
+/// How [`prepare_with`] obtains the features.
+#[derive(Debug, Clone, Default)]
+pub struct PrepareOptions {
+    /// Show progress (the index summary, an extraction progress bar).
+    pub progress: bool,
+    /// Skip (and list) unreadable images instead of failing.
+    pub skip_unreadable: bool,
+    /// Use this feature file (from `curio extract`) instead of the cache, after checking that it
+    /// was made for this config: backbone, weights, preprocessing, data set, split, instances.
+    pub features: Option<PathBuf>,
+}
+
 /// Load the data set, obtain the backbone's weights and the (cached) features.
 pub fn prepare(
     cfg: &EvalConfig,
@@ -121,16 +174,127 @@ pub fn prepare(
     registry: &Registry,
     progress: bool,
 ) -> Result<Prepared, EvalError> {
+    prepare_with(
+        cfg,
+        cache,
+        registry,
+        &PrepareOptions {
+            progress,
+            ..Default::default()
+        },
+    )
+}
+
+/// [`prepare`] with every option.
+pub fn prepare_with(
+    cfg: &EvalConfig,
+    cache: &Path,
+    registry: &Registry,
+    opts: &PrepareOptions,
+) -> Result<Prepared, EvalError> {
     cfg.check_components(registry)?;
+    if let Some(f) = &opts.features {
+        if !f.is_file() {
+            return Err(EvalError::Other(format!(
+                "{}: not found (the --features file)",
+                f.display()
+            )));
+        }
+    }
     let ex = Extraction::new(cfg, cache, registry)?;
-    if progress {
+    if opts.progress {
         eprintln!("{}", ex.index.summary());
     }
-    let opts = curio_features::ExtractOptions {
+    if let Some(path) = &opts.features {
+        let file = curio_features::load(path)?;
+        ex.check(&file.meta, path)?;
+        return Ok(Prepared::from_features(&file, Some(path.clone())));
+    }
+    let xo = curio_features::ExtractOptions {
         batch_size: ex.batch_size,
-        progress,
+        progress: opts.progress,
+        skip_unreadable: opts.skip_unreadable,
         ..Default::default()
     };
-    let (file, path) = curio_features::cached(&ex.job(), cache, &opts)?;
+    let (file, path) = curio_features::cached(&ex.job(), cache, &xo)?;
     Ok(Prepared::from_features(&file, Some(path)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use curio_core::{FeatureExtractor, Preprocessing};
+
+    /// Mean red, green and blue of each image.
+    struct MeanColour(Preprocessing);
+    impl FeatureExtractor for MeanColour {
+        fn name(&self) -> &str {
+            "mean-colour"
+        }
+        fn dim(&self) -> usize {
+            3
+        }
+        fn preprocessing(&self) -> &Preprocessing {
+            &self.0
+        }
+        fn extract(&self, images: &[image::RgbImage]) -> curio_core::Result<Array2<f32>> {
+            Ok(Array2::from_shape_fn((images.len(), 3), |(i, c)| {
+                let img = &images[i];
+                img.pixels().map(|p| p[c] as f32).sum::<f32>() / img.pixels().len() as f32
+            }))
+        }
+    }
+
+    #[test]
+    fn a_feature_file_must_match_the_config() {
+        let dir = tempfile::tempdir().unwrap();
+        for (c, o) in [("cup", "cup1"), ("dog", "dog1")] {
+            let d = dir.path().join("data").join(c).join(o);
+            std::fs::create_dir_all(&d).unwrap();
+            for v in 0..8u8 {
+                image::RgbImage::from_pixel(2, 2, image::Rgb([v * 20, 7, 9]))
+                    .save(d.join(format!("{o}-{v}.png")))
+                    .unwrap();
+            }
+        }
+        let spec = curio_data::DatasetSpec::Eth80 {
+            root: dir.path().join("data"),
+            split: Default::default(),
+        };
+        let pre = Preprocessing {
+            input_size: 2,
+            resize_shorter: None,
+            mean: [0.0; 3],
+            std: [1.0; 3],
+            scale: 1.0,
+        };
+        let ex = Extraction {
+            index: spec.load().unwrap(),
+            net: Box::new(MeanColour(pre)),
+            fingerprint: "abc".into(),
+            batch_size: 4,
+        };
+        let path = dir.path().join("f.safetensors");
+        let opts = curio_features::ExtractOptions {
+            progress: false,
+            ..Default::default()
+        };
+        let file = curio_features::extract(&ex.job(), &path, &opts).unwrap();
+        ex.check(&file.meta, &path).unwrap();
+        let mut other = file.meta.clone();
+        other.weight_sha256 = "def".into();
+        let e = ex.check(&other, &path).unwrap_err().to_string();
+        assert!(
+            e.contains("f.safetensors") && e.contains("`def`") && e.contains("`abc`"),
+            "{e}"
+        );
+        let mut other = file.meta.clone();
+        other.split = "every 3rd view".into();
+        let e = ex.check(&other, &path).unwrap_err().to_string();
+        assert!(e.contains("split") && e.contains("every 3rd view"), "{e}");
+        let mut other = file.meta.clone();
+        other.instances.pop();
+        let e = ex.check(&other, &path).unwrap_err().to_string();
+        assert!(e.contains("instances"), "{e}");
+    }
 }

@@ -140,6 +140,19 @@ pub fn markdown(r: &Results) -> String {
         c.learner.rehearsal.label(),
         c.learner.classifier.label()
     ));
+    if let Some((_, meta)) = &r.features {
+        if !meta.skipped.is_empty() {
+            s.push_str(&format!(
+                "{} unreadable images were skipped (--skip-unreadable): {}.\n\n",
+                meta.skipped.len(),
+                meta.skipped
+                    .iter()
+                    .map(|p| format!("`{p}`"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ));
+        }
+    }
     let ran = r.runs.iter().map(|x| x.increments.len()).min().unwrap_or(0);
     if ran < c.protocol.increments {
         s.push_str(&format!(

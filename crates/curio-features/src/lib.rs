@@ -39,7 +39,7 @@ pub enum FeatureError {
     },
     /// An image could not be decoded (and skipping was not asked for).
     #[error(
-        "unreadable image {path}: {message} (pass --skip-unreadable to skip and list such images)"
+        "unreadable image {path}: {message} (pass --skip-unreadable to `curio extract`, `cargo xtask eval` or `cargo xtask sweep` to skip and list such images)"
     )]
     Image {
         /// The image.
@@ -303,7 +303,13 @@ pub fn extract(
             for &c in todo_ref {
                 let range = c * chunk..((c + 1) * chunk).min(n);
                 let imgs = range
-                    .map(|i| index.load_image(i, idx_cache).map_err(|e| e.to_string()))
+                    .map(|i| {
+                        index.load_image(i, idx_cache).map_err(|e| match e {
+                            // The path is named once, by the error that reports it.
+                            curio_data::DataError::Malformed { message, .. } => message,
+                            other => other.to_string(),
+                        })
+                    })
                     .collect();
                 if tx.send((c, imgs)).is_err() {
                     return;
@@ -474,44 +480,101 @@ pub fn save(file: &FeatureFile, path: &Path) -> Result<(), FeatureError> {
 
 /// Read a feature file written by [`save`].
 pub fn load(path: &Path) -> Result<FeatureFile, FeatureError> {
+    const REDO: &str = "re-create it with `curio extract --config ... --out FILE`";
     let bytes = std::fs::read(path).map_err(|e| file_err(path, e))?;
     let side = sidecar(path);
+    if !side.is_file() {
+        return Err(file_err(
+            path,
+            format!(
+                "its JSON sidecar {} is missing (a feature file is the pair); {REDO}",
+                side.display()
+            ),
+        ));
+    }
     let meta: FeatureMeta =
         serde_json::from_str(&std::fs::read_to_string(&side).map_err(|e| file_err(&side, e))?)
-            .map_err(|e| file_err(&side, e))?;
+            .map_err(|e| file_err(&side, format!("not a readable sidecar ({e}); {REDO}")))?;
     if meta.version != FORMAT_VERSION {
         return Err(file_err(
             path,
             format!(
-                "feature file version {}, this build reads {FORMAT_VERSION}",
+                "feature file version {}, this build reads {FORMAT_VERSION}; {REDO}",
                 meta.version
             ),
         ));
     }
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| file_err(path, e))?;
-    let get = |name: &str| {
-        st.tensor(name)
-            .map_err(|e| file_err(path, format!("tensor `{name}`: {e}")))
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| {
+        file_err(
+            path,
+            format!("not a readable safetensors file ({e}); {REDO}"),
+        )
+    })?;
+    let get = |name: &str, dtype: safetensors::Dtype, rank: usize| {
+        let t = st
+            .tensor(name)
+            .map_err(|e| file_err(path, format!("tensor `{name}`: {e}; {REDO}")))?;
+        if t.dtype() != dtype || t.shape().len() != rank {
+            return Err(file_err(
+                path,
+                format!(
+                    "tensor `{name}` is {:?} of shape {:?}, expected {dtype:?} of rank {rank}; {REDO}",
+                    t.dtype(),
+                    t.shape()
+                ),
+            ));
+        }
+        Ok(t)
     };
-    let f = get("features")?;
+    let f = get("features", safetensors::Dtype::F32, 2)?;
+    let (rows, dim) = (f.shape()[0], f.shape()[1]);
     let features: Vec<f32> = f
         .data()
         .chunks_exact(4)
         .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
         .collect();
-    let labels = get("labels")?
+    let labels: Vec<u32> = get("labels", safetensors::Dtype::U32, 1)?
         .data()
         .chunks_exact(4)
         .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
         .collect();
-    let instance = get("instance")?
+    let instance: Vec<i64> = get("instance", safetensors::Dtype::I64, 1)?
         .data()
         .chunks_exact(8)
-        .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+        .map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes")))
         .collect();
-    let shape = f.shape().to_vec();
-    let features =
-        Array2::from_shape_vec((shape[0], shape[1]), features).map_err(|e| file_err(path, e))?;
+    let bad = |m: String| Err(file_err(path, format!("{m}; {REDO}")));
+    if dim != meta.dim {
+        return bad(format!(
+            "{dim} features per row, the sidecar says {}",
+            meta.dim
+        ));
+    }
+    for (what, n) in [
+        ("labels", labels.len()),
+        ("instance", instance.len()),
+        ("sidecar sources", meta.sources.len()),
+    ] {
+        if n != rows {
+            return bad(format!("{rows} feature rows but {n} {what}"));
+        }
+    }
+    if let Some(l) = labels.iter().find(|&&l| l as usize >= meta.classes.len()) {
+        return bad(format!(
+            "label {l} but the sidecar names {} classes",
+            meta.classes.len()
+        ));
+    }
+    if let Some(i) = instance
+        .iter()
+        .find(|&&i| i < -1 || i >= meta.instances.len() as i64)
+    {
+        return bad(format!(
+            "instance {i} but the sidecar names {} instances (-1 marks a test row)",
+            meta.instances.len()
+        ));
+    }
+    let features = Array2::from_shape_vec((rows, dim), features).map_err(|e| file_err(path, e))?;
     Ok(FeatureFile {
         meta,
         features,

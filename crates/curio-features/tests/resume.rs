@@ -128,7 +128,11 @@ fn a_corrupt_image_is_named_or_skipped() {
     let e = extract(&job, &dir.path().join("a.safetensors"), &opts)
         .unwrap_err()
         .to_string();
-    assert!(e.contains("v03.png"), "{e}");
+    assert_eq!(e.matches("v03.png").count(), 1, "the path once: {e}");
+    assert!(
+        e.contains("xtask eval") && e.contains("--skip-unreadable"),
+        "{e}"
+    );
     let skip = ExtractOptions {
         skip_unreadable: true,
         ..opts
