@@ -31,6 +31,16 @@ pub enum StateError {
         /// What is wrong.
         message: String,
     },
+    /// A field holds a value the learner cannot use (wrong length, non-finite, out of range).
+    #[error("{path}: invalid state file: `{field}`: {message}")]
+    Invalid {
+        /// The file.
+        path: std::path::PathBuf,
+        /// The field, as a path into the JSON (e.g. `memory.classes[1].clusters[0].mean`).
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
     /// The learner could not be rebuilt from the saved config.
     #[error(transparent)]
     Registry(#[from] RegistryError),
@@ -94,8 +104,18 @@ impl LearnerState {
             .unwrap_or(Path::new("."));
         std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;
         let tmp = tempfile::NamedTempFile::new_in(dir).map_err(|e| err(e.to_string()))?;
-        serde_json::to_writer(std::io::BufWriter::new(tmp.as_file()), self)
-            .map_err(|e| err(e.to_string()))?;
+        let mut w = std::io::BufWriter::new(tmp.as_file());
+        serde_json::to_writer(&mut w, self).map_err(|e| err(e.to_string()))?;
+        std::io::Write::flush(&mut w).map_err(|e| err(e.to_string()))?;
+        drop(w);
+        // Temporary files are created 0600; a state file is shared like any other output.
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            tmp.as_file()
+                .set_permissions(std::fs::Permissions::from_mode(0o644))
+                .map_err(|e| err(e.to_string()))?;
+        }
         tmp.persist(path).map_err(|e| err(e.error.to_string()))?;
         Ok(())
     }
@@ -120,7 +140,113 @@ impl LearnerState {
                 "state file version {version:?}; this build reads version {STATE_VERSION}"
             )));
         }
-        serde_json::from_value(head).map_err(|e| err(format!("damaged state file: {e}")))
+        let state: Self =
+            serde_json::from_value(head).map_err(|e| err(format!("damaged state file: {e}")))?;
+        state
+            .validate()
+            .map_err(|(field, message)| StateError::Invalid {
+                path: path.to_path_buf(),
+                field,
+                message,
+            })?;
+        Ok(state)
+    }
+
+    /// Every field the learner will index or allocate from, checked: `(field, what is wrong)`.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        /// Pseudo-rehearsal draws `count` vectors per cluster: bound what a file can make it allocate.
+        const MAX_VALUES: u128 = 1 << 32;
+        let m = &self.memory;
+        let n_classes = m.classes.len();
+        let bad = |f: String, msg: String| Err((f, msg));
+        if n_classes > 0 && m.dim == 0 {
+            return bad("memory.dim".into(), "0 with classes learned".into());
+        }
+        let mut represented: u128 = 0;
+        for (i, class) in m.classes.iter().enumerate() {
+            let at = format!("memory.classes[{i}]");
+            if !self.class_names.is_empty() && class.label >= self.class_names.len() {
+                return bad(
+                    format!("{at}.label"),
+                    format!(
+                        "{} but there are {} class_names",
+                        class.label,
+                        self.class_names.len()
+                    ),
+                );
+            }
+            if m.classes[..i].iter().any(|c| c.label == class.label) {
+                return bad(
+                    format!("{at}.label"),
+                    format!("{} appears twice", class.label),
+                );
+            }
+            for (k, c) in class.clusters.iter().enumerate() {
+                let at = format!("{at}.clusters[{k}]");
+                if c.count == 0 {
+                    return bad(format!("{at}.count"), "0".into());
+                }
+                represented += c.count as u128;
+                for (name, v) in [("mean", &c.mean), ("m2", &c.m2)] {
+                    if v.len() != m.dim {
+                        return bad(
+                            format!("{at}.{name}"),
+                            format!("{} values, memory.dim is {}", v.len(), m.dim),
+                        );
+                    }
+                    if let Some(x) = v
+                        .iter()
+                        .find(|x| !x.is_finite() || (name == "m2" && **x < 0.0))
+                    {
+                        return bad(format!("{at}.{name}"), format!("holds {x}"));
+                    }
+                }
+            }
+        }
+        if represented * m.dim as u128 > MAX_VALUES {
+            return bad(
+                "memory.classes[*].clusters[*].count".into(),
+                format!("{represented} vectors of {} values would be replayed; at most {MAX_VALUES} values", m.dim),
+            );
+        }
+        for (name, (shape, v)) in &self.classifier.tensors {
+            let at = format!("classifier.tensors.{name}");
+            let size = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+            if size != Some(v.len()) {
+                return bad(at, format!("shape {shape:?} but {} values", v.len()));
+            }
+            if let Some(x) = v.iter().find(|x| !x.is_finite()) {
+                return bad(at, format!("holds {x}"));
+            }
+            let want: Option<Vec<usize>> = match name.as_str() {
+                "weight" => Some(vec![n_classes, m.dim]),
+                "bias" => Some(vec![n_classes]),
+                _ => None,
+            };
+            if let Some(w) = want {
+                if shape != &w {
+                    return bad(at, format!("shape {shape:?}, the memory needs {w:?}"));
+                }
+            }
+            if name == "centroids" && (shape.len() != 2 || shape[1] != m.dim) {
+                return bad(
+                    at,
+                    format!(
+                        "shape {shape:?}, the memory's vectors have {} values",
+                        m.dim
+                    ),
+                );
+            }
+            if name == "owner" {
+                if let Some(o) = v
+                    .iter()
+                    .find(|&&o| o < 0.0 || o.fract() != 0.0 || o as usize >= n_classes)
+                {
+                    return bad(at, format!("owner {o}, but there are {n_classes} classes"));
+                }
+            }
+        }
+        Ok(())
     }
 
     /// Rebuild the learner through `registry`.
@@ -132,5 +258,110 @@ impl LearnerState {
                 source,
             })?;
         Ok(l)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    /// A learner that learned two tiny classes, saved; and its JSON.
+    fn saved(dir: &Path) -> (std::path::PathBuf, serde_json::Value) {
+        let registry = Registry::with_builtins();
+        let cfg = LearnerConfig::default();
+        let mut l = registry.learner(&cfg).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        l.learn(
+            ndarray::array![[0.0f32, 1.0, 2.0], [0.5, 1.0, 2.0]].view(),
+            0,
+            &mut rng,
+        )
+        .unwrap();
+        l.learn(ndarray::array![[9.0f32, 8.0, 7.0]].view(), 1, &mut rng)
+            .unwrap();
+        let s = LearnerState::capture(&l, &cfg, vec!["a".into(), "b".into()]);
+        let p = dir.join("s.json");
+        s.save(&p).unwrap();
+        let v = serde_json::to_value(&s).unwrap();
+        (p, v)
+    }
+
+    #[test]
+    fn a_loaded_state_is_validated_field_by_field() {
+        let dir = tempfile::tempdir().unwrap();
+        let (p, good) = saved(dir.path());
+        let loaded = LearnerState::load(&p).unwrap();
+        assert_eq!(serde_json::to_value(&loaded).unwrap(), good);
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let mode = std::fs::metadata(&p).unwrap().permissions().mode();
+            assert_eq!(mode & 0o777, 0o644);
+        }
+        let broken = |edit: &dyn Fn(&mut serde_json::Value)| {
+            let mut v = good.clone();
+            edit(&mut v);
+            std::fs::write(&p, v.to_string()).unwrap();
+            LearnerState::load(&p).unwrap_err().to_string()
+        };
+        let c0 = "/memory/classes/0/clusters/0";
+        let cases: Vec<(Box<dyn Fn(&mut serde_json::Value)>, &str)> = vec![
+            (
+                Box::new(|v| {
+                    v.pointer_mut(&format!("{c0}/mean"))
+                        .unwrap()
+                        .as_array_mut()
+                        .unwrap()
+                        .pop()
+                        .map(|_| ())
+                        .unwrap()
+                }),
+                "memory.classes[0].clusters[0].mean`: 2 values, memory.dim is 3",
+            ),
+            (
+                Box::new(|v| {
+                    *v.pointer_mut(&format!("{c0}/count")).unwrap() = 4_000_000_000u64.into()
+                }),
+                "count`",
+            ),
+            (
+                Box::new(|v| *v.pointer_mut(&format!("{c0}/count")).unwrap() = 0.into()),
+                "count`: 0",
+            ),
+            (
+                Box::new(|v| *v.pointer_mut(&format!("{c0}/m2/1")).unwrap() = (-1.0).into()),
+                "m2`: holds -1",
+            ),
+            (
+                Box::new(|v| *v.pointer_mut("/memory/classes/1/label").unwrap() = 5.into()),
+                "label`: 5 but there are 2 class_names",
+            ),
+            (
+                Box::new(|v| *v.pointer_mut("/memory/classes/1/label").unwrap() = 0.into()),
+                "appears twice",
+            ),
+            (
+                Box::new(|v| {
+                    *v.pointer_mut("/classifier/tensors/weight/0").unwrap() =
+                        serde_json::json!([3, 3])
+                }),
+                "classifier.tensors.weight`: shape [3, 3] but 6 values",
+            ),
+            (
+                Box::new(|v| {
+                    *v.pointer_mut("/classifier/tensors/weight/0").unwrap() =
+                        serde_json::json!([3, 2]);
+                }),
+                "classifier.tensors.weight`: shape [3, 2], the memory needs [2, 3]",
+            ),
+        ];
+        for (edit, want) in cases {
+            let e = broken(edit.as_ref());
+            assert!(
+                e.contains("s.json") && e.contains(want),
+                "{e}\nwanted: {want}"
+            );
+        }
     }
 }
