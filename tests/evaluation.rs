@@ -174,6 +174,16 @@ fn unknown_strategy_or_key_is_a_clear_error() {
             "max_clusters = 0\nrehearsal = {",
             "learner.max_clusters = 0",
         ),
+        (
+            "root = \"unused\"",
+            "root = \"unused\"\nsplit = { group_size = 0 }",
+            "dataset.split.group_size = 0",
+        ),
+        (
+            "kind = \"mnist\"\nroot = \"unused\"",
+            "kind = \"core50\"\nroot = \"unused\"\nsplit = { test_sessions = [3, 12] }",
+            "dataset.split.test_sessions = [3, 12]: CORe50's sessions are 1..=11",
+        ),
     ] {
         let e = EvalConfig::parse(&CONFIG.replace(from, to), "bad.toml".as_ref())
             .unwrap_err()

@@ -2,9 +2,54 @@ use curio_core::{Cluster, ClusterMemory, Result};
 use ndarray::Array2;
 use rand::RngCore;
 
+/// How many clusters each class keeps under a cap of `max` in all: in proportion to its share
+/// (largest remainders), at least one each, never more than it has, and never more than `max`
+/// in all. An error when there are more classes than `max`.
+pub fn allocate(sizes: &[usize], max: usize) -> Result<Vec<usize>> {
+    if sizes.len() > max {
+        return Err(curio_core::CurioError::Other(format!(
+            "a cluster budget of {max} cannot hold {} classes (every class keeps a cluster): raise learner.max_clusters",
+            sizes.len()
+        )));
+    }
+    let total: usize = sizes.iter().sum();
+    if total <= max {
+        return Ok(sizes.to_vec());
+    }
+    let share = |n: usize| max as f64 * n as f64 / total as f64;
+    let mut keep: Vec<usize> = sizes
+        .iter()
+        .map(|&n| (share(n).floor() as usize).clamp(1, n.max(1)))
+        .collect();
+    // The minimum of one can overshoot: take back from the largest allocations.
+    while keep.iter().sum::<usize>() > max {
+        let j = (0..keep.len())
+            .max_by_key(|&j| (keep[j], j))
+            .expect("classes");
+        keep[j] -= 1;
+    }
+    // Hand what is left to the largest remainders.
+    let mut order: Vec<usize> = (0..sizes.len()).collect();
+    order.sort_by(|&a, &b| {
+        let r = |j: usize| share(sizes[j]) - keep[j] as f64;
+        r(b).total_cmp(&r(a)).then(a.cmp(&b))
+    });
+    let mut left = max - keep.iter().sum::<usize>();
+    for &j in order.iter().cycle().take(order.len() * 2) {
+        if left == 0 {
+            break;
+        }
+        if keep[j] < sizes[j] {
+            keep[j] += 1;
+            left -= 1;
+        }
+    }
+    Ok(keep)
+}
+
 /// Enforce a cap of `max_clusters` clusters over all classes (SPEC section 3, from the authors'
-/// code): when the memory holds more, every class keeps clusters in proportion to its share
-/// (at least one), found by k-means over its own centroids. Merged counts add, merged means are
+/// code): when the memory holds more, every class keeps the clusters [`allocate`] gives it,
+/// found by k-means over its own centroids. Merged counts add, merged means are
 /// count-weighted, and merged variances are the mean of the members' variances (members with a
 /// single point have none and are left out of that mean; if no member has one, the count-weighted
 /// spread of the member means is used).
@@ -13,13 +58,13 @@ pub fn reduce_to_budget(
     max_clusters: usize,
     rng: &mut dyn RngCore,
 ) -> Result<()> {
-    let total = memory.n_clusters();
-    if total <= max_clusters || max_clusters == 0 {
+    if memory.n_clusters() <= max_clusters {
         return Ok(());
     }
-    for class in &mut memory.classes {
+    let sizes: Vec<usize> = memory.classes.iter().map(|c| c.clusters.len()).collect();
+    let keeps = allocate(&sizes, max_clusters)?;
+    for (class, keep) in memory.classes.iter_mut().zip(keeps) {
         let n = class.clusters.len();
-        let keep = ((max_clusters as f64 * n as f64 / total as f64).floor() as usize).max(1);
         if keep >= n {
             continue;
         }
@@ -109,5 +154,26 @@ mod tests {
         for k in &memory.classes[0].clusters {
             assert!((k.variance().unwrap()[0] - 0.5).abs() < 1e-12);
         }
+    }
+
+    #[test]
+    fn the_cap_is_exact_or_refused() {
+        // The old rule kept floor(4 * 10 / 13) = 3 for the big class and 1 for each small one: 6.
+        assert_eq!(allocate(&[10, 1, 1, 1], 4).unwrap(), vec![1, 1, 1, 1]);
+        assert_eq!(allocate(&[30, 10], 20).unwrap(), vec![15, 5]);
+        // Largest remainders fill the cap exactly: shares 5.83, 3.33, 0.83.
+        assert_eq!(allocate(&[7, 4, 1], 10).unwrap(), vec![6, 3, 1]);
+        for (sizes, max) in [
+            (vec![5usize, 9, 2, 40], 7usize),
+            (vec![3, 3, 3], 8),
+            (vec![1, 50], 2),
+        ] {
+            let k = allocate(&sizes, max).unwrap();
+            assert_eq!(k.iter().sum::<usize>(), max, "{sizes:?} into {max}: {k:?}");
+            assert!(k.iter().zip(&sizes).all(|(a, n)| *a >= 1 && a <= n));
+        }
+        assert_eq!(allocate(&[2, 3], 10).unwrap(), vec![2, 3]);
+        let e = allocate(&[1, 1, 1], 2).unwrap_err().to_string();
+        assert!(e.contains("max_clusters") && e.contains("3 classes"), "{e}");
     }
 }

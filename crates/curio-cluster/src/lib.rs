@@ -15,7 +15,7 @@ mod class_mean;
 mod kmeans;
 
 pub use aggvar::{calibrate_threshold, AggVar, AggVarParams};
-pub use budget::reduce_to_budget;
+pub use budget::{allocate, reduce_to_budget};
 pub use class_mean::{ClassMean, ClassMeanParams};
 pub use kmeans::{KMeansClusterer, KMeansParams};
 

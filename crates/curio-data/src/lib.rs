@@ -62,6 +62,39 @@ fn default_mnist_name() -> String {
 }
 
 impl DatasetSpec {
+    /// Check the split's values before anything is read; the error names the key as written
+    /// (`dataset.split.test_sessions = [12]`).
+    pub fn validate(&self) -> Result<(), String> {
+        let at_least_one = |key: &str, v: usize| {
+            if v == 0 {
+                Err(format!("dataset.split.{key} = 0: expected an integer >= 1"))
+            } else {
+                Ok(())
+            }
+        };
+        match self {
+            DatasetSpec::Core50 { split, .. } => {
+                if let Some(s) = split.test_sessions.iter().find(|s| !(1..=11).contains(*s)) {
+                    return Err(format!(
+                        "dataset.split.test_sessions = {:?}: CORe50's sessions are 1..=11 ({s} is not)",
+                        split.test_sessions
+                    ));
+                }
+                at_least_one("test_stride", split.test_stride)?;
+                at_least_one("train_stride", split.train_stride)
+            }
+            DatasetSpec::Eth80 { split, .. } | DatasetSpec::Folder { split, .. } => {
+                at_least_one("test_every", split.test_every)?;
+                at_least_one("instances_per_object", split.instances_per_object)
+            }
+            DatasetSpec::Mnist { split, .. } => {
+                at_least_one("group_size", split.group_size)?;
+                at_least_one("instances_per_class", split.instances_per_class)?;
+                at_least_one("test_per_class", split.test_per_class)
+            }
+        }
+    }
+
     /// The root directory.
     pub fn root(&self) -> &std::path::Path {
         match self {

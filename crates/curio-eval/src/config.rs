@@ -161,6 +161,9 @@ impl EvalConfig {
                 message: m,
             })
         };
+        if let Err(m) = self.dataset.validate() {
+            return bad(m);
+        }
         let p = &self.protocol;
         if p.candidates == 0 {
             return bad("protocol.candidates must be >= 1".into());
