@@ -143,8 +143,10 @@ impl IdxCache {
         };
         let (rows, cols, ref px) = *entry;
         let n = rows * cols;
-        let grey = px
-            .get(index * n..(index + 1) * n)
+        let grey = index
+            .checked_mul(n)
+            .and_then(|a| Some(a..a.checked_add(n)?))
+            .and_then(|r| px.get(r))
             .ok_or_else(|| DataError::malformed(file, format!("no image #{index}")))?;
         let mut img = image::RgbImage::new(cols as u32, rows as u32);
         for (p, &g) in img.pixels_mut().zip(grey) {

@@ -58,18 +58,38 @@ fn find(dir: &Path, stem: &str) -> Result<PathBuf, DataError> {
     ))
 }
 
-/// Read a whole IDX file, gunzipping when it starts with the gzip magic.
+/// The most an IDX file may hold once gunzipped (full MNIST's training images are 47 MB).
+pub const MAX_IDX_BYTES: u64 = 1 << 30;
+
+/// Read a whole IDX file, gunzipping when it starts with the gzip magic; at most
+/// [`MAX_IDX_BYTES`] either way.
 pub fn read_idx_file(path: &Path) -> Result<Vec<u8>, DataError> {
-    let raw = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
-    if raw.starts_with(&[0x1f, 0x8b]) {
-        let mut out = Vec::new();
-        flate2::read::GzDecoder::new(&raw[..])
-            .read_to_end(&mut out)
-            .map_err(|e| DataError::io(path, e))?;
-        Ok(out)
-    } else {
-        Ok(raw)
+    let too_big = || {
+        DataError::malformed(
+            path,
+            format!("more than {MAX_IDX_BYTES} bytes: not an IDX file this reader accepts"),
+        )
+    };
+    let file = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
+    let mut raw = Vec::new();
+    file.take(MAX_IDX_BYTES + 1)
+        .read_to_end(&mut raw)
+        .map_err(|e| DataError::io(path, e))?;
+    if raw.len() as u64 > MAX_IDX_BYTES {
+        return Err(too_big());
     }
+    if !raw.starts_with(&[0x1f, 0x8b]) {
+        return Ok(raw);
+    }
+    let mut out = Vec::new();
+    flate2::read::GzDecoder::new(&raw[..])
+        .take(MAX_IDX_BYTES + 1)
+        .read_to_end(&mut out)
+        .map_err(|e| DataError::io(path, e))?;
+    if out.len() as u64 > MAX_IDX_BYTES {
+        return Err(too_big());
+    }
+    Ok(out)
 }
 
 fn header(path: &Path, data: &[u8], magic: u32, dims: usize) -> Result<Vec<usize>, DataError> {
@@ -107,15 +127,8 @@ pub fn load(dir: &Path, split: Split) -> Result<IdxImages, DataError> {
     let lpath = find(dir, &format!("{prefix}-labels-idx1-ubyte"))?;
     let images = read_idx_file(&ipath)?;
     let labels = read_idx_file(&lpath)?;
-    let d = header(&ipath, &images, 0x0000_0803, 3)?;
+    let (n, rows, cols) = images_header(&ipath, &images)?;
     let l = header(&lpath, &labels, 0x0000_0801, 1)?;
-    let (n, rows, cols) = (d[0], d[1], d[2]);
-    if images.len() != 16 + n * rows * cols {
-        return Err(DataError::malformed(
-            &ipath,
-            format!("expected {n} images of {rows}x{cols} pixels after the header"),
-        ));
-    }
     if l[0] != n || labels.len() != 8 + n {
         return Err(DataError::malformed(
             &lpath,
@@ -166,11 +179,63 @@ mod tests {
         let e = load(dir.path(), Split::Train).unwrap_err().to_string();
         assert!(e.contains("train-images-idx3-ubyte"), "{e}");
     }
+
+    #[test]
+    fn mutated_idx_files_are_errors_never_panics() {
+        let dir = tempfile::tempdir().unwrap();
+        write_idx(dir.path(), 5);
+        let images = dir.path().join("t10k-images-idx3-ubyte");
+        let base = std::fs::read(&images).unwrap();
+        let bad = dir.path().join("bad");
+        std::fs::create_dir_all(&bad).unwrap();
+        std::fs::copy(
+            dir.path().join("t10k-labels-idx1-ubyte"),
+            bad.join("t10k-labels-idx1-ubyte"),
+        )
+        .unwrap();
+        let cases = 1500;
+        let parse = |b: &[u8]| {
+            std::fs::write(bad.join("t10k-images-idx3-ubyte"), b).unwrap();
+            load(&bad, Split::Test)
+        };
+        let ran = curio_testkit::never_panics(11, &base, cases, parse).unwrap();
+        assert_eq!(ran, cases + cases / 8);
+        // Gzipped too: the decoder's input mutated.
+        let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+        std::io::Write::write_all(&mut gz, &base).unwrap();
+        let gz = gz.finish().unwrap();
+        std::fs::remove_file(bad.join("t10k-images-idx3-ubyte")).unwrap();
+        let parse = |b: &[u8]| {
+            std::fs::write(bad.join("t10k-images-idx3-ubyte.gz"), b).unwrap();
+            load(&bad, Split::Test)
+        };
+        curio_testkit::never_panics(12, &gz, cases, parse).unwrap();
+        // A header whose counts multiply past usize, or past the file, is refused by name.
+        let mut huge = vec![0, 0, 8, 3];
+        for v in [u32::MAX, u32::MAX, u32::MAX] {
+            huge.extend(v.to_be_bytes());
+        }
+        let e = parse(&huge).unwrap_err().to_string();
+        assert!(e.contains("images of 4294967295x4294967295"), "{e}");
+    }
 }
 
+/// The header of an images file, `(n, rows, cols)`, checked against the file's length (the
+/// product computed without overflow).
 pub(crate) fn images_header(path: &Path, data: &[u8]) -> Result<(usize, usize, usize), DataError> {
     let d = header(path, data, 0x0000_0803, 3)?;
-    Ok((d[0], d[1], d[2]))
+    let (n, rows, cols) = (d[0], d[1], d[2]);
+    let body = n.checked_mul(rows).and_then(|x| x.checked_mul(cols));
+    if rows == 0 || cols == 0 || body.and_then(|b| b.checked_add(16)) != Some(data.len()) {
+        return Err(DataError::malformed(
+            path,
+            format!(
+                "expected {n} images of {rows}x{cols} pixels after the header, found {} bytes",
+                data.len().saturating_sub(16)
+            ),
+        ));
+    }
+    Ok((n, rows, cols))
 }
 
 /// How an MNIST-style set becomes instances: fixed groups of same-class images.

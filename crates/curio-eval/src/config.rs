@@ -229,3 +229,26 @@ impl EvalConfig {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mutated_configs_are_errors_never_panics() {
+        let registry = Registry::with_builtins();
+        for (seed, shipped) in [
+            (41, include_str!("../../../configs/eth80.toml")),
+            (42, include_str!("../../../configs/default.toml")),
+        ] {
+            // Parsing, then building every component as a run would: nothing may panic.
+            let parse = |b: &[u8]| {
+                let cfg = EvalConfig::parse(&String::from_utf8_lossy(b), "c.toml".as_ref())?;
+                cfg.check_components(&registry)
+            };
+            let ran = curio_testkit::never_panics(seed, shipped.as_bytes(), 1500, parse).unwrap();
+            assert_eq!(ran, 1500 + 1500 / 8);
+            assert!(parse(shipped.as_bytes()).is_ok());
+        }
+    }
+}

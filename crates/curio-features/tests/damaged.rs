@@ -120,3 +120,27 @@ fn damaged_files_say_what_is_wrong_and_how_to_recreate_them() {
         "{e}"
     );
 }
+
+#[test]
+fn mutated_feature_files_and_sidecars_are_errors_never_panics() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("f.safetensors");
+    save(&small(), &p).unwrap();
+    let (tensors, sidecar) = (
+        std::fs::read(&p).unwrap(),
+        std::fs::read(dir.path().join("f.json")).unwrap(),
+    );
+    let cases = 2000;
+    let parse = |b: &[u8]| {
+        std::fs::write(&p, b).unwrap();
+        load(&p)
+    };
+    curio_testkit::never_panics(21, &tensors, cases, parse).unwrap();
+    std::fs::write(&p, &tensors).unwrap();
+    let side = dir.path().join("f.json");
+    let parse = |b: &[u8]| {
+        std::fs::write(&side, b).unwrap();
+        load(&p)
+    };
+    curio_testkit::never_panics(22, &sidecar, cases, parse).unwrap();
+}

@@ -203,6 +203,37 @@ mod tests {
     }
 
     #[test]
+    fn nan_values_still_choose_real_candidates() {
+        let mut c = ClassClusters::new(0);
+        c.clusters.push(Cluster::from_point(&[0.0, 0.0]));
+        let view = View(ClusterMemory {
+            dim: 2,
+            classes: vec![c],
+        });
+        let nan = ndarray::array![[f32::NAN, f32::NAN]];
+        let cands = [
+            Candidate::new(0, nan.view()),
+            Candidate::new(1, nan.view()),
+            Candidate::new(2, nan.view()),
+        ];
+        // NaN features make every distance to the first pick NaN, and weight 0 times the
+        // resulting infinite diversity is NaN: every value of the second pick is NaN.
+        let s = DiverseCuriosityParams {
+            weight: 0.0,
+            ..Default::default()
+        }
+        .check()
+        .unwrap()
+        .select(&view, &cands, 2, &mut rand::thread_rng())
+        .unwrap();
+        assert_eq!(
+            s.chosen,
+            vec![0, 1],
+            "the earliest candidates, never usize::MAX"
+        );
+    }
+
+    #[test]
     fn is_built_from_a_config_section() {
         let mut r = Registry::with_builtins();
         register(&mut r);

@@ -351,12 +351,11 @@ mod tests {
             let best = (0..3)
                 .max_by(|&a, &b| s[a].partial_cmp(&s[b]).unwrap())
                 .unwrap();
-            // The posterior saturates for points far from everything, so it only must not prefer a known one.
-            if p == Probability::Posterior {
-                assert!(s[1] >= s[0].min(s[2]), "{p:?}: {s:?}");
-            } else {
-                assert_eq!(best, 1, "{p:?}: {s:?}");
-            }
+            // Strictly: the unseen instance beats both known ones under every definition (its
+            // first image is equally far from both clusters, so even the posterior, which
+            // saturates far from everything, is at most 1/2 there).
+            assert_eq!(best, 1, "{p:?}: {s:?}");
+            assert!(s[1] > s[0].max(s[2]), "{p:?}: {s:?}");
         }
     }
 

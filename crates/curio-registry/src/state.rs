@@ -364,4 +364,22 @@ mod tests {
             );
         }
     }
+
+    #[test]
+    fn mutated_state_files_are_errors_never_panics() {
+        let dir = tempfile::tempdir().unwrap();
+        let (p, _) = saved(dir.path());
+        let base = std::fs::read(&p).unwrap();
+        let registry = Registry::with_builtins();
+        let x = ndarray::array![[0.0f32, 1.0, 2.0]];
+        // Loading, and for what loads, restoring and predicting: nothing may panic.
+        let parse = |b: &[u8]| {
+            std::fs::write(&p, b).unwrap();
+            let s = LearnerState::load(&p)?;
+            let l = s.restore(&registry, &p)?;
+            let _ = l.predict(x.view());
+            Ok::<_, StateError>(())
+        };
+        curio_testkit::never_panics(31, &base, 1500, parse).unwrap();
+    }
 }

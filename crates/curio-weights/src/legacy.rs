@@ -84,11 +84,35 @@ enum Value {
     },
 }
 
+impl Value {
+    /// Values and bytes it holds, counted once each: the cost of cloning it.
+    fn weight(&self) -> usize {
+        match self {
+            Value::Tuple(v) | Value::List(v) => 1 + v.iter().map(Value::weight).sum::<usize>(),
+            Value::Dict(v) => {
+                1 + v
+                    .iter()
+                    .map(|(k, x)| k.weight() + x.weight())
+                    .sum::<usize>()
+            }
+            Value::Str(s) => 1 + s.len(),
+            Value::Bytes(b) | Value::BigInt(b) => 1 + b.len(),
+            _ => 1,
+        }
+    }
+}
+
+/// What copying memoised values may cost in all (a pickle can double a structure with every
+/// memo fetch); the backbones' files need a few thousand.
+const COPY_BUDGET: usize = 1 << 24;
+
 struct Machine<'a> {
     data: &'a [u8],
     pos: usize,
     stack: Vec<Value>,
     memo: HashMap<u32, Value>,
+    /// Left of [`COPY_BUDGET`].
+    budget: usize,
 }
 
 fn bad(msg: impl Into<String>) -> WeightsError {
@@ -126,6 +150,14 @@ impl<'a> Machine<'a> {
         let s = String::from_utf8_lossy(&rest[..n]).into_owned();
         self.pos += n + 1;
         Ok(s)
+    }
+    /// A copy of `v`, paid for from the copy budget.
+    fn copy(&mut self, v: &Value) -> Result<Value, WeightsError> {
+        self.budget = self
+            .budget
+            .checked_sub(v.weight())
+            .ok_or_else(|| bad("the pickle copies more values than a state dict can hold"))?;
+        Ok(v.clone())
     }
     fn pop(&mut self) -> Result<Value, WeightsError> {
         self.stack
@@ -181,7 +213,7 @@ impl<'a> Machine<'a> {
                 let Some(Value::Storage { dtype, key }) = it.next() else {
                     return Err(bad("tensor without storage"));
                 };
-                let offset = as_int(it.next())? as usize;
+                let offset = as_index(it.next())?;
                 let size = as_ints(it.next())?;
                 let stride = as_ints(it.next())?;
                 if size.len() != stride.len() {
@@ -299,17 +331,23 @@ impl<'a> Machine<'a> {
                 }
                 b'q' => {
                     let k = self.u8()? as u32;
-                    let v = self.top()?.clone();
+                    let top = self.pop()?;
+                    let v = self.copy(&top)?;
+                    self.stack.push(top);
                     self.memo.insert(k, v);
                 }
                 b'r' => {
                     let k = self.u32()?;
-                    let v = self.top()?.clone();
+                    let top = self.pop()?;
+                    let v = self.copy(&top)?;
+                    self.stack.push(top);
                     self.memo.insert(k, v);
                 }
                 0x94 => {
                     let k = self.memo.len() as u32;
-                    let v = self.top()?.clone();
+                    let top = self.pop()?;
+                    let v = self.copy(&top)?;
+                    self.stack.push(top);
                     self.memo.insert(k, v);
                 }
                 b'h' | b'j' => {
@@ -318,12 +356,13 @@ impl<'a> Machine<'a> {
                     } else {
                         self.u32()?
                     };
-                    let v = self
+                    let m = self
                         .memo
-                        .get(&k)
-                        .cloned()
+                        .remove(&k)
                         .ok_or_else(|| bad(format!("memo {k} missing")))?;
-                    self.stack.push(v)
+                    let v = self.copy(&m);
+                    self.memo.insert(k, m);
+                    self.stack.push(v?)
                 }
                 b'c' => {
                     let module = self.line()?;
@@ -436,12 +475,15 @@ fn as_int(v: Option<Value>) -> Result<i64, WeightsError> {
     }
 }
 
+/// A non-negative integer (a size, stride or offset); a negative one is an error, not a wrap.
+fn as_index(v: Option<Value>) -> Result<usize, WeightsError> {
+    let i = as_int(v)?;
+    usize::try_from(i).map_err(|_| bad(format!("negative size, stride or offset {i}")))
+}
+
 fn as_ints(v: Option<Value>) -> Result<Vec<usize>, WeightsError> {
     match v {
-        Some(Value::Tuple(items)) => items
-            .into_iter()
-            .map(|i| as_int(Some(i)).map(|x| x as usize))
-            .collect(),
+        Some(Value::Tuple(items)) => items.into_iter().map(|i| as_index(Some(i))).collect(),
         other => Err(bad(format!(
             "expected a tuple of integers, found {other:?}"
         ))),
@@ -478,6 +520,7 @@ pub fn read_legacy(bytes: &[u8]) -> Result<Vec<(String, RawTensor)>, WeightsErro
         pos: 0,
         stack: Vec::new(),
         memo: HashMap::new(),
+        budget: COPY_BUDGET,
     };
     let next = |m: &mut Machine| -> Result<Value, WeightsError> {
         m.stack.clear();
@@ -509,13 +552,16 @@ pub fn read_legacy(bytes: &[u8]) -> Result<Vec<(String, RawTensor)>, WeightsErro
         let n = bytes
             .get(pos..pos + 8)
             .ok_or_else(|| bad("truncated storage header"))?;
-        let count = i64::from_le_bytes(n.try_into().unwrap()) as usize;
+        let count = i64::from_le_bytes(n.try_into().expect("8 bytes"));
+        let count = usize::try_from(count)
+            .map_err(|_| bad(format!("storage {k} has a negative size {count}")))?;
         pos += 8;
         let len = count
             .checked_mul(dtype.size())
             .ok_or_else(|| bad("storage too large"))?;
-        let data = bytes
-            .get(pos..pos + len)
+        let data = pos
+            .checked_add(len)
+            .and_then(|end| bytes.get(pos..end))
             .ok_or_else(|| bad(format!("storage {k} is truncated")))?;
         pos += len;
         storages.insert(k, (dtype, data));
@@ -566,7 +612,8 @@ fn collect_dtypes(v: &Value) -> HashMap<String, Dtype> {
 
 fn element(dtype: Dtype, data: &[u8], i: usize) -> Option<f32> {
     let s = dtype.size();
-    let b = data.get(i * s..(i + 1) * s)?;
+    let start = i.checked_mul(s)?;
+    let b = data.get(start..start.checked_add(s)?)?;
     Some(match dtype {
         Dtype::F32 => f32::from_le_bytes(b.try_into().ok()?),
         Dtype::F64 => f64::from_le_bytes(b.try_into().ok()?) as f32,
@@ -601,15 +648,24 @@ fn gather(
     size: &[usize],
     stride: &[usize],
 ) -> Result<RawTensor, WeightsError> {
-    let n: usize = size.iter().product();
-    let mut out = Vec::with_capacity(n);
+    /// No tensor of the backbones comes near this many elements (1 GiB of f32).
+    const MAX_ELEMENTS: usize = 1 << 28;
+    let n = size
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .filter(|&n| n <= MAX_ELEMENTS)
+        .ok_or_else(|| bad(format!("`{name}` has an impossible size {size:?}")))?;
+    let past = || bad(format!("`{name}` reads past its storage"));
+    // Allocate no more than the storage can fill (strides may repeat elements; the vector grows).
+    let mut out = Vec::with_capacity(n.min(data.len() / dtype.size() + 1));
     let mut idx = vec![0usize; size.len()];
     for _ in 0..n {
-        let at = offset + idx.iter().zip(stride).map(|(i, s)| i * s).sum::<usize>();
-        out.push(
-            element(dtype, data, at)
-                .ok_or_else(|| bad(format!("`{name}` reads past its storage")))?,
-        );
+        let at = idx
+            .iter()
+            .zip(stride)
+            .try_fold(offset, |a, (i, s)| a.checked_add(i.checked_mul(*s)?))
+            .ok_or_else(past)?;
+        out.push(element(dtype, data, at).ok_or_else(past)?);
         for d in (0..size.len()).rev() {
             idx[d] += 1;
             if idx[d] < size[d] {
@@ -735,5 +791,46 @@ pub(crate) mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("magic"), "{e}");
+    }
+
+    /// Cases per parser in `cargo test` (docs/reliability.md); `cargo fuzz` runs for longer.
+    pub(crate) const CASES: usize = 4000;
+
+    #[test]
+    fn mutated_files_are_errors_never_panics() {
+        let base = file(|f| {
+            tensor(f, "layer.weight", "FloatStorage", "0", 6, &[2, 3], &[1, 2]);
+            tensor(f, "bn.num_batches_tracked", "LongStorage", "1", 1, &[], &[]);
+        });
+        let ran = curio_testkit::never_panics(7, &base, CASES, read_legacy).unwrap();
+        assert_eq!(ran, CASES + CASES / 8);
+        // Sizes, strides and offsets that would wrap or allocate are errors.
+        for (size, stride) in [(&[255u8, 255][..], &[1u8, 1][..]), (&[2, 3], &[200, 200])] {
+            let bytes = file(|f| {
+                tensor(f, "w", "FloatStorage", "0", 6, size, stride);
+                tensor(f, "n.num_batches_tracked", "LongStorage", "1", 1, &[], &[]);
+            });
+            let e = read_legacy(&bytes).unwrap_err().to_string();
+            assert!(
+                e.contains("past its storage") || e.contains("impossible size"),
+                "{e}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_memo_bomb_is_refused() {
+        // An empty list memoised, then fetched twice and appended into itself over and over:
+        // each round doubles what a fetch copies.
+        let mut f = vec![0x80, 2, 0x8a, 10];
+        f.extend(MAGIC);
+        f.push(b'.');
+        f.extend([0x80, 2, b']', b'q', 0]);
+        for _ in 0..64 {
+            f.extend([b'h', 0, b'h', 0, b'(', b'e', b'a', b'q', 0]);
+        }
+        f.push(b'.');
+        let e = read_legacy(&f).unwrap_err().to_string();
+        assert!(e.contains("copies more values"), "{e}");
     }
 }
