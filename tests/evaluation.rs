@@ -210,3 +210,34 @@ fn unknown_strategy_or_key_is_a_clear_error() {
         "{e}"
     );
 }
+
+#[test]
+fn another_report_window_is_not_reused() {
+    let Some(prep) = prepared() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let run = |extra: &str| {
+        let text = CONFIG.replace("seeds = [0, 1]", &format!("seeds = [0]{extra}"));
+        let cfg = EvalConfig::parse(&text, "w.toml".as_ref()).unwrap();
+        evaluate(
+            &cfg,
+            &prep,
+            dir.path(),
+            &registry(),
+            &EvalOptions::default(),
+        )
+        .unwrap()
+    };
+    let all = run("");
+    let first = run("\nreport_first = 4");
+    for (a, b) in all.runs.iter().zip(&first.runs) {
+        // Same increments, but the average covers the new window: the run was not reused.
+        assert_eq!(a.increments, b.increments);
+        let mean4 = a.increments[..4].iter().map(|i| i.accuracy).sum::<f64>() / 4.0;
+        assert!(
+            (b.average_incremental_accuracy - mean4).abs() < 1e-12,
+            "{}",
+            b.strategy
+        );
+        assert_ne!(a.fingerprint, b.fingerprint);
+    }
+}

@@ -188,6 +188,45 @@ fn ask_rounds_equal_learning_in_one_program() {
     assert_eq!(asked.len(), 4);
     assert_eq!(state.increments, 4);
 
+    // Independently of the learner: each class represents exactly the images of the instances
+    // answered with it, and its clusters' count-weighted mean is their plain mean.
+    let answered = [(0usize, 0usize), (1, 1), (2, 0), (3, 2)]; // (asked position, class)
+    let row_instance = &file.instance;
+    for (class, cc) in state.memory.classes.iter().enumerate() {
+        assert_eq!(cc.label, class);
+        let rows: Vec<usize> = answered
+            .iter()
+            .filter(|(_, c)| *c == class)
+            .flat_map(|(k, _)| {
+                let inst = file
+                    .meta
+                    .instances
+                    .iter()
+                    .position(|n| n == &asked[*k])
+                    .unwrap();
+                (0..row_instance.len()).filter(move |&r| row_instance[r] == inst as i64)
+            })
+            .collect();
+        assert_eq!(cc.represented(), rows.len() as u64, "class {class}");
+        for d in [0, 200, 400, 783] {
+            let direct = rows
+                .iter()
+                .map(|&r| file.features[[r, d]] as f64)
+                .sum::<f64>()
+                / rows.len() as f64;
+            let from_clusters = cc
+                .clusters
+                .iter()
+                .map(|c| c.count as f64 * c.mean[d])
+                .sum::<f64>()
+                / cc.represented() as f64;
+            assert!(
+                (direct - from_clusters).abs() < 1e-9,
+                "class {class} dim {d}: {direct} vs {from_clusters}"
+            );
+        }
+    }
+
     // The same learning in one program: the asked instances, in order, with the same answers and
     // the same per-round generators (round 3 was skipped).
     let prep = curio_eval::Prepared::from_features(&file, None);
