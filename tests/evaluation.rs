@@ -241,3 +241,52 @@ fn another_report_window_is_not_reused() {
         assert_ne!(a.fingerprint, b.fingerprint);
     }
 }
+
+#[test]
+fn progress_lines_warnings_and_resume_are_reported() {
+    let Some(prep) = prepared() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    // 100 instances in the pool and 105 increments asked for: the pool runs out.
+    let text = CONFIG
+        .replace("seeds = [0, 1]", "seeds = [0]")
+        .replace("increments = 12", "increments = 105")
+        .replace(
+            "classifier = { kind = \"linear\", epochs = 5 }",
+            "classifier = { kind = \"nearest-centroid\" }",
+        );
+    let text = format!("{}\n", &text[..text.find("[[strategies]]").unwrap()])
+        + "[[strategies]]\nkind = \"random\"\n";
+    let cfg = EvalConfig::parse(&text, "p.toml".as_ref()).unwrap();
+    let lines = std::sync::Arc::new(std::sync::Mutex::new(Vec::<String>::new()));
+    let sink = lines.clone();
+    let opts = EvalOptions {
+        log: Some(std::sync::Arc::new(move |l: &str| {
+            sink.lock().unwrap().push(l.to_string())
+        })),
+        ..Default::default()
+    };
+    let res = evaluate(&cfg, &prep, dir.path(), &registry(), &opts).unwrap();
+    assert_eq!(res.runs[0].increments.len(), 100);
+    let said = lines.lock().unwrap().join("\n");
+    assert!(
+        said.contains("  random seed 0: average incremental accuracy"),
+        "{said}"
+    );
+    assert!(
+        said.contains("warning: the pool ran out: some runs stopped after 100 of protocol.increments = 105 increments"),
+        "{said}"
+    );
+    let report = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
+    assert!(
+        report.contains("runs stopped after 100 of the 105 increments"),
+        "{report}"
+    );
+    lines.lock().unwrap().clear();
+    evaluate(&cfg, &prep, dir.path(), &registry(), &opts).unwrap();
+    let said = lines.lock().unwrap().join("\n");
+    assert!(said.contains("reusing 1 finished runs from"), "{said}");
+    assert!(
+        !said.contains("random seed 0:"),
+        "nothing recomputed: {said}"
+    );
+}

@@ -129,7 +129,7 @@ pub struct Results {
 }
 
 /// Options of [`evaluate`].
-#[derive(Debug, Clone, Default)]
+#[derive(Clone, Default)]
 pub struct EvalOptions {
     /// Test hook: stop after this many newly computed runs (as if interrupted).
     pub stop_after_runs: Option<usize>,
@@ -138,6 +138,27 @@ pub struct EvalOptions {
     /// When this becomes true (e.g. set by a Ctrl-C handler), no new run starts; runs already
     /// started finish and are written, and the evaluation returns [`EvalError::Interrupted`].
     pub stop: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
+    /// Where progress lines and warnings go instead of stderr (e.g. a test collecting them).
+    pub log: Option<Log>,
+}
+
+/// A sink for an evaluation's progress lines and warnings.
+pub type Log = std::sync::Arc<dyn Fn(&str) + Send + Sync>;
+
+impl EvalOptions {
+    /// Say `line`: to the log if there is one, else to stderr when verbose.
+    fn say(&self, line: &str) {
+        match &self.log {
+            Some(log) => log(line),
+            None if self.verbose => eprintln!("{line}"),
+            None => {}
+        }
+    }
+
+    /// Progress is reported (a log is set, or verbose).
+    fn reports(&self) -> bool {
+        self.verbose || self.log.is_some()
+    }
 }
 
 /// Run every strategy x seed (in parallel; finished runs in `out/runs/` are reused), then write
@@ -152,16 +173,16 @@ pub fn evaluate(
     cfg.check_components(registry)?;
     let mut cfg = cfg.clone();
     let calibration = calibrate(&mut cfg, prep)?;
-    if let (Some((d, reached)), Some(cal), true) = (calibration, &cfg.calibrate, opts.verbose) {
+    if let (Some((d, reached)), Some(cal)) = (calibration, &cfg.calibrate) {
         if (reached - cal.memory_ratio).abs() > 0.05 * cal.memory_ratio {
-            eprintln!(
+            opts.say(&format!(
                 "warning: calibration could not reach calibrate.memory_ratio = {}: D = {d:.4} gives {reached:.3} clusters per image",
                 cal.memory_ratio
-            );
+            ));
         }
     }
     let runs_dir = out.join("runs");
-    if opts.verbose {
+    if opts.reports() {
         let reusable = cfg
             .strategies
             .iter()
@@ -172,10 +193,10 @@ pub fn evaluate(
             })
             .count();
         if reusable > 0 {
-            eprintln!(
+            opts.say(&format!(
                 "reusing {reusable} finished runs from {}",
                 runs_dir.display()
-            );
+            ));
         }
     }
     let strategies: Vec<(String, Box<dyn QueryStrategy>, &StrategyConfig)> = cfg
@@ -246,8 +267,8 @@ pub fn evaluate(
             if let Some(b) = &bar {
                 b.inc(1);
                 b.set_message(line);
-            } else if opts.verbose {
-                eprintln!("  {line}");
+            } else {
+                opts.say(&format!("  {line}"));
             }
             Ok(r)
         })
@@ -265,14 +286,12 @@ pub fn evaluate(
         });
     }
     let runs: Vec<RunRecord> = results.into_iter().collect::<Result<_, _>>()?;
-    if opts.verbose {
-        if let Some(short) = runs.iter().map(|r| r.increments.len()).min() {
-            if short < cfg.protocol.increments {
-                eprintln!(
-                    "warning: the pool ran out: some runs stopped after {short} of protocol.increments = {} increments",
-                    cfg.protocol.increments
-                );
-            }
+    if let Some(short) = runs.iter().map(|r| r.increments.len()).min() {
+        if short < cfg.protocol.increments {
+            opts.say(&format!(
+                "warning: the pool ran out: some runs stopped after {short} of protocol.increments = {} increments",
+                cfg.protocol.increments
+            ));
         }
     }
     let order: Vec<String> = strategies.iter().map(|s| s.0.clone()).collect();
