@@ -141,6 +141,24 @@ fn oracles_hybrid_and_paired_statistics_on_real_data() {
         report.contains("Paired differences against `margin`"),
         "{report}"
     );
+    // Figure: increments and classes are labelled with integers (decimal labels belong to the
+    // accuracy axes, within [-1, 1]).
+    let svg = std::fs::read_to_string(dir.path().join("fig3.svg")).unwrap();
+    let labels: Vec<&str> = svg
+        .split("<text")
+        .skip(1)
+        .filter_map(|t| {
+            t.split_once('>')
+                .and_then(|(_, r)| r.split_once("</text>"))
+                .map(|x| x.0.trim())
+        })
+        .collect();
+    assert!(labels.contains(&"10"), "{labels:?}");
+    for l in &labels {
+        if let (true, Ok(v)) = (l.contains('.'), l.trim().parse::<f64>()) {
+            assert!(v.abs() <= 1.0, "a fractional increment or class tick: {l}");
+        }
+    }
     let csv = std::fs::read_to_string(dir.path().join("results.csv")).unwrap();
     assert!(csv.starts_with("strategy,diagnostic,seed,increment"));
     // A baseline that names no strategy is refused before anything runs.

@@ -230,3 +230,25 @@ fn main() -> Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    /// `cargo xtask main` compiles for minutes on a cold machine: the alias must let cargo say so.
+    #[test]
+    fn the_alias_shows_the_build() {
+        let cfg = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../.cargo/config.toml"
+        ))
+        .unwrap();
+        let alias = cfg
+            .lines()
+            .find(|l| l.trim_start().starts_with("xtask ="))
+            .expect("an xtask alias");
+        assert!(alias.contains("--package xtask"), "{alias}");
+        assert!(
+            !alias.contains("--quiet") && !alias.contains(" -q"),
+            "{alias}"
+        );
+    }
+}
