@@ -138,6 +138,17 @@ fn oracles_hybrid_and_paired_statistics_on_real_data() {
     let report = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
     assert!(report.contains("oracle-gate (diagnostic)"), "{report}");
     assert!(
+        report.contains(&format!(
+            "Curio {}, config sha256 `",
+            env!("CARGO_PKG_VERSION")
+        )),
+        "{report}"
+    );
+    assert!(
+        report.contains("*Random fallbacks*") && report.contains("*Gate precision*"),
+        "{report}"
+    );
+    assert!(
         report.contains("Paired differences against `margin`"),
         "{report}"
     );
