@@ -100,6 +100,23 @@ fn interrupted_evaluation_resumes_to_identical_results() {
     ] {
         assert!(out.join(f).is_file(), "{f}");
     }
+    // Results are shared like the figures: 0644, not a temporary file's 0600.
+    #[cfg(unix)]
+    for f in ["results.json", "report.md", "runs"] {
+        use std::os::unix::fs::PermissionsExt;
+        let p = if f == "runs" {
+            std::fs::read_dir(out.join("runs"))
+                .unwrap()
+                .next()
+                .unwrap()
+                .unwrap()
+                .path()
+        } else {
+            out.join(f)
+        };
+        let mode = std::fs::metadata(&p).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o644, "{}", p.display());
+    }
     // Consistency: the CSV has one row per increment per run, and the summary matches the runs.
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 3 * 2 * 12);
