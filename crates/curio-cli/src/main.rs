@@ -7,6 +7,8 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 
 mod ask;
+mod session;
+mod web;
 use curio_backbone::{Backbone, BackboneKind};
 
 #[derive(Parser)]
@@ -84,6 +86,15 @@ enum Cmd {
         /// Seed of a new state (candidate sampling and learning draws).
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Ask in a local web page instead of the terminal.
+        #[arg(long)]
+        web: bool,
+        /// Port of the web page (0: any free port).
+        #[arg(long, default_value_t = 8080)]
+        port: u16,
+        /// Address the web page listens on.
+        #[arg(long, default_value = "127.0.0.1")]
+        bind: String,
     },
 }
 
@@ -195,6 +206,9 @@ fn main() -> Result<()> {
             answers,
             rounds,
             seed,
+            web,
+            port,
+            bind,
         } => {
             let mut cfg = curio_eval::EvalConfig::load(&config)?;
             if let Some(r) = root {
@@ -209,6 +223,15 @@ fn main() -> Result<()> {
                     true,
                 )?,
             };
+            if web {
+                let mut session = session::Session::open(&mut cfg, &prep, &state, seed)?;
+                let opts = web::WebOptions {
+                    bind,
+                    port,
+                    root: cfg.dataset.root().to_path_buf(),
+                };
+                return web::serve(&mut session, &prep, &opts);
+            }
             let input: Box<dyn std::io::BufRead> = match answers {
                 Some(p) => Box::new(std::io::BufReader::new(
                     std::fs::File::open(&p).with_context(|| p.display().to_string())?,

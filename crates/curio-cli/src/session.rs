@@ -1,0 +1,290 @@
+//! One teaching session of `curio ask`, shared by the terminal and the web page: the learner
+//! state file, the question in force, and learning each answer (the state written atomically
+//! before the next question exists).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use curio_core::{seeded_rng, QueryStrategy};
+use curio_learner::Learner;
+use curio_registry::{LearnerState, Registry};
+
+/// Streams of the state's seed: one per round and purpose, so a continued session draws exactly
+/// what an uninterrupted one would.
+pub const POOL_STREAM: u64 = 100_000;
+/// See [`POOL_STREAM`].
+pub const ASK_STREAM: u64 = 200_000;
+/// See [`POOL_STREAM`].
+pub const LEARN_STREAM: u64 = 300_000;
+
+/// A question: which instance, shown how, and what the learner thinks it is.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Question {
+    /// Its id: the round it belongs to (1-based). An answer must carry it.
+    pub id: u64,
+    /// The instance (an opaque index into the prepared data).
+    pub instance: usize,
+    /// Its images' sources.
+    pub images: Vec<String>,
+    /// The learner's own guess and its probability, once something is learned.
+    pub guess: Option<(String, f64)>,
+    /// Chosen at random: the strategy had no information yet.
+    pub fallback: bool,
+}
+
+/// What the learner holds, for display.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Progress {
+    /// Classes learned.
+    pub classes: usize,
+    /// Clusters in memory.
+    pub clusters: usize,
+    /// Increments learned.
+    pub increments: usize,
+    /// Test accuracy, when the data set has a test split and something is learned.
+    pub accuracy: Option<f64>,
+}
+
+/// Why an answer was not learned.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum Refused {
+    /// It answers a question that is no longer open (answered already, or never asked).
+    #[error("question {0} is not the open question (answered already?)")]
+    NotOpen(u64),
+}
+
+/// The session.
+pub struct Session<'a> {
+    prep: &'a curio_eval::Prepared,
+    path: PathBuf,
+    state: LearnerState,
+    learner: Learner,
+    strategy: Box<dyn QueryStrategy>,
+    seed: u64,
+    round: u64,
+    asked: Vec<String>,
+    open: Option<Question>,
+    /// Candidates drawn per question (`protocol.candidates`).
+    candidates: usize,
+}
+
+fn extra_u64(s: &LearnerState, key: &str) -> Option<u64> {
+    s.extra.get(key).and_then(|v| v.as_u64())
+}
+
+/// What the features are: backbone, weights, data set and split, and the instances.
+fn features_id(prep: &curio_eval::Prepared) -> String {
+    let what = match &prep.features {
+        Some((_, m)) => format!(
+            "{} features (weights {}) of {} ({})",
+            m.backbone,
+            &m.weight_sha256[..12.min(m.weight_sha256.len())],
+            m.dataset,
+            m.split
+        ),
+        None => "features".to_string(),
+    };
+    format!("{what}, {} instances", prep.instances.len())
+}
+
+impl<'a> Session<'a> {
+    /// Continue from `state_path`, or start a new state there (calibrating the config first).
+    /// A state made with another learner config or other features is refused, naming both.
+    pub fn open(
+        cfg: &mut curio_eval::EvalConfig,
+        prep: &'a curio_eval::Prepared,
+        state_path: &Path,
+        seed: u64,
+    ) -> Result<Self> {
+        let registry = Registry::with_builtins();
+        let config_learner = serde_json::to_value(&cfg.learner)?;
+        let features = features_id(prep);
+        let state = if state_path.exists() {
+            let s = LearnerState::load(state_path)?;
+            if let Some(theirs) = s.extra.get("config_learner") {
+                if theirs != &config_learner {
+                    bail!(
+                        "{}: this state was made with the learner config {theirs}, but the config gives {config_learner}; use another --state or the config it was made with",
+                        state_path.display()
+                    );
+                }
+            }
+            if let Some(theirs) = s.extra.get("features").and_then(|v| v.as_str()) {
+                if theirs != features {
+                    bail!(
+                        "{}: this state was made from {theirs}, but these are {features}; use another --state or the features it was made from",
+                        state_path.display()
+                    );
+                }
+            }
+            s
+        } else {
+            curio_eval::calibrate(cfg, prep)?;
+            let learner = registry.learner(&cfg.learner)?;
+            let mut s = LearnerState::capture(&learner, &cfg.learner, Vec::new());
+            s.extra.insert("config_learner".into(), config_learner);
+            s.extra.insert("features".into(), features.into());
+            s.extra.insert("seed".into(), seed.into());
+            s.extra.insert("round".into(), 0u64.into());
+            s.extra
+                .insert("asked".into(), serde_json::Value::Array(Vec::new()));
+            s
+        };
+        let learner = state.restore(&registry, state_path)?;
+        let seed = extra_u64(&state, "seed").context("state file lacks extra.seed")?;
+        let round = extra_u64(&state, "round").unwrap_or(0);
+        let asked: Vec<String> = state
+            .extra
+            .get("asked")
+            .and_then(|a| serde_json::from_value(a.clone()).ok())
+            .unwrap_or_default();
+        let Some(strategy_cfg) = cfg.strategies.first() else {
+            bail!("the config has no [[strategies]]")
+        };
+        let strategy = registry.query(&strategy_cfg.component)?;
+        Ok(Self {
+            prep,
+            path: state_path.to_path_buf(),
+            state,
+            learner,
+            strategy,
+            seed,
+            round,
+            asked,
+            open: None,
+            candidates: cfg.protocol.candidates,
+        })
+    }
+
+    /// The open question, drawn when there is none; `None` when every instance was asked about.
+    /// Asking again returns the same question until it is answered.
+    pub fn question(&mut self) -> Result<Option<Question>> {
+        if let Some(q) = &self.open {
+            return Ok(Some(q.clone()));
+        }
+        let prep = self.prep;
+        let pool: Vec<usize> = (0..prep.instances.len())
+            .filter(|&i| !self.asked.contains(&prep.names[i]))
+            .collect();
+        if pool.is_empty() {
+            return Ok(None);
+        }
+        let cands = curio_eval::draw_candidates(
+            prep,
+            &pool,
+            self.candidates,
+            &mut seeded_rng(self.seed, POOL_STREAM + self.round),
+        );
+        let sel = self.strategy.select(
+            &self.learner,
+            &cands,
+            1,
+            &mut seeded_rng(self.seed, ASK_STREAM + self.round),
+        )?;
+        let i = cands[sel.chosen[0]].id;
+        let labels = self.learner.labels();
+        let guess = if labels.is_empty() {
+            None
+        } else {
+            let p = self.learner.predict_proba(prep.instances[i].view())?;
+            let mean = p
+                .mean_axis(ndarray::Axis(0))
+                .context("an instance without images")?;
+            let best = (0..mean.len()).fold(0, |b, j| if mean[j] > mean[b] { j } else { b });
+            let name = self
+                .state
+                .class_names
+                .get(labels[best])
+                .cloned()
+                .unwrap_or_else(|| "?".into());
+            Some((name, mean[best] as f64))
+        };
+        let q = Question {
+            id: self.round + 1,
+            instance: i,
+            images: prep.sources.get(i).cloned().unwrap_or_default(),
+            guess,
+            fallback: sel.fallback,
+        };
+        self.open = Some(q.clone());
+        Ok(Some(q))
+    }
+
+    /// Answer question `id` with a class name (a new name makes a new class), or skip it
+    /// (`None`). The answer is learned and the state file written before this returns; it
+    /// returns whether the name was a new class.
+    pub fn answer(&mut self, id: u64, answer: Option<&str>) -> Result<bool> {
+        let q = match &self.open {
+            Some(q) if q.id == id => q.clone(),
+            _ => return Err(Refused::NotOpen(id).into()),
+        };
+        let mut new = false;
+        if let Some(name) = answer {
+            let label = match self.state.class_names.iter().position(|c| c == name) {
+                Some(l) => l,
+                None => {
+                    self.state.class_names.push(name.to_string());
+                    new = true;
+                    self.state.class_names.len() - 1
+                }
+            };
+            self.learner.learn(
+                self.prep.instances[q.instance].view(),
+                label,
+                &mut seeded_rng(self.seed, LEARN_STREAM + self.round),
+            )?;
+            self.asked.push(self.prep.names[q.instance].clone());
+        }
+        self.round += 1;
+        let names = std::mem::take(&mut self.state.class_names);
+        let extra = std::mem::take(&mut self.state.extra);
+        self.state = LearnerState::capture(&self.learner, &self.state.learner, names);
+        self.state.extra = extra;
+        self.state.extra.insert("round".into(), self.round.into());
+        self.state
+            .extra
+            .insert("asked".into(), serde_json::to_value(&self.asked)?);
+        self.state.save(&self.path)?;
+        self.open = None;
+        Ok(new)
+    }
+
+    /// Rounds so far (answered or skipped).
+    pub fn round(&self) -> u64 {
+        self.round
+    }
+
+    /// The class names, in label order.
+    pub fn class_names(&self) -> &[String] {
+        &self.state.class_names
+    }
+
+    /// What the learner holds now. Accuracy compares the names the person gave with the data
+    /// set's class names on its test split.
+    pub fn progress(&self) -> Result<Progress> {
+        let truth = self.prep.features.as_ref().map(|(_, m)| &m.classes);
+        let accuracy = match truth {
+            Some(names) if !self.learner.labels().is_empty() && !self.prep.test_y.is_empty() => {
+                let pred = self.learner.predict(self.prep.test_x.view())?;
+                let right = pred
+                    .iter()
+                    .zip(&self.prep.test_y)
+                    .filter(|(p, y)| self.state.class_names.get(**p) == names.get(**y))
+                    .count();
+                Some(right as f64 / self.prep.test_y.len() as f64)
+            }
+            _ => None,
+        };
+        Ok(Progress {
+            classes: self.learner.labels().len(),
+            clusters: self.learner.memory().n_clusters(),
+            increments: self.learner.increments(),
+            accuracy,
+        })
+    }
+
+    /// The state file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
