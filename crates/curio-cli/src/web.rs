@@ -86,10 +86,12 @@ pub fn serve(
         .to_ip()
         .context("the server has no IP address")?;
     let token = token();
-    println!("curio ask: open http://{addr}/?token={token}");
-    println!("state file: {}", session.path().display());
     use std::io::Write;
-    std::io::stdout().flush()?;
+    let mut out = std::io::stdout();
+    writeln!(out, "curio ask: open http://{addr}/?token={token}")?;
+    // Later lines are best effort: the server keeps serving if its output goes away.
+    let _ = writeln!(out, "state file: {}", session.path().display());
+    let _ = out.flush();
     for req in server.incoming_requests() {
         let url = req.url().to_string();
         let path = url.split('?').next().unwrap_or("").to_string();

@@ -1,0 +1,527 @@
+//! `curio ask --web` on the real ETH-80 images in ../shared: the HTTP surface (token, body cap,
+//! only the data set's images, one answer per question, restart), and a real headless Chromium
+//! answering three questions by typing and clicking.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use curio_core::{FeatureExtractor, Preprocessing};
+use ndarray::Array2;
+
+/// Mean colour of a 4 x 4 grid of cells: a real (if simple) image feature, cheap enough to
+/// extract for every ETH-80 image in a test.
+struct GridColour(Preprocessing);
+
+impl FeatureExtractor for GridColour {
+    fn name(&self) -> &str {
+        "grid-colour"
+    }
+    fn dim(&self) -> usize {
+        48
+    }
+    fn preprocessing(&self) -> &Preprocessing {
+        &self.0
+    }
+    fn extract(&self, images: &[image::RgbImage]) -> curio_core::Result<Array2<f32>> {
+        let mut out = Array2::zeros((images.len(), 48));
+        for (i, img) in images.iter().enumerate() {
+            let (w, h) = (img.width().max(1), img.height().max(1));
+            let mut n = [0f32; 16];
+            for (x, y, p) in img.enumerate_pixels() {
+                let cell = (4 * y / h * 4 + 4 * x / w) as usize;
+                n[cell] += 1.0;
+                for c in 0..3 {
+                    out[[i, cell * 3 + c]] += p[c] as f32 / 255.0;
+                }
+            }
+            for cell in 0..16 {
+                for c in 0..3 {
+                    out[[i, cell * 3 + c]] /= n[cell].max(1.0);
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+fn shared(rel: &str) -> Option<PathBuf> {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared")
+        .join(rel);
+    if p.exists() {
+        return Some(p);
+    }
+    if std::env::var_os("CURIO_SKIP_MISSING_DATA").is_some() {
+        eprintln!(
+            "skipped: {} is absent (CURIO_SKIP_MISSING_DATA is set)",
+            p.display()
+        );
+        return None;
+    }
+    panic!(
+        "{} is absent: the real-data tests need ../shared beside the repository",
+        p.display()
+    );
+}
+
+const CONFIG: &str = r#"
+name = "web-ask"
+[dataset]
+kind = "eth80"
+root = "ROOT"
+[backbone]
+kind = "none"
+[learner]
+clusterer = { kind = "agg-var", threshold = 0.3 }
+rehearsal = { kind = "gaussian" }
+classifier = { kind = "nearest-centroid" }
+[protocol]
+candidates = 5
+increments = 1
+seeds = [0]
+[[strategies]]
+kind = "hybrid"
+"#;
+
+/// A config and a feature file for the data set at `root`, written into `dir`.
+fn setup(dir: &Path, root: &Path) -> (PathBuf, PathBuf) {
+    let spec = curio_data::DatasetSpec::Eth80 {
+        root: root.to_path_buf(),
+        split: Default::default(),
+    };
+    let index = spec.load().unwrap();
+    let net = GridColour(Preprocessing {
+        input_size: 128,
+        resize_shorter: None,
+        mean: [0.0; 3],
+        std: [1.0; 3],
+        scale: 1.0,
+    });
+    let job = curio_features::Job {
+        index: &index,
+        extractor: &net,
+        weight_sha256: "none",
+    };
+    let feats = dir.join("grid.safetensors");
+    let opts = curio_features::ExtractOptions {
+        progress: false,
+        ..Default::default()
+    };
+    curio_features::extract(&job, &feats, &opts).unwrap();
+    let cfg = dir.join("ask.toml");
+    std::fs::write(&cfg, CONFIG.replace("ROOT", &root.display().to_string())).unwrap();
+    (cfg, feats)
+}
+
+/// `curio ask --web` on port 0; the child and the URL it prints.
+fn start(cfg: &Path, feats: &Path, state: &Path) -> (Child, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .args(["ask", "--web", "--port", "0", "--config"])
+        .arg(cfg)
+        .arg("--features")
+        .arg(feats)
+        .arg("--state")
+        .arg(state)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    out.read_line(&mut line).unwrap();
+    // Keep reading what it prints, so that it never writes into a closed pipe.
+    std::thread::spawn(move || std::io::copy(&mut out, &mut std::io::sink()));
+    let url = line
+        .trim()
+        .strip_prefix("curio ask: open ")
+        .unwrap_or_else(|| panic!("unexpected first line: {line:?}"))
+        .to_string();
+    (child, url)
+}
+
+/// One HTTP/1.1 request with `Connection: close`: (status, body).
+fn http(url: &str, method: &str, path: &str, body: &[u8]) -> (u16, String) {
+    let host = url
+        .trim_start_matches("http://")
+        .split('/')
+        .next()
+        .unwrap()
+        .to_string();
+    let mut s = TcpStream::connect(&host).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    write!(
+        s,
+        "{method} {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+        body.len()
+    )
+    .unwrap();
+    s.write_all(body).unwrap();
+    let mut raw = Vec::new();
+    let _ = s.read_to_end(&mut raw);
+    let text = String::from_utf8_lossy(&raw).into_owned();
+    let status = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    let body = text.split_once("\r\n\r\n").map_or("", |x| x.1).to_string();
+    (status, body)
+}
+
+fn token_of(url: &str) -> String {
+    url.split_once("token=").unwrap().1.to_string()
+}
+
+#[test]
+fn web_ask_serves_only_the_data_set_and_learns_each_answer_once() {
+    let Some(eth) = shared("data/eth80-128") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    // A small copy of ETH-80 (2 categories x 2 objects) with one view a symlink out of the root.
+    let root = dir.path().join("eth");
+    let outside = dir.path().join("outside.png");
+    std::fs::copy(eth.join("cup/cup1/cup1-000-000.png"), &outside).unwrap();
+    for (c, o) in [
+        ("apple", "apple1"),
+        ("apple", "apple2"),
+        ("cup", "cup1"),
+        ("cup", "cup2"),
+    ] {
+        let to = root.join(c).join(o);
+        std::fs::create_dir_all(&to).unwrap();
+        for f in curio_data::image_files(&eth.join(c).join(o)).unwrap() {
+            std::fs::copy(&f, to.join(f.file_name().unwrap())).unwrap();
+        }
+    }
+    // The second view in file order is a training view (every 4th from the first is a test view).
+    let link = curio_data::image_files(&root.join("cup/cup2")).unwrap()[1].clone();
+    let link_name = link.file_name().unwrap().to_string_lossy().into_owned();
+    std::fs::remove_file(&link).unwrap();
+    std::os::unix::fs::symlink(&outside, &link).unwrap();
+    let (cfg, feats) = setup(dir.path(), &root);
+    let state = dir.path().join("state.json");
+    let (mut child, url) = start(&cfg, &feats, &state);
+    let t = token_of(&url);
+    let api = |p: &str| format!("{p}?token={t}");
+
+    // The page needs no token; everything else does.
+    assert_eq!(http(&url, "GET", "/", b"").0, 200);
+    assert_eq!(http(&url, "GET", "/api/question", b"").0, 403);
+    assert_eq!(http(&url, "GET", "/api/question?token=wrong", b"").0, 403);
+    let (code, q1) = http(&url, "GET", &api("/api/question"), b"");
+    assert_eq!(code, 200, "{q1}");
+    let q1: serde_json::Value = serde_json::from_str(&q1).unwrap();
+    // Reloading shows the same question.
+    let (_, again) = http(&url, "GET", &api("/api/question"), b"");
+    let again: serde_json::Value = serde_json::from_str(&again).unwrap();
+    assert_eq!(q1["question"], again["question"]);
+    assert!(q1["question"].get("label").is_none() && q1["question"]["guess"].is_null());
+
+    // Only the data set's images, by index.
+    let img = q1["question"]["images"][0].as_str().unwrap().to_string();
+    let (code, body) = http(&url, "GET", &api(&img), b"");
+    assert!(code == 200 && body.len() > 100, "{code}");
+    let linked = {
+        let f = curio_features::load(&feats).unwrap();
+        let prep = curio_eval::Prepared::from_features(&f, None);
+        let (i, k) = (0..prep.sources.len())
+            .find_map(|i| {
+                prep.sources[i]
+                    .iter()
+                    .position(|s| s.ends_with(&link_name))
+                    .map(|k| (i, k))
+            })
+            .expect("the symlinked view is a training view");
+        format!("/image/{i}/{k}")
+    };
+    for bad in [
+        linked,
+        "/image/0/999".into(),
+        "/image/99999/0".into(),
+        "/image/../../etc/passwd".into(),
+        "/image/0/../../outside.png".into(),
+        format!("/image/{}", outside.display()),
+        "/image/-1/0".into(),
+        "/etc/passwd".into(),
+    ] {
+        assert_eq!(http(&url, "GET", &api(&bad), b"").0, 404, "{bad}");
+    }
+
+    // Answers: capped bodies, the open question only, once.
+    let big = vec![b'x'; 20_000];
+    assert_eq!(http(&url, "POST", &api("/api/answer"), &big).0, 413);
+    assert_eq!(
+        http(
+            &url,
+            "POST",
+            "/api/answer",
+            b"{\"question\":1,\"class\":\"cup\"}"
+        )
+        .0,
+        403
+    );
+    let id = q1["question"]["id"].as_u64().unwrap();
+    let body = format!("{{\"question\":{id},\"class\":\"apple\"}}");
+    let (code, after) = http(&url, "POST", &api("/api/answer"), body.as_bytes());
+    assert_eq!(code, 200, "{after}");
+    let after: serde_json::Value = serde_json::from_str(&after).unwrap();
+    assert_eq!(after["progress"]["increments"], 1);
+    assert_eq!(after["question"]["id"], id + 1);
+    // A double click or a second tab: the same answer again is refused, not learned twice.
+    let (code, _) = http(&url, "POST", &api("/api/answer"), body.as_bytes());
+    assert_eq!(code, 409);
+    let saved = curio_registry::LearnerState::load(&state).unwrap();
+    assert_eq!(
+        (saved.increments, saved.class_names.clone()),
+        (1, vec!["apple".to_string()])
+    );
+    // Skipping advances without learning.
+    let skip = format!("{{\"question\":{},\"class\":null}}", id + 1);
+    assert_eq!(
+        http(&url, "POST", &api("/api/answer"), skip.as_bytes()).0,
+        200
+    );
+    assert_eq!(
+        curio_registry::LearnerState::load(&state)
+            .unwrap()
+            .increments,
+        1
+    );
+    child.kill().unwrap();
+    child.wait().unwrap();
+
+    // Restarted, it continues from the state file with a new token.
+    let (mut child, url2) = start(&cfg, &feats, &state);
+    assert_ne!(token_of(&url2), t);
+    let (code, q) = http(
+        &url2,
+        "GET",
+        &format!("/api/question?token={}", token_of(&url2)),
+        b"",
+    );
+    assert_eq!(code, 200);
+    let q: serde_json::Value = serde_json::from_str(&q).unwrap();
+    assert_eq!(q["question"]["id"], id + 2);
+    assert_eq!(q["classes"], serde_json::json!(["apple"]));
+    child.kill().unwrap();
+    child.wait().unwrap();
+}
+
+/// Chromium's DevTools over a WebSocket.
+struct DevTools {
+    ws: tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<TcpStream>>,
+    next: u64,
+}
+
+impl DevTools {
+    fn call(&mut self, method: &str, params: serde_json::Value) -> serde_json::Value {
+        self.next += 1;
+        let id = self.next;
+        let msg = serde_json::json!({ "id": id, "method": method, "params": params });
+        self.ws
+            .send(tungstenite::Message::text(msg.to_string()))
+            .unwrap();
+        loop {
+            let m = self.ws.read().unwrap();
+            if let Ok(text) = m.to_text() {
+                let v: serde_json::Value = serde_json::from_str(text).unwrap_or_default();
+                if v["id"] == id {
+                    assert!(v.get("error").is_none(), "{method}: {v}");
+                    return v["result"].clone();
+                }
+            }
+        }
+    }
+
+    fn eval(&mut self, js: &str) -> serde_json::Value {
+        let r = self.call(
+            "Runtime.evaluate",
+            serde_json::json!({ "expression": js, "returnByValue": true }),
+        );
+        r["result"]["value"].clone()
+    }
+
+    /// Wait (at most 30 s) until `js` is true.
+    fn wait_for(&mut self, js: &str) {
+        let start = Instant::now();
+        while self.eval(js) != serde_json::Value::Bool(true) {
+            assert!(
+                start.elapsed() < Duration::from_secs(30),
+                "timed out waiting for {js}"
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    /// A real mouse click at the centre of the element `selector`.
+    fn click(&mut self, selector: &str) {
+        let r = self.eval(&format!(
+            "(() => {{ const b = document.querySelector({selector:?}).getBoundingClientRect(); return [b.x + b.width / 2, b.y + b.height / 2]; }})()"
+        ));
+        let (x, y) = (r[0].as_f64().unwrap(), r[1].as_f64().unwrap());
+        for kind in ["mousePressed", "mouseReleased"] {
+            self.call(
+                "Input.dispatchMouseEvent",
+                serde_json::json!({ "type": kind, "x": x, "y": y, "button": "left", "clickCount": 1 }),
+            );
+        }
+    }
+
+    /// Type `text` into the element `selector`.
+    fn type_into(&mut self, selector: &str, text: &str) {
+        self.click(selector);
+        self.call("Input.insertText", serde_json::json!({ "text": text }));
+    }
+}
+
+/// Debian's chromium, installed with apt-get when missing.
+fn chromium() -> PathBuf {
+    let bin = PathBuf::from("/usr/bin/chromium");
+    if !bin.exists() {
+        eprintln!("installing Debian's chromium with apt-get");
+        for args in [&["update"][..], &["install", "-y", "chromium"]] {
+            let ok = Command::new("apt-get")
+                .args(args)
+                .status()
+                .map(|s| s.success())
+                .unwrap_or(false);
+            assert!(
+                ok,
+                "cannot install chromium: `apt-get {}` failed",
+                args.join(" ")
+            );
+        }
+    }
+    assert!(
+        bin.exists(),
+        "chromium is not at {} after installing it",
+        bin.display()
+    );
+    bin
+}
+
+#[test]
+fn browser_answers_three_questions_by_typing_and_clicking() {
+    let Some(eth) = shared("data/eth80-128") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let (cfg, feats) = setup(dir.path(), &eth);
+    let state = dir.path().join("state.json");
+    let (mut server, url) = start(&cfg, &feats, &state);
+    let profile = dir.path().join("chromium-profile");
+    let mut browser = Command::new(chromium())
+        .args([
+            "--headless=new",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--no-first-run",
+            "--remote-debugging-address=127.0.0.1",
+            "--remote-debugging-port=0",
+            "--window-size=1100,900",
+        ])
+        .arg(format!("--user-data-dir={}", profile.display()))
+        .arg(&url)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("chromium starts");
+    // It says where DevTools listen; wait for that line at most 30 s.
+    let (tx, rx) = std::sync::mpsc::channel();
+    let stderr = browser.stderr.take().unwrap();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if let Some(ws) = line.split("DevTools listening on ").nth(1) {
+                let _ = tx.send(ws.trim().to_string());
+            }
+        }
+    });
+    let Ok(browser_ws) = rx.recv_timeout(Duration::from_secs(30)) else {
+        let _ = browser.kill();
+        let _ = server.kill();
+        panic!("chromium did not start its DevTools server within 30 s");
+    };
+    let port = browser_ws
+        .split(':')
+        .nth(2)
+        .unwrap()
+        .split('/')
+        .next()
+        .unwrap()
+        .to_string();
+    let (_, list) = http(
+        &format!("http://127.0.0.1:{port}"),
+        "GET",
+        "/json/list",
+        b"",
+    );
+    let targets: serde_json::Value = serde_json::from_str(&list).unwrap();
+    let page_ws = targets
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["type"] == "page")
+        .and_then(|t| t["webSocketDebuggerUrl"].as_str())
+        .unwrap()
+        .to_string();
+    let (ws, _) = tungstenite::connect(page_ws.as_str()).unwrap();
+    let mut dt = DevTools { ws, next: 0 };
+
+    // Question 1: a new class, typed (a name with markup in it, shown as text).
+    dt.wait_for("document.getElementById('question').textContent.startsWith('Question 1')");
+    dt.wait_for("document.querySelectorAll('#images img').length > 0 && [...document.querySelectorAll('#images img')].every(i => i.complete && i.naturalWidth > 0)");
+    dt.type_into("#new-class", "mug<b>");
+    dt.click("#add");
+    // Question 2: another new class.
+    dt.wait_for("document.getElementById('question').textContent.startsWith('Question 2')");
+    dt.type_into("#new-class", "horse");
+    dt.click("#add");
+    // Question 3: a known class, by its button.
+    dt.wait_for("document.getElementById('question').textContent.startsWith('Question 3')");
+    dt.click("#class-0");
+    dt.wait_for("document.getElementById('stats').textContent.includes('3 increments')");
+    assert_eq!(
+        dt.eval("document.getElementById('classes').textContent.includes('mug<b>')"),
+        true
+    );
+    assert_eq!(dt.eval("document.querySelectorAll('#classes b').length"), 0);
+    assert_eq!(
+        dt.eval("document.getElementById('guess').textContent.startsWith('My guess: ')"),
+        true
+    );
+    let shot = dt.call(
+        "Page.captureScreenshot",
+        serde_json::json!({ "format": "png" }),
+    );
+    let png = base64::Engine::decode(
+        &base64::engine::general_purpose::STANDARD,
+        shot["data"].as_str().unwrap(),
+    )
+    .unwrap();
+    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("browser");
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("ask-web.png"), &png).unwrap();
+    assert!(png.starts_with(b"\x89PNG"));
+    eprintln!("screenshot: {}", out.join("ask-web.png").display());
+
+    browser.kill().unwrap();
+    browser.wait().unwrap();
+    server.kill().unwrap();
+    server.wait().unwrap();
+    let s = curio_registry::LearnerState::load(&state).unwrap();
+    assert_eq!(s.increments, 3);
+    assert_eq!(
+        s.class_names,
+        vec!["mug<b>".to_string(), "horse".to_string()]
+    );
+    assert_eq!(s.memory.classes.len(), 2);
+    assert_eq!(
+        s.memory.classes[0].represented(),
+        20,
+        "two instances of 10 views as `mug<b>`"
+    );
+}
