@@ -473,7 +473,12 @@ fn browser_answers_three_questions_by_typing_and_clicking() {
 
     // Question 1: a new class, typed (a name with markup in it, shown as text).
     dt.wait_for("document.getElementById('question').textContent.startsWith('Question 1')");
-    dt.wait_for("document.querySelectorAll('#images img').length > 0 && [...document.querySelectorAll('#images img')].every(i => i.complete && i.naturalWidth > 0)");
+    dt.wait_for("document.querySelectorAll('#images img').length > 0 && [...document.querySelectorAll('#images img')].every(i => i.complete)");
+    let shown = dt.eval("[...document.querySelectorAll('#images img')].map(i => i.naturalWidth)");
+    assert!(
+        shown.as_array().unwrap().iter().all(|w| w.as_u64() == Some(128)),
+        "every view is shown at 128 px: {shown}"
+    );
     dt.type_into("#new-class", "mug<b>");
     dt.click("#add");
     // Question 2: another new class.
