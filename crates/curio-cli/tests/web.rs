@@ -47,6 +47,9 @@ impl FeatureExtractor for GridColour {
     }
 }
 
+/// The two tests each run a server (and one a browser): one at a time, so neither starves.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn shared(rel: &str) -> Option<PathBuf> {
     let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../../../shared")
@@ -476,7 +479,11 @@ fn browser_answers_three_questions_by_typing_and_clicking() {
     dt.wait_for("document.querySelectorAll('#images img').length > 0 && [...document.querySelectorAll('#images img')].every(i => i.complete)");
     let shown = dt.eval("[...document.querySelectorAll('#images img')].map(i => i.naturalWidth)");
     assert!(
-        shown.as_array().unwrap().iter().all(|w| w.as_u64() == Some(128)),
+        shown
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|w| w.as_u64() == Some(128)),
         "every view is shown at 128 px: {shown}"
     );
     dt.type_into("#new-class", "mug<b>");
