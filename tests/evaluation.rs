@@ -145,16 +145,13 @@ fn unknown_strategy_or_key_is_a_clear_error() {
     let bad = CONFIG.replace("kind = \"softmax\"", "kind = \"sofmax\"");
     let cfg = EvalConfig::parse(&bad, "bad.toml".as_ref()).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let e = evaluate(
-        &cfg,
-        &prep,
-        dir.path(),
-        &registry(),
-        &EvalOptions::default(),
-    )
-    .err()
-    .unwrap()
-    .to_string();
+    let run_err = |cfg: &EvalConfig| {
+        evaluate(cfg, &prep, dir.path(), &registry(), &EvalOptions::default())
+            .err()
+            .unwrap()
+            .to_string()
+    };
+    let e = run_err(&cfg);
     assert!(e.contains("sofmax") && e.contains("softmax"), "{e}");
     let bad = CONFIG.replace("increments = 12", "increments = 12\nincrement = 3");
     let e = EvalConfig::parse(&bad, "bad.toml".as_ref())
@@ -163,16 +160,7 @@ fn unknown_strategy_or_key_is_a_clear_error() {
     assert!(e.contains("bad.toml") && e.contains("increment"), "{e}");
     let bad = CONFIG.replace("weight = 0.5", "weight = -1.0");
     let cfg = EvalConfig::parse(&bad, "bad.toml".as_ref()).unwrap();
-    let e = evaluate(
-        &cfg,
-        &prep,
-        dir.path(),
-        &registry(),
-        &EvalOptions::default(),
-    )
-    .err()
-    .unwrap()
-    .to_string();
+    let e = run_err(&cfg);
     assert!(e.contains("weight") && e.contains("-1"), "{e}");
     // Values are named as written, before anything runs.
     for (from, to, want) in [
@@ -212,16 +200,7 @@ fn unknown_strategy_or_key_is_a_clear_error() {
         .replace("threshold = 5.0", "threshold = -2.0")
         .replace("[protocol]", "[calibrate]\nmemory_ratio = 0.3\n[protocol]");
     let cfg = EvalConfig::parse(&bad, "bad.toml".as_ref()).unwrap();
-    let e = evaluate(
-        &cfg,
-        &prep,
-        dir.path(),
-        &registry(),
-        &EvalOptions::default(),
-    )
-    .err()
-    .unwrap()
-    .to_string();
+    let e = run_err(&cfg);
     assert!(
         e.contains("[learner]") && e.contains("threshold") && e.contains("-2"),
         "{e}"

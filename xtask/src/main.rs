@@ -46,12 +46,8 @@ enum Cmd {
         /// Override the data set location.
         #[arg(long)]
         root: Option<PathBuf>,
-        /// Use this feature file (from `curio extract`), checked against the config.
-        #[arg(long)]
-        features: Option<PathBuf>,
-        /// Skip (and list in the report) images that cannot be decoded.
-        #[arg(long)]
-        skip_unreadable: bool,
+        #[command(flatten)]
+        features: FeatureArgs,
     },
     /// Run every cell of a parameter sweep and write one combined table.
     Sweep {
@@ -64,12 +60,8 @@ enum Cmd {
         /// Override the data set location.
         #[arg(long)]
         root: Option<PathBuf>,
-        /// Use this feature file (from `curio extract`), checked against the config.
-        #[arg(long)]
-        features: Option<PathBuf>,
-        /// Skip (and list in the report) images that cannot be decoded.
-        #[arg(long)]
-        skip_unreadable: bool,
+        #[command(flatten)]
+        features: FeatureArgs,
     },
     /// The paper's MNIST illustration (points beside pseudo-exemplars).
     FigureMnist {
@@ -91,6 +83,27 @@ enum Cmd {
         #[arg(long, default_value = "../shared/data/eth80-128")]
         root: PathBuf,
     },
+}
+
+/// How `eval` and `sweep` obtain their features.
+#[derive(clap::Args)]
+struct FeatureArgs {
+    /// Use this feature file (from `curio extract`), checked against the config.
+    #[arg(long)]
+    features: Option<PathBuf>,
+    /// Skip (and list in the report) images that cannot be decoded.
+    #[arg(long)]
+    skip_unreadable: bool,
+}
+
+impl FeatureArgs {
+    fn options(self) -> curio_eval::PrepareOptions {
+        curio_eval::PrepareOptions {
+            progress: true,
+            skip_unreadable: self.skip_unreadable,
+            features: self.features,
+        }
+    }
 }
 
 /// A flag set by Ctrl-C or SIGTERM (the handler is installed once): evaluations stop starting
@@ -202,29 +215,15 @@ fn main() -> Result<()> {
             out,
             root,
             features,
-            skip_unreadable,
         } => {
-            let opts = curio_eval::PrepareOptions {
-                progress: true,
-                skip_unreadable,
-                features,
-            };
-            eval(&cache, &config, &out, root, opts)?;
+            eval(&cache, &config, &out, root, features.options())?;
         }
         Cmd::Sweep {
             config,
             out,
             root,
             features,
-            skip_unreadable,
-        } => {
-            let opts = curio_eval::PrepareOptions {
-                progress: true,
-                skip_unreadable,
-                features,
-            };
-            sweep::run(&cache, &config, &out, root, &opts)?
-        }
+        } => sweep::run(&cache, &config, &out, root, &features.options())?,
         Cmd::FigureMnist { config, root, out } => figure::run(&config, root, &out)?,
         Cmd::Bench { what, root } => bench::run(&what, &cache, &root)?,
     }

@@ -124,15 +124,32 @@ impl EvalConfig {
     /// bad parameter is reported before any data is loaded or feature extracted. The learner is
     /// built with the thresholds as written, even where `[calibrate]` will replace them.
     pub fn check_components(&self, registry: &Registry) -> Result<(), EvalError> {
+        self.check_learner(registry)?;
+        self.build_strategies(registry).map(drop)
+    }
+
+    /// Build the learner as written (an error is prefixed `[learner]`).
+    pub fn check_learner(&self, registry: &Registry) -> Result<(), EvalError> {
         registry
             .learner(&self.learner)
-            .map_err(|e| EvalError::Other(format!("[learner]: {e}")))?;
-        for (i, s) in self.strategies.iter().enumerate() {
-            registry.query(&s.component).map_err(|e| {
-                EvalError::Other(format!("strategies[{i}] (`{}`): {e}", s.display()))
-            })?;
-        }
-        Ok(())
+            .map(drop)
+            .map_err(|e| EvalError::Other(format!("[learner]: {e}")))
+    }
+
+    /// Every strategy, built through `registry`; an error names the strategy as written.
+    pub fn build_strategies(
+        &self,
+        registry: &Registry,
+    ) -> Result<Vec<Box<dyn curio_core::QueryStrategy>>, EvalError> {
+        self.strategies
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                registry.query(&s.component).map_err(|e| {
+                    EvalError::Other(format!("strategies[{i}] (`{}`): {e}", s.display()))
+                })
+            })
+            .collect()
     }
 
     /// Parse TOML text; `origin` names the file in errors.

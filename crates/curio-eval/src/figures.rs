@@ -2,6 +2,7 @@
 
 use std::path::Path;
 
+use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
@@ -41,6 +42,36 @@ fn marker<DB: DrawingBackend>(k: usize, c: RGBColor) -> DynElement<'static, DB, 
         2 => Cross::new((0, 0), 4, c.stroke_width(2)).into_dyn(),
         _ => Rectangle::new([(-3, -3), (3, 3)], style).into_dyn(),
     }
+}
+
+/// The band between `lower` and `upper`, drawn at increments 1, 2, …
+fn band(
+    lower: impl Iterator<Item = f64>,
+    upper: impl Iterator<Item = f64>,
+    colour: RGBAColor,
+) -> Polygon<(f64, f64)> {
+    let at = |(i, y): (usize, f64)| ((i + 1) as f64, y);
+    let mut points: Vec<(f64, f64)> = upper.enumerate().map(at).collect();
+    let low: Vec<(f64, f64)> = lower.enumerate().map(at).collect();
+    points.extend(low.into_iter().rev());
+    Polygon::new(points, colour.filled())
+}
+
+/// The legend box, lower right, as every panel of Figure 3 draws it.
+fn legend<'a, DB: DrawingBackend + 'a>(
+    chart: &mut ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
+) -> DrawResult
+where
+    DB::ErrorType: 'static,
+{
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()?;
+    Ok(())
 }
 
 /// A titled scatter panel: points `(x, y, class)`.
@@ -107,18 +138,9 @@ where
             (&s.classes_mean, &s.classes_std)
         };
         let xs = (1..=mean.len()).map(|i| i as f64);
-        let upper: Vec<(f64, f64)> = xs
-            .clone()
-            .zip(mean.iter().zip(std))
-            .map(|(x, (m, sd))| (x, (m + sd).min(cap)))
-            .collect();
-        let lower: Vec<(f64, f64)> = xs
-            .clone()
-            .zip(mean.iter().zip(std))
-            .map(|(x, (m, sd))| (x, (m - sd).max(0.0)))
-            .collect();
-        let band: Vec<(f64, f64)> = upper.into_iter().chain(lower.into_iter().rev()).collect();
-        chart.draw_series(std::iter::once(Polygon::new(band, c.mix(0.18).filled())))?;
+        let lower = mean.iter().zip(std).map(|(m, sd)| (m - sd).max(0.0));
+        let upper = mean.iter().zip(std).map(|(m, sd)| (m + sd).min(cap));
+        chart.draw_series(std::iter::once(band(lower, upper, c.mix(0.18))))?;
         let label = if accuracy {
             format!("{} (AIA {:.3})", s.strategy, s.aia_mean)
         } else {
@@ -144,14 +166,7 @@ where
                 .map(|(_, p)| EmptyElement::at(p) + marker(k, c)),
         )?;
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::LowerRight)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 13))
-        .draw()?;
-    Ok(())
+    legend(&mut chart)
 }
 
 /// The paired accuracy difference (strategy minus baseline) per increment, with its 95% band.
@@ -207,17 +222,10 @@ where
             .unwrap_or(0);
         let col = COLORS[k % COLORS.len()];
         let xs = (1..=c.accuracy.len()).map(|i| i as f64);
-        let (lo, hi): (Vec<f64>, Vec<f64>) = c
-            .accuracy
-            .iter()
-            .map(|p| {
-                let [lo, hi] = p.ci95.unwrap_or([p.mean, p.mean]);
-                (lo.max(-ymax), hi.min(ymax))
-            })
-            .unzip();
-        let mut band: Vec<(f64, f64)> = xs.clone().zip(hi).collect();
-        band.extend(xs.clone().zip(lo).collect::<Vec<_>>().into_iter().rev());
-        chart.draw_series(std::iter::once(Polygon::new(band, col.mix(0.15).filled())))?;
+        let ci = |p: &crate::PairedDifference| p.ci95.unwrap_or([p.mean, p.mean]);
+        let lower = c.accuracy.iter().map(|p| ci(p)[0].max(-ymax));
+        let upper = c.accuracy.iter().map(|p| ci(p)[1].min(ymax));
+        chart.draw_series(std::iter::once(band(lower, upper, col.mix(0.15))))?;
         chart
             .draw_series(LineSeries::new(
                 xs.zip(c.accuracy.iter().map(|p| p.mean)),
@@ -226,14 +234,7 @@ where
             .label(format!("{} (ΔAIA {:+.3})", c.strategy, c.aia.mean))
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], col.stroke_width(3)));
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::LowerRight)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 13))
-        .draw()?;
-    Ok(())
+    legend(&mut chart)
 }
 
 /// Figure size: two panels, three with paired comparisons.

@@ -154,11 +154,18 @@ impl EvalOptions {
             None => {}
         }
     }
+}
 
-    /// Progress is reported (a log is set, or verbose).
-    fn reports(&self) -> bool {
-        self.verbose || self.log.is_some()
-    }
+/// One run of an evaluation, as planned before any is computed.
+struct Job {
+    /// Index into the strategies.
+    strategy: usize,
+    seed: u64,
+    fingerprint: String,
+    /// Its run file.
+    path: PathBuf,
+    /// The finished run on disk with this fingerprint, if any.
+    done: Option<RunRecord>,
 }
 
 /// Run every strategy x seed (in parallel; finished runs in `out/runs/` are reused), then write
@@ -170,7 +177,7 @@ pub fn evaluate(
     registry: &Registry,
     opts: &EvalOptions,
 ) -> Result<Results, EvalError> {
-    cfg.check_components(registry)?;
+    cfg.check_learner(registry)?;
     let mut cfg = cfg.clone();
     let calibration = calibrate(&mut cfg, prep)?;
     if let (Some((d, reached)), Some(cal)) = (calibration, &cfg.calibrate) {
@@ -182,31 +189,39 @@ pub fn evaluate(
         }
     }
     let runs_dir = out.join("runs");
-    if opts.reports() {
-        let reusable = cfg
-            .strategies
-            .iter()
-            .flat_map(|s| cfg.protocol.seeds.iter().map(move |&seed| (s, seed)))
-            .filter(|(s, seed)| {
-                let fp = resume::fingerprint(&cfg, prep, &s.component, *seed);
-                resume::finished(&resume::run_path(&runs_dir, &s.display(), *seed), &fp).is_some()
-            })
-            .count();
-        if reusable > 0 {
-            opts.say(&format!(
-                "reusing {reusable} finished runs from {}",
-                runs_dir.display()
-            ));
-        }
-    }
     let strategies: Vec<(String, Box<dyn QueryStrategy>, &StrategyConfig)> = cfg
-        .strategies
-        .iter()
-        .map(|s| Ok((s.display(), registry.query(&s.component)?, s)))
-        .collect::<Result<_, EvalError>>()?;
-    let jobs: Vec<(usize, u64)> = (0..strategies.len())
-        .flat_map(|s| cfg.protocol.seeds.iter().map(move |&seed| (s, seed)))
+        .build_strategies(registry)?
+        .into_iter()
+        .zip(&cfg.strategies)
+        .map(|(q, s)| (s.display(), q, s))
         .collect();
+    // Every run with its fingerprint, file and, when one is on disk, its finished record.
+    let jobs: Vec<Job> = strategies
+        .iter()
+        .enumerate()
+        .flat_map(|(s, (name, _, sc))| {
+            let (cfg, runs_dir) = (&cfg, &runs_dir);
+            cfg.protocol.seeds.iter().map(move |&seed| {
+                let fingerprint = resume::fingerprint(cfg, prep, &sc.component, seed);
+                let path = resume::run_path(runs_dir, name, seed);
+                let done = resume::finished(&path, &fingerprint);
+                Job {
+                    strategy: s,
+                    seed,
+                    fingerprint,
+                    path,
+                    done,
+                }
+            })
+        })
+        .collect();
+    let reusable = jobs.iter().filter(|j| j.done.is_some()).count();
+    if reusable > 0 {
+        opts.say(&format!(
+            "reusing {reusable} finished runs from {}",
+            runs_dir.display()
+        ));
+    }
     let computed = std::sync::atomic::AtomicUsize::new(0);
     let stopped = || {
         opts.stop
@@ -222,12 +237,11 @@ pub fn evaluate(
         b
     });
     let results: Vec<Result<RunRecord, EvalError>> = jobs
-        .par_iter()
-        .map(|&(s, seed)| {
-            let (name, strat, sc) = &strategies[s];
-            let fp = resume::fingerprint(&cfg, prep, &sc.component, seed);
-            let path = resume::run_path(&runs_dir, name, seed);
-            if let Some(r) = resume::finished(&path, &fp) {
+        .into_par_iter()
+        .map(|job| {
+            let (name, strat, _) = &strategies[job.strategy];
+            let (seed, fp, path) = (job.seed, job.fingerprint, job.path);
+            if let Some(r) = job.done {
                 if let Some(b) = &bar {
                     b.inc(1);
                 }

@@ -250,8 +250,6 @@ pub struct NoveltyModel {
     origins: Vec<Option<u64>>,
     /// Cluster means (one row per cluster, class order), in the model's space.
     means: Array2<f64>,
-    /// Class means.
-    class_means: Array2<f64>,
     /// Whitened cluster and class means, and the whitening (Mahalanobis scores).
     white: Option<(Whitening, Array2<f64>, Array2<f64>)>,
     /// Background Gaussian: whitening, whitened cluster means and the whitened global mean.
@@ -407,7 +405,6 @@ impl NoveltyModel {
             counts,
             origins,
             means,
-            class_means,
             white,
             background,
         })
@@ -564,8 +561,8 @@ impl NoveltyModel {
     /// The reference units of class `j`: groups of cluster positions. With
     /// [`Reference::Instances`], the clusters sharing an origin form one group (in order of
     /// origin) and untagged clusters are groups of one; with [`Reference::Clusters`], every
-    /// cluster is a group. At most `max` groups, evenly spaced.
-    fn units(&self, j: usize, by: Reference, max: usize) -> Vec<Vec<usize>> {
+    /// cluster is a group.
+    fn units(&self, j: usize, by: Reference) -> Vec<Vec<usize>> {
         let n = self.n_clusters(j);
         let start = self.classes[j].clusters.start;
         let mut groups: Vec<(Option<u64>, Vec<usize>)> = Vec::new();
@@ -579,8 +576,7 @@ impl NoveltyModel {
                 _ => groups.push((None, vec![c])),
             }
         }
-        let step = groups.len().div_ceil(max.max(1)).max(1);
-        groups.into_iter().step_by(step).map(|g| g.1).collect()
+        groups.into_iter().map(|g| g.1).collect()
     }
 
     /// Scores of the learner's own memory that calibrate a gate without pool labels. `known`:
@@ -591,7 +587,7 @@ impl NoveltyModel {
         let mut known = Vec::new();
         let mut unseen = Vec::new();
         for j in 0..self.classes.len() {
-            let units = self.units(j, by, usize::MAX);
+            let units = self.units(j, by);
             let step = units.len().div_ceil(max_per_class.max(1)).max(1);
             for g in units.iter().step_by(step) {
                 let unit = |ex: Exclude<'_>| match self.params.aggregate {
@@ -610,11 +606,6 @@ impl NoveltyModel {
             }
         }
         References { known, unseen }
-    }
-
-    /// The class means as rows (in the model's space), for inspection.
-    pub fn class_means(&self) -> &Array2<f64> {
-        &self.class_means
     }
 }
 

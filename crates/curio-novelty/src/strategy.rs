@@ -152,6 +152,20 @@ impl Checked for NoveltyParams {
     }
 }
 
+impl Novelty {
+    /// The model of `learner`'s memory and the candidates' scores; `None` before anything is
+    /// learned.
+    pub fn model_and_scores(
+        &self,
+        learner: &dyn LearnerView,
+        candidates: &[Candidate<'_>],
+    ) -> Option<(NoveltyModel, Vec<f64>)> {
+        let m = NoveltyModel::fit(learner.memory(), &self.params)?;
+        let s = candidate_scores(&m, candidates);
+        Some((m, s))
+    }
+}
+
 impl QueryStrategy for Novelty {
     fn name(&self) -> &str {
         "novelty"
@@ -162,8 +176,7 @@ impl QueryStrategy for Novelty {
         learner: &dyn LearnerView,
         candidates: &[Candidate<'_>],
     ) -> Result<Option<Vec<f64>>> {
-        Ok(NoveltyModel::fit(learner.memory(), &self.params)
-            .map(|m| candidate_scores(&m, candidates)))
+        Ok(self.model_and_scores(learner, candidates).map(|(_, s)| s))
     }
 }
 
@@ -183,7 +196,7 @@ impl HybridParams {
         self.gate.check()?;
         let name = format!("hybrid({})", inner.name());
         Ok(Hybrid {
-            novelty: self.novelty.validated()?,
+            novelty: self.novelty.check()?,
             gate: self.gate.clone(),
             inner,
             name,
@@ -197,7 +210,7 @@ impl HybridParams {
 /// taken first (most novel first) and `inner` chooses the rest.
 #[derive(Debug)]
 pub struct Hybrid {
-    novelty: NoveltyParams,
+    novelty: Novelty,
     gate: GateParams,
     inner: Box<dyn QueryStrategy>,
     name: String,
@@ -213,8 +226,7 @@ impl QueryStrategy for Hybrid {
         learner: &dyn LearnerView,
         candidates: &[Candidate<'_>],
     ) -> Result<Option<Vec<f64>>> {
-        Ok(NoveltyModel::fit(learner.memory(), &self.novelty)
-            .map(|m| candidate_scores(&m, candidates)))
+        self.novelty.scores(learner, candidates)
     }
 
     fn select(
@@ -224,10 +236,9 @@ impl QueryStrategy for Hybrid {
         k: usize,
         rng: &mut dyn RngCore,
     ) -> Result<Selection> {
-        let Some(model) = NoveltyModel::fit(learner.memory(), &self.novelty) else {
+        let Some((model, scores)) = self.novelty.model_and_scores(learner, candidates) else {
             return Ok(curio_core::random_selection(candidates.len(), k, rng));
         };
-        let scores = candidate_scores(&model, candidates);
         let order = top_k(&scores, candidates.len());
         let refs = model.references(self.gate.reference, self.gate.max_references);
         let first = match self.gate.threshold(&refs) {
