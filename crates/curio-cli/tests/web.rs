@@ -180,6 +180,7 @@ fn token_of(url: &str) -> String {
 
 #[test]
 fn web_ask_serves_only_the_data_set_and_learns_each_answer_once() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let Some(eth) = shared("data/eth80-128") else {
         return;
     };
@@ -409,6 +410,7 @@ fn chromium() -> PathBuf {
 
 #[test]
 fn browser_answers_three_questions_by_typing_and_clicking() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let Some(eth) = shared("data/eth80-128") else {
         return;
     };
