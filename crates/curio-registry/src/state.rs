@@ -306,8 +306,8 @@ mod tests {
             LearnerState::load(&p).unwrap_err().to_string()
         };
         let c0 = "/memory/classes/0/clusters/0";
-        type Edit = Box<dyn Fn(&mut serde_json::Value)>;
-        let cases: Vec<(Edit, &str)> = vec![
+        type Edit<'a> = Box<dyn Fn(&mut serde_json::Value) + 'a>;
+        let cases: Vec<(Edit<'_>, &str)> = vec![
             (
                 Box::new(|v| {
                     v.pointer_mut(&format!("{c0}/mean"))
