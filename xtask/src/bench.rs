@@ -73,6 +73,44 @@ fn learner_bench() -> Result<()> {
     learner.learn(new.view(), 3, &mut rng)?;
     let s = t.elapsed().as_secs_f64();
     println!("learner increment: 20,000 x 512 pseudo-exemplars of 10 classes, linear head 25 epochs, batch 64: {s:.3} s (target < 2 s)");
+    head_bench()
+}
+
+/// The head alone: the fused step against the step as first written (candle ops), same data.
+fn head_bench() -> Result<()> {
+    let (n, dim, classes) = (20_000, 512, 10);
+    let x = blobs(n, classes, dim, 1.0, 0.5, 4);
+    let mut rng = seeded_rng(0, 5);
+    let y: Vec<usize> = (0..n).map(|_| rng.gen_range(0..classes)).collect();
+    let data = curio_core::TrainingSet {
+        x,
+        y,
+        n_classes: classes,
+    };
+    let params = curio_classifier::LinearHeadParams::default();
+    let steps = params.epochs * n.div_ceil(params.batch_size);
+    let memory = curio_core::ClusterMemory {
+        dim,
+        classes: Vec::new(),
+    };
+    let mut head = params.check()?;
+    let t = Instant::now();
+    curio_core::Classifier::fit(&mut head, &data, &memory, &mut seeded_rng(0, 6))?;
+    let fused = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    params
+        .check()?
+        .train_reference(&data, &mut seeded_rng(0, 6))?;
+    let reference = t.elapsed().as_secs_f64();
+    println!(
+        "linear head, {n} x {dim}, {classes} classes, {steps} steps: fused {:.3} s ({:.1} us/step), \
+         candle ops {:.3} s ({:.1} us/step), {:.1}x",
+        fused,
+        fused * 1e6 / steps as f64,
+        reference,
+        reference * 1e6 / steps as f64,
+        reference / fused
+    );
     Ok(())
 }
 

@@ -5,6 +5,8 @@
 //! - `eval --config FILE --out DIR [--root PATH] [--features FILE] [--skip-unreadable]`: a whole
 //!   evaluation (features extracted if not cached, or a checked `curio extract` file).
 //! - `sweep --config FILE`: an ablation sweep over any parameters (see `sweep.rs`).
+//! - `eval|sweep … --slurm DIR`: a Slurm plan and sbatch scripts instead; `merge DIR` merges
+//!   its runs (docs/scale-out.md).
 //! - `figure-mnist`: the paper's MNIST illustration of pseudo-rehearsal.
 //! - `bench learner|extract|protocol`: timings, printed.
 
@@ -48,6 +50,8 @@ enum Cmd {
         root: Option<PathBuf>,
         #[command(flatten)]
         features: FeatureArgs,
+        #[command(flatten)]
+        slurm: SlurmArgs,
     },
     /// Run every cell of a parameter sweep and write one combined table.
     Sweep {
@@ -62,6 +66,13 @@ enum Cmd {
         root: Option<PathBuf>,
         #[command(flatten)]
         features: FeatureArgs,
+        #[command(flatten)]
+        slurm: SlurmArgs,
+    },
+    /// Merge a Slurm plan's runs (as its merge job does): results, report, figures, sweep table.
+    Merge {
+        /// The plan's folder (the --slurm DIR).
+        dir: PathBuf,
     },
     /// The paper's MNIST illustration (points beside pseudo-exemplars).
     FigureMnist {
@@ -94,6 +105,82 @@ struct FeatureArgs {
     /// Skip (and list in the report) images that cannot be decoded.
     #[arg(long)]
     skip_unreadable: bool,
+}
+
+/// `--slurm DIR`: write a Slurm plan and its sbatch scripts instead of running (see
+/// docs/scale-out.md).
+#[derive(clap::Args)]
+struct SlurmArgs {
+    /// Plan the work for Slurm in this folder (shared by the nodes) instead of running it.
+    #[arg(long, value_name = "DIR")]
+    slurm: Option<PathBuf>,
+    /// Slurm partition (default: the cluster's default).
+    #[arg(long, requires = "slurm")]
+    partition: Option<String>,
+    /// Time limit of an array task.
+    #[arg(long, requires = "slurm")]
+    time: Option<String>,
+    /// Time limit of the feature job.
+    #[arg(long, requires = "slurm")]
+    extract_time: Option<String>,
+    /// Memory of every job (e.g. 4G).
+    #[arg(long, requires = "slurm")]
+    mem: Option<String>,
+    /// CPUs per task.
+    #[arg(long, requires = "slurm")]
+    cpus_per_task: Option<usize>,
+    /// Runs per array task.
+    #[arg(long, requires = "slurm")]
+    runs_per_task: Option<usize>,
+    /// The curio binary the jobs run (default: this build's, built if missing).
+    #[arg(long, requires = "slurm")]
+    curio: Option<PathBuf>,
+}
+
+impl SlurmArgs {
+    fn resources(&self) -> curio_slurm::Resources {
+        let d = curio_slurm::Resources::default();
+        curio_slurm::Resources {
+            partition: self.partition.clone().or(d.partition),
+            time: self.time.clone().unwrap_or(d.time),
+            extract_time: self.extract_time.clone().unwrap_or(d.extract_time),
+            mem: self.mem.clone().unwrap_or(d.mem),
+            cpus_per_task: self.cpus_per_task.unwrap_or(d.cpus_per_task),
+            runs_per_task: self.runs_per_task.unwrap_or(d.runs_per_task),
+        }
+    }
+
+    /// The curio binary: `--curio`, else the one beside this xtask, built when missing.
+    fn curio(&self) -> Result<PathBuf> {
+        if let Some(c) = &self.curio {
+            return Ok(c.clone());
+        }
+        let exe = std::env::current_exe()?;
+        let curio = exe.with_file_name("curio");
+        if !curio.is_file() {
+            eprintln!("building the curio binary the jobs run");
+            let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+            let status = std::process::Command::new(cargo)
+                .args(["build", "--release", "-p", "curio-cli"])
+                .status()?;
+            anyhow::ensure!(status.success(), "building curio failed");
+        }
+        Ok(curio)
+    }
+
+    /// Write `plan` and print how to submit it.
+    fn announce(plan: &curio_slurm::Plan) -> Result<()> {
+        let submit = plan.write()?;
+        println!(
+            "plan: {} runs, {} pending, {} array tasks of up to {} runs\nsubmit with: bash {}",
+            plan.runs.len(),
+            plan.pending.len(),
+            plan.tasks(),
+            plan.resources.runs_per_task,
+            submit.display()
+        );
+        Ok(())
+    }
 }
 
 impl FeatureArgs {
@@ -215,15 +302,61 @@ fn main() -> Result<()> {
             out,
             root,
             features,
-        } => {
-            eval(&cache, &config, &out, root, features.options())?;
-        }
+            slurm,
+        } => match &slurm.slurm {
+            Some(dir) => {
+                anyhow::ensure!(
+                    features.features.is_none(),
+                    "--features cannot be used with --slurm: the feature job extracts into the cache"
+                );
+                let mut cfg = curio_eval::EvalConfig::load(&config)?;
+                if let Some(r) = root {
+                    cfg.dataset.set_root(r);
+                }
+                let plan = curio_slurm::Plan::for_eval(
+                    cfg,
+                    dir,
+                    &slurm.curio()?,
+                    &cache,
+                    slurm.resources(),
+                    &registry(),
+                )?;
+                SlurmArgs::announce(&plan)?;
+            }
+            None => {
+                eval(&cache, &config, &out, root, features.options())?;
+            }
+        },
         Cmd::Sweep {
             config,
             out,
             root,
             features,
-        } => sweep::run(&cache, &config, &out, root, &features.options())?,
+            slurm,
+        } => match &slurm.slurm {
+            Some(dir) => {
+                anyhow::ensure!(
+                    features.features.is_none(),
+                    "--features cannot be used with --slurm: the feature job extracts into the cache"
+                );
+                let sweep = curio_eval::sweep::Sweep::load(&config, root)?;
+                let plan = curio_slurm::Plan::for_sweep(
+                    &sweep,
+                    dir,
+                    &slurm.curio()?,
+                    &cache,
+                    slurm.resources(),
+                    &registry(),
+                )?;
+                SlurmArgs::announce(&plan)?;
+            }
+            None => sweep::run(&cache, &config, &out, root, &features.options())?,
+        },
+        Cmd::Merge { dir } => {
+            for r in curio_slurm::merge(&dir, &registry())? {
+                println!("{}", curio_eval::report::table(&r));
+            }
+        }
         Cmd::FigureMnist { config, root, out } => figure::run(&config, root, &out)?,
         Cmd::Bench { what, root } => bench::run(&what, &cache, &root)?,
     }

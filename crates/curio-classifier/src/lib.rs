@@ -9,6 +9,7 @@
 //! epoch's weights are kept (no model selection on test data).
 #![deny(missing_docs)]
 
+pub mod fused;
 mod linear;
 mod nearest;
 pub mod ops;

@@ -9,6 +9,7 @@ use rand::seq::SliceRandom;
 use rand::{Rng, RngCore};
 use serde::{Deserialize, Serialize};
 
+use crate::fused::{self, Batch, SoftmaxSgd};
 use crate::ops::{matmul_nt, matmul_tn, softmax_grad, SgdStep};
 use crate::{tensor_err, SgdMomentumConfig};
 
@@ -73,19 +74,82 @@ impl LinearHead {
         self.layer.as_ref()
     }
 
-    /// Mini-batch SGD on softmax cross-entropy. The gradient of the mean loss of a linear layer
-    /// is closed-form, `dW = (softmax(xW' + b) - onehot(y))' x / B` and `db = Σ (p - onehot) / B`,
-    /// so it is computed directly with candle ops rather than through the autograd graph (the
-    /// same numbers without the graph's per-step cost), with serial kernels ([`crate::ops`]). The bias rides along as a last weight
-    /// column against a constant-1 input column; weight decay applies to it as in PyTorch's SGD.
-    fn train(&self, data: &TrainingSet, rng: &mut dyn RngCore) -> candle_core::Result<Linear> {
-        let dev = Device::Cpu;
-        let (n, d) = data.x.dim();
-        let c = data.n_classes;
+    fn init(&self, c: usize, d: usize, rng: &mut dyn RngCore) -> (Vec<f32>, Vec<f32>) {
         // PyTorch's default init for nn.Linear: U(-1/sqrt(d), 1/sqrt(d)) for weight and bias.
         let bound = 1.0 / (d as f32).sqrt();
         let w: Vec<f32> = (0..c * d).map(|_| rng.gen_range(-bound..bound)).collect();
         let b: Vec<f32> = (0..c).map(|_| rng.gen_range(-bound..bound)).collect();
+        (w, b)
+    }
+
+    fn sgd_config(&self) -> SgdMomentumConfig {
+        SgdMomentumConfig {
+            lr: self.params.lr,
+            momentum: self.params.momentum,
+            weight_decay: self.params.weight_decay,
+        }
+    }
+
+    /// Mini-batch SGD on softmax cross-entropy, one [`SoftmaxSgd`] step per batch. The bias
+    /// rides along as a last weight column against a constant-1 input column; weight decay
+    /// applies to it as in PyTorch's SGD. Each epoch shuffles the row order with `rng`.
+    fn train(&self, data: &TrainingSet, rng: &mut dyn RngCore) -> candle_core::Result<Linear> {
+        let (n, d) = data.x.dim();
+        let c = data.n_classes;
+        let (w, b) = self.init(c, d, rng);
+        let s = fused::stride(d);
+        let mut wb = vec![0f32; c * s];
+        for k in 0..c {
+            wb[k * s..k * s + d].copy_from_slice(&w[k * d..(k + 1) * d]);
+            wb[k * s + d] = b[k];
+        }
+        let mut x = vec![0f32; n * s];
+        for (dst, src) in x.chunks_exact_mut(s).zip(data.x.rows()) {
+            for (o, v) in dst.iter_mut().zip(src) {
+                *o = *v;
+            }
+            dst[d] = 1.0;
+        }
+        let labels: Vec<u32> = data.y.iter().map(|&y| y as u32).collect();
+        let p = &self.params;
+        let mut model = SoftmaxSgd::new(wb, c, s, p.batch_size.min(n), self.sgd_config());
+        let mut order: Vec<u32> = (0..n as u32).collect();
+        for _ in 0..p.epochs {
+            order.shuffle(rng);
+            for rows in order.chunks(p.batch_size) {
+                model.step(Batch {
+                    x: &x,
+                    rows,
+                    labels: &labels,
+                });
+            }
+        }
+        let wb = model.weights();
+        let w: Vec<f32> = wb
+            .chunks_exact(s)
+            .flat_map(|r| r[..d].iter().copied())
+            .collect();
+        let b: Vec<f32> = wb.chunks_exact(s).map(|r| r[d]).collect();
+        let dev = Device::Cpu;
+        Ok(Linear::new(
+            Tensor::from_vec(w, (c, d), &dev)?,
+            Some(Tensor::from_vec(b, c, &dev)?),
+        ))
+    }
+
+    /// The head's training as first written, ten candle ops per step ([`crate::ops`]): the
+    /// oracle the fused step is tested against. Same initialisation and batch order as
+    /// [`Classifier::fit`] for the same generator.
+    #[doc(hidden)]
+    pub fn train_reference(
+        &self,
+        data: &TrainingSet,
+        rng: &mut dyn RngCore,
+    ) -> candle_core::Result<Linear> {
+        let dev = Device::Cpu;
+        let (n, d) = data.x.dim();
+        let c = data.n_classes;
+        let (w, b) = self.init(c, d, rng);
         let mut wb = Tensor::cat(
             &[
                 Tensor::from_vec(w, (c, d), &dev)?,
@@ -94,12 +158,7 @@ impl LinearHead {
             1,
         )?;
         let p = &self.params;
-        let cfg = SgdMomentumConfig {
-            lr: p.lr,
-            momentum: p.momentum,
-            weight_decay: p.weight_decay,
-        };
-        let step = SgdStep::new(cfg);
+        let step = SgdStep::new(self.sgd_config());
         let mut xa = Vec::with_capacity(n * (d + 1));
         for row in data.x.rows() {
             xa.extend(row.iter());

@@ -96,6 +96,41 @@ enum Cmd {
         #[arg(long, default_value = "127.0.0.1")]
         bind: String,
     },
+    /// The jobs of a Slurm plan (written by `cargo xtask eval|sweep --slurm DIR`).
+    Slurm {
+        #[command(subcommand)]
+        cmd: SlurmCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum SlurmCmd {
+    /// Extract (or check) the features of every cell of the plan in DIR, into the cache.
+    Extract {
+        /// The plan's folder.
+        dir: PathBuf,
+    },
+    /// Compute the runs of one array task.
+    Task {
+        /// The plan's folder.
+        dir: PathBuf,
+        /// The array task index (`$SLURM_ARRAY_TASK_ID`).
+        task: usize,
+    },
+    /// Write the results, report, figures and sweep table once every run is on disk; list the
+    /// missing runs and their tasks' logs otherwise.
+    Merge {
+        /// The plan's folder.
+        dir: PathBuf,
+    },
+}
+
+/// Curio's components plus the worked third-party strategy, the same set `cargo xtask` uses,
+/// so that cluster jobs can run every config `cargo xtask` can.
+fn registry() -> curio_registry::Registry {
+    let mut r = curio_registry::Registry::with_builtins();
+    curio_query_diverse::register(&mut r);
+    r
 }
 
 #[derive(Subcommand)]
@@ -172,11 +207,7 @@ fn main() -> Result<()> {
             if let Some(r) = root {
                 cfg.dataset.set_root(r);
             }
-            let ex = curio_eval::Extraction::new(
-                &cfg,
-                &cache,
-                &curio_registry::Registry::with_builtins(),
-            )?;
+            let ex = curio_eval::Extraction::new(&cfg, &cache, &registry())?;
             let opts = curio_features::ExtractOptions {
                 batch_size: ex.batch_size,
                 chunk_size,
@@ -216,12 +247,7 @@ fn main() -> Result<()> {
             }
             let prep = match features {
                 Some(f) => curio_eval::Prepared::from_features(&curio_features::load(&f)?, Some(f)),
-                None => curio_eval::prepare(
-                    &cfg,
-                    &cache,
-                    &curio_registry::Registry::with_builtins(),
-                    true,
-                )?,
+                None => curio_eval::prepare(&cfg, &cache, &registry(), true)?,
             };
             if web {
                 let mut session = session::Session::open(&mut cfg, &prep, &state, seed)?;
@@ -240,6 +266,23 @@ fn main() -> Result<()> {
             };
             ask::run(&mut cfg, &prep, &state, input, rounds, seed)?;
         }
+        Cmd::Slurm { cmd } => match cmd {
+            SlurmCmd::Extract { dir } => {
+                for f in curio_slurm::extract(&dir, &registry())? {
+                    println!("{}", f.display());
+                }
+            }
+            SlurmCmd::Task { dir, task } => {
+                curio_slurm::run_task(&dir, task, &registry())?;
+            }
+            SlurmCmd::Merge { dir } => {
+                let res = curio_slurm::merge(&dir, &registry())?;
+                for r in &res {
+                    println!("{}", curio_eval::report::table(r));
+                }
+                println!("merged {} evaluations in {}", res.len(), dir.display());
+            }
+        },
     }
     Ok(())
 }

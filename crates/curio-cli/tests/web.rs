@@ -384,28 +384,7 @@ impl DevTools {
 
 /// Debian's chromium, installed with apt-get when missing.
 fn chromium() -> PathBuf {
-    let bin = PathBuf::from("/usr/bin/chromium");
-    if !bin.exists() {
-        eprintln!("installing Debian's chromium with apt-get");
-        for args in [&["update"][..], &["install", "-y", "chromium"]] {
-            let ok = Command::new("apt-get")
-                .args(args)
-                .status()
-                .map(|s| s.success())
-                .unwrap_or(false);
-            assert!(
-                ok,
-                "cannot install chromium: `apt-get {}` failed",
-                args.join(" ")
-            );
-        }
-    }
-    assert!(
-        bin.exists(),
-        "chromium is not at {} after installing it",
-        bin.display()
-    );
-    bin
+    curio_testkit::system::apt_install(&["chromium"], &["chromium"]).remove(0)
 }
 
 #[test]

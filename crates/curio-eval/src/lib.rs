@@ -16,6 +16,7 @@ pub mod report;
 mod resume;
 pub mod stats;
 mod summary;
+pub mod sweep;
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -28,7 +29,9 @@ use thiserror::Error;
 
 pub use calibration::calibrate;
 pub use config::{EvalConfig, ProtocolConfig, StrategyConfig};
-pub use prepare::{draw_candidates, prepare, prepare_with, Extraction, PrepareOptions, Prepared};
+pub use prepare::{
+    draw_candidates, prepare, prepare_cached, prepare_with, Extraction, PrepareOptions, Prepared,
+};
 pub use protocol::{run_protocol, IncrementRecord, RunRecord};
 pub use stats::{paired_t, Comparison, PairedDifference};
 pub use summary::{summarise, Discovery, StrategySummary};
@@ -78,6 +81,14 @@ pub enum EvalError {
         /// Runs in the evaluation.
         total: usize,
     },
+    /// A merge found runs that were never computed (e.g. a cluster task failed).
+    #[error("{} of {total} runs are missing: {}", missing.len(), missing.join(", "))]
+    Missing {
+        /// The missing runs, as `strategy seed N`.
+        missing: Vec<String>,
+        /// Runs in the evaluation.
+        total: usize,
+    },
     /// Anything else.
     #[error("{0}")]
     Other(String),
@@ -106,6 +117,14 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
     }
     tmp.persist(path).map_err(|e| werr(e.error.to_string()))?;
     Ok(())
+}
+
+/// This process's peak resident memory in bytes (Linux: `VmHWM` in /proc/self/status).
+pub fn peak_memory_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
 }
 
 /// Everything an evaluation writes to `results.json`.
@@ -156,6 +175,20 @@ impl EvalOptions {
     }
 }
 
+/// Which runs an evaluation computes (finished runs on disk are always reused).
+#[derive(Debug, Clone, Copy, Default)]
+pub enum Select<'a> {
+    /// Every strategy x seed; results, report and figures are written.
+    #[default]
+    All,
+    /// Only these (strategy index, seed) runs, e.g. one cluster task's share; only their run
+    /// files are written.
+    Only(&'a [(usize, u64)]),
+    /// None: every run must be on disk already ([`EvalError::Missing`] lists those that are
+    /// not); results, report and figures are written. A cluster's merge step.
+    Nothing,
+}
+
 /// One run of an evaluation, as planned before any is computed.
 struct Job {
     /// Index into the strategies.
@@ -168,6 +201,45 @@ struct Job {
     done: Option<RunRecord>,
 }
 
+/// Every run of `cfg` (calibrated) with its fingerprint, file and, when one is on disk, its
+/// finished record.
+fn plan_jobs(cfg: &EvalConfig, prep: &Prepared, runs_dir: &Path) -> Vec<Job> {
+    cfg.strategies
+        .iter()
+        .enumerate()
+        .flat_map(|(s, sc)| {
+            let name = sc.display();
+            cfg.protocol.seeds.iter().map(move |&seed| {
+                let fingerprint = resume::fingerprint(cfg, prep, &sc.component, seed);
+                let path = resume::run_path(runs_dir, &name, seed);
+                let done = resume::finished(&path, &fingerprint);
+                Job {
+                    strategy: s,
+                    seed,
+                    fingerprint,
+                    path,
+                    done,
+                }
+            })
+        })
+        .collect()
+}
+
+/// Every (strategy index, seed) run of `cfg` with whether it is finished under `out`,
+/// calibrating first exactly as [`evaluate`] does.
+pub fn run_status(
+    cfg: &EvalConfig,
+    prep: &Prepared,
+    out: &Path,
+) -> Result<Vec<((usize, u64), bool)>, EvalError> {
+    let mut cfg = cfg.clone();
+    calibrate(&mut cfg, prep)?;
+    Ok(plan_jobs(&cfg, prep, &out.join("runs"))
+        .into_iter()
+        .map(|j| ((j.strategy, j.seed), j.done.is_some()))
+        .collect())
+}
+
 /// Run every strategy x seed (in parallel; finished runs in `out/runs/` are reused), then write
 /// `results.json`, `results.csv`, `report.md` and the figures under `out`.
 pub fn evaluate(
@@ -177,6 +249,20 @@ pub fn evaluate(
     registry: &Registry,
     opts: &EvalOptions,
 ) -> Result<Results, EvalError> {
+    evaluate_selected(cfg, prep, out, registry, opts, Select::All)
+        .map(|r| r.expect("all runs give results"))
+}
+
+/// [`evaluate`] restricted to the runs `select` names. Returns the results unless `select` is
+/// [`Select::Only`], which writes run files only.
+pub fn evaluate_selected(
+    cfg: &EvalConfig,
+    prep: &Prepared,
+    out: &Path,
+    registry: &Registry,
+    opts: &EvalOptions,
+    select: Select<'_>,
+) -> Result<Option<Results>, EvalError> {
     cfg.check_learner(registry)?;
     let mut cfg = cfg.clone();
     let calibration = calibrate(&mut cfg, prep)?;
@@ -195,26 +281,28 @@ pub fn evaluate(
         .zip(&cfg.strategies)
         .map(|(q, s)| (s.display(), q, s))
         .collect();
-    // Every run with its fingerprint, file and, when one is on disk, its finished record.
-    let jobs: Vec<Job> = strategies
-        .iter()
-        .enumerate()
-        .flat_map(|(s, (name, _, sc))| {
-            let (cfg, runs_dir) = (&cfg, &runs_dir);
-            cfg.protocol.seeds.iter().map(move |&seed| {
-                let fingerprint = resume::fingerprint(cfg, prep, &sc.component, seed);
-                let path = resume::run_path(runs_dir, name, seed);
-                let done = resume::finished(&path, &fingerprint);
-                Job {
-                    strategy: s,
-                    seed,
-                    fingerprint,
-                    path,
-                    done,
-                }
-            })
-        })
-        .collect();
+    let jobs = plan_jobs(&cfg, prep, &runs_dir);
+    let jobs: Vec<Job> = match select {
+        Select::All => jobs,
+        Select::Only(which) => jobs
+            .into_iter()
+            .filter(|j| which.contains(&(j.strategy, j.seed)))
+            .collect(),
+        Select::Nothing => {
+            let missing: Vec<String> = jobs
+                .iter()
+                .filter(|j| j.done.is_none())
+                .map(|j| format!("{} seed {}", strategies[j.strategy].0, j.seed))
+                .collect();
+            if !missing.is_empty() {
+                return Err(EvalError::Missing {
+                    missing,
+                    total: jobs.len(),
+                });
+            }
+            jobs
+        }
+    };
     let reusable = jobs.iter().filter(|j| j.done.is_some()).count();
     if reusable > 0 {
         opts.say(&format!(
@@ -300,6 +388,9 @@ pub fn evaluate(
         });
     }
     let runs: Vec<RunRecord> = results.into_iter().collect::<Result<_, _>>()?;
+    if matches!(select, Select::Only(_)) {
+        return Ok(None);
+    }
     if let Some(short) = runs.iter().map(|r| r.increments.len()).min() {
         if short < cfg.protocol.increments {
             opts.say(&format!(
@@ -334,5 +425,5 @@ pub fn evaluate(
     write_atomic(&out.join("results.csv"), report::csv(&res).as_bytes())?;
     figures::figure3(&res, &out.join("fig3"))?;
     write_atomic(&out.join("report.md"), report::markdown(&res).as_bytes())?;
-    Ok(res)
+    Ok(Some(res))
 }

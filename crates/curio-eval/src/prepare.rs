@@ -220,6 +220,23 @@ pub fn prepare_with(
     Ok(Prepared::from_features(&file, Some(path)))
 }
 
+/// The prepared features if they are in the cache already, without extracting anything
+/// (the backbone's weights are fetched if missing, to know the cache key).
+pub fn prepare_cached(
+    cfg: &EvalConfig,
+    cache: &Path,
+    registry: &Registry,
+) -> Result<Option<Prepared>, EvalError> {
+    cfg.check_components(registry)?;
+    let ex = Extraction::new(cfg, cache, registry)?;
+    let path = ex.job().cache_path(cache);
+    if !(path.is_file() && curio_features::sidecar(&path).is_file()) {
+        return Ok(None);
+    }
+    let file = curio_features::load(&path)?;
+    Ok(Some(Prepared::from_features(&file, Some(path))))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

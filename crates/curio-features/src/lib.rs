@@ -433,7 +433,8 @@ fn assemble(
     })
 }
 
-fn sidecar(path: &Path) -> PathBuf {
+/// The JSON sidecar (metadata) beside the feature file `path`.
+pub fn sidecar(path: &Path) -> PathBuf {
     path.with_extension("json")
 }
 

@@ -1,0 +1,395 @@
+//! The linear head's whole mini-batch step in one pass over buffers allocated once: logits,
+//! softmax, the cross-entropy gradient and PyTorch's SGD update with momentum and weight decay.
+//!
+//! Rows are the features with a constant 1 appended (the bias column) and zero padding up to a
+//! multiple of [`LANES`]; the padded weights get zero gradient and stay zero. The hot loops work
+//! on [`LANES`]-wide blocks with a fixed summation order, compiled twice: with AVX2 and FMA when
+//! the CPU has them (chosen once per process), and portable otherwise. So one machine always
+//! gives the same bits; the result differs from a plain serial sum only by rounding.
+
+use crate::SgdMomentumConfig;
+
+/// Width of the blocks the kernels work on; a row's stride is a multiple of it.
+pub const LANES: usize = 8;
+const ROW_TILE: usize = 2;
+const CLASS_TILE: usize = 4;
+
+/// The stride of a row of `dim` features plus the bias column.
+pub fn stride(dim: usize) -> usize {
+    (dim + 1).div_ceil(LANES) * LANES
+}
+
+/// Softmax regression under mini-batch SGD, holding the weights, the momentum buffer and the
+/// per-step scratch (nothing is allocated by [`SoftmaxSgd::step`]).
+#[derive(Debug, Clone)]
+pub struct SoftmaxSgd {
+    classes: usize,
+    stride: usize,
+    lr: f32,
+    momentum: f32,
+    weight_decay: f32,
+    w: Vec<f32>,
+    buf: Vec<f32>,
+    started: bool,
+    g: Vec<f32>,
+    dw: Vec<f32>,
+    offsets: Vec<usize>,
+}
+
+/// One step's input: `x` holds rows of `stride` values; `rows` picks the batch, `labels` is
+/// indexed by row number.
+#[derive(Debug, Clone, Copy)]
+pub struct Batch<'a> {
+    /// All rows, `stride` values each.
+    pub x: &'a [f32],
+    /// The rows in this batch.
+    pub rows: &'a [u32],
+    /// The class of every row of `x`.
+    pub labels: &'a [u32],
+}
+
+impl SoftmaxSgd {
+    /// A model over `classes` classes with weights `w` (`classes` rows of `stride` values, the
+    /// bias in column `dim`, zeros after it), room for batches of up to `max_batch` rows.
+    pub fn new(
+        w: Vec<f32>,
+        classes: usize,
+        stride: usize,
+        max_batch: usize,
+        cfg: SgdMomentumConfig,
+    ) -> Self {
+        assert_eq!(w.len(), classes * stride, "weights are classes x stride");
+        assert_eq!(stride % LANES, 0, "the stride is a multiple of LANES");
+        Self {
+            classes,
+            stride,
+            lr: cfg.lr as f32,
+            momentum: cfg.momentum as f32,
+            weight_decay: cfg.weight_decay as f32,
+            buf: vec![0.0; w.len()],
+            dw: vec![0.0; w.len()],
+            w,
+            started: false,
+            g: vec![0.0; max_batch * classes],
+            offsets: Vec::with_capacity(max_batch),
+        }
+    }
+
+    /// The weights, `classes` rows of `stride` values.
+    pub fn weights(&self) -> &[f32] {
+        &self.w
+    }
+
+    /// Change the step size (the momentum buffer is kept).
+    pub fn set_learning_rate(&mut self, lr: f64) {
+        self.lr = lr as f32;
+    }
+
+    /// The gradient of the batch's mean cross-entropy w.r.t. the weights, without a step.
+    pub fn gradient(&mut self, batch: Batch<'_>) -> &[f32] {
+        self.run(batch, false);
+        &self.dw
+    }
+
+    /// One SGD step on the batch's mean cross-entropy.
+    pub fn step(&mut self, batch: Batch<'_>) {
+        self.run(batch, true);
+        self.started = true;
+    }
+
+    fn run(&mut self, batch: Batch<'_>, update: bool) {
+        let b = batch.rows.len();
+        assert!(
+            b > 0 && b * self.classes <= self.g.len(),
+            "batch of {b} rows"
+        );
+        let s = self.stride;
+        for &r in batch.rows {
+            let r = r as usize;
+            assert!((r + 1) * s <= batch.x.len() && r < batch.labels.len());
+            assert!((batch.labels[r] as usize) < self.classes);
+        }
+        #[cfg(target_arch = "x86_64")]
+        if simd::avx2() {
+            // SAFETY: the CPU has AVX2 and FMA (checked above); every row index is in range.
+            unsafe { simd::run_avx2(self, batch, update) };
+            return;
+        }
+        body::<Portable>(self, batch, update);
+    }
+}
+
+/// The block operations the kernels are written in: [`LANES`] f32 lanes.
+trait Lanes: Copy {
+    fn zero() -> Self;
+    fn splat(v: f32) -> Self;
+    /// Reads `LANES` values from `x[o..]`.
+    fn load(x: &[f32], o: usize) -> Self;
+    /// `a * b + c`, lane by lane.
+    fn madd(a: Self, b: Self, c: Self) -> Self;
+    fn store(self, x: &mut [f32], o: usize);
+    fn to_array(self) -> [f32; LANES] {
+        let mut v = [0f32; LANES];
+        self.store(&mut v, 0);
+        v
+    }
+}
+
+/// The portable blocks: plain arrays, a separate multiply and add.
+#[derive(Clone, Copy)]
+struct Portable([f32; LANES]);
+
+impl Lanes for Portable {
+    #[inline(always)]
+    fn zero() -> Self {
+        Portable([0.0; LANES])
+    }
+    #[inline(always)]
+    fn splat(v: f32) -> Self {
+        Portable([v; LANES])
+    }
+    #[inline(always)]
+    fn load(x: &[f32], o: usize) -> Self {
+        Portable(x[o..o + LANES].try_into().expect("a block"))
+    }
+    #[inline(always)]
+    fn madd(a: Self, b: Self, c: Self) -> Self {
+        Portable(std::array::from_fn(|l| a.0[l] * b.0[l] + c.0[l]))
+    }
+    #[inline(always)]
+    fn store(self, x: &mut [f32], o: usize) {
+        x[o..o + LANES].copy_from_slice(&self.0);
+    }
+}
+
+/// Pairwise sum of one block, in a fixed order.
+#[inline(always)]
+fn reduce<V: Lanes>(v: V) -> f32 {
+    let v = v.to_array();
+    ((v[0] + v[4]) + (v[2] + v[6])) + ((v[1] + v[5]) + (v[3] + v[7]))
+}
+
+/// Logits for `R` rows (offsets into `x`) and `K` classes (offsets into `w`) at once.
+#[inline(always)]
+fn dot_tile<V: Lanes, const R: usize, const K: usize>(
+    x: &[f32],
+    xs: [usize; R],
+    w: &[f32],
+    ws: [usize; K],
+    stride: usize,
+) -> [[f32; K]; R] {
+    let mut acc = [[V::zero(); K]; R];
+    let mut o = 0;
+    while o < stride {
+        let xv: [V; R] = std::array::from_fn(|r| V::load(x, xs[r] + o));
+        for k in 0..K {
+            let wv = V::load(w, ws[k] + o);
+            for r in 0..R {
+                acc[r][k] = V::madd(xv[r], wv, acc[r][k]);
+            }
+        }
+        o += LANES;
+    }
+    acc.map(|a| a.map(reduce))
+}
+
+#[inline(always)]
+fn logits_rows<V: Lanes, const R: usize>(
+    m: &SoftmaxSgd,
+    x: &[f32],
+    offsets: &[usize],
+    i0: usize,
+    g: &mut [f32],
+) {
+    let (s, c) = (m.stride, m.classes);
+    let xs: [usize; R] = std::array::from_fn(|r| offsets[i0 + r]);
+    let mut k0 = 0;
+    while k0 + CLASS_TILE <= c {
+        let ws = std::array::from_fn(|k| (k0 + k) * s);
+        let t = dot_tile::<V, R, CLASS_TILE>(x, xs, &m.w, ws, s);
+        for r in 0..R {
+            g[(i0 + r) * c + k0..][..CLASS_TILE].copy_from_slice(&t[r]);
+        }
+        k0 += CLASS_TILE;
+    }
+    match c - k0 {
+        0 => {}
+        1 => logits_tail::<V, R, 1>(m, x, xs, k0, i0, g),
+        2 => logits_tail::<V, R, 2>(m, x, xs, k0, i0, g),
+        _ => logits_tail::<V, R, 3>(m, x, xs, k0, i0, g),
+    }
+}
+
+#[inline(always)]
+fn logits_tail<V: Lanes, const R: usize, const K: usize>(
+    m: &SoftmaxSgd,
+    x: &[f32],
+    xs: [usize; R],
+    k0: usize,
+    i0: usize,
+    g: &mut [f32],
+) {
+    let (s, c) = (m.stride, m.classes);
+    let ws = std::array::from_fn(|k| (k0 + k) * s);
+    let t = dot_tile::<V, R, K>(x, xs, &m.w, ws, s);
+    for r in 0..R {
+        g[(i0 + r) * c + k0..][..K].copy_from_slice(&t[r]);
+    }
+}
+
+/// `dw[k] = Σ_i g[i][k] x_i` for `K` classes from `k0`, `B` blocks of columns at a time.
+#[inline(always)]
+fn grad_tile<V: Lanes, const K: usize, const B: usize>(
+    m: &mut SoftmaxSgd,
+    x: &[f32],
+    offsets: &[usize],
+    k0: usize,
+    o: usize,
+) {
+    let (s, c) = (m.stride, m.classes);
+    let mut acc = [[V::zero(); B]; K];
+    for (gi, &xo) in m.g.chunks_exact(c).zip(offsets) {
+        let xv: [V; B] = std::array::from_fn(|j| V::load(x, xo + o + j * LANES));
+        let gi = &gi[k0..k0 + K];
+        for k in 0..K {
+            let gk = V::splat(gi[k]);
+            for j in 0..B {
+                acc[k][j] = V::madd(gk, xv[j], acc[k][j]);
+            }
+        }
+    }
+    for (k, a) in acc.into_iter().enumerate() {
+        for (j, v) in a.into_iter().enumerate() {
+            v.store(&mut m.dw, (k0 + k) * s + o + j * LANES);
+        }
+    }
+}
+
+/// [`grad_tile`] over every column for `K` classes from `k0`.
+#[inline(always)]
+fn grad_classes<V: Lanes, const K: usize>(
+    m: &mut SoftmaxSgd,
+    x: &[f32],
+    offsets: &[usize],
+    k0: usize,
+) {
+    let s = m.stride;
+    let mut o = 0;
+    while o + 2 * LANES <= s {
+        grad_tile::<V, K, 2>(m, x, offsets, k0, o);
+        o += 2 * LANES;
+    }
+    if o < s {
+        grad_tile::<V, K, 1>(m, x, offsets, k0, o);
+    }
+}
+
+#[inline(always)]
+fn body<V: Lanes>(m: &mut SoftmaxSgd, batch: Batch<'_>, update: bool) {
+    let (c, b, s) = (m.classes, batch.rows.len(), m.stride);
+    let mut offsets = std::mem::take(&mut m.offsets);
+    offsets.clear();
+    offsets.extend(batch.rows.iter().map(|&r| r as usize * s));
+    let mut g = std::mem::take(&mut m.g);
+    let mut i0 = 0;
+    while i0 + ROW_TILE <= b {
+        logits_rows::<V, ROW_TILE>(m, batch.x, &offsets, i0, &mut g);
+        i0 += ROW_TILE;
+    }
+    while i0 < b {
+        logits_rows::<V, 1>(m, batch.x, &offsets, i0, &mut g);
+        i0 += 1;
+    }
+    // (softmax(z) - onehot(y)) / b, row by row.
+    for i in 0..b {
+        let z = &mut g[i * c..(i + 1) * c];
+        let top = z.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0f32;
+        for v in z.iter_mut() {
+            *v = (*v - top).exp();
+            sum += *v;
+        }
+        let y = batch.labels[batch.rows[i] as usize] as usize;
+        for (k, v) in z.iter_mut().enumerate() {
+            *v = (*v / sum - if k == y { 1.0 } else { 0.0 }) / b as f32;
+        }
+    }
+    m.g = g;
+    let mut k0 = 0;
+    while k0 + CLASS_TILE <= c {
+        grad_classes::<V, CLASS_TILE>(m, batch.x, &offsets, k0);
+        k0 += CLASS_TILE;
+    }
+    match c - k0 {
+        0 => {}
+        1 => grad_classes::<V, 1>(m, batch.x, &offsets, k0),
+        2 => grad_classes::<V, 2>(m, batch.x, &offsets, k0),
+        _ => grad_classes::<V, 3>(m, batch.x, &offsets, k0),
+    }
+    m.offsets = offsets;
+    if !update {
+        return;
+    }
+    let (lr, mu, wd, first) = (m.lr, m.momentum, m.weight_decay, !m.started);
+    for ((w, buf), &dw) in m.w.iter_mut().zip(m.buf.iter_mut()).zip(&m.dw) {
+        let d = dw + *w * wd;
+        let dir = if mu == 0.0 {
+            d
+        } else {
+            *buf = if first { d } else { *buf * mu + d };
+            *buf
+        };
+        *w -= dir * lr;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod simd {
+    use super::{body, Batch, Lanes, SoftmaxSgd, LANES};
+    use std::arch::x86_64::*;
+    use std::sync::OnceLock;
+
+    pub fn avx2() -> bool {
+        static HAS: OnceLock<bool> = OnceLock::new();
+        *HAS.get_or_init(|| {
+            std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+        })
+    }
+
+    /// Eight lanes in one AVX register, fused multiply-add. Only built inside [`run_avx2`].
+    #[derive(Clone, Copy)]
+    struct Avx(__m256);
+
+    impl Lanes for Avx {
+        #[inline(always)]
+        fn zero() -> Self {
+            // SAFETY (all methods): only called from `run_avx2`, which requires AVX2 and FMA.
+            Avx(unsafe { _mm256_setzero_ps() })
+        }
+        #[inline(always)]
+        fn splat(v: f32) -> Self {
+            Avx(unsafe { _mm256_set1_ps(v) })
+        }
+        #[inline(always)]
+        fn load(x: &[f32], o: usize) -> Self {
+            // `run` checked every row's offset; the column offsets stay below the stride.
+            debug_assert!(o + LANES <= x.len());
+            Avx(unsafe { _mm256_loadu_ps(x.as_ptr().add(o)) })
+        }
+        #[inline(always)]
+        fn madd(a: Self, b: Self, c: Self) -> Self {
+            Avx(unsafe { _mm256_fmadd_ps(a.0, b.0, c.0) })
+        }
+        #[inline(always)]
+        fn store(self, x: &mut [f32], o: usize) {
+            assert!(o + LANES <= x.len());
+            unsafe { _mm256_storeu_ps(x.as_mut_ptr().add(o), self.0) }
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn run_avx2(m: &mut SoftmaxSgd, batch: Batch<'_>, update: bool) {
+        body::<Avx>(m, batch, update)
+    }
+}

@@ -1,0 +1,226 @@
+//! The fused training step against the step as first written (candle ops), on random problems.
+
+use candle_core::{Device, Tensor};
+use curio_classifier::fused::{stride, Batch, SoftmaxSgd};
+use curio_classifier::ops::{matmul_nt, matmul_tn, softmax_grad, SgdStep};
+use curio_classifier::{LinearHeadParams, SgdMomentumConfig};
+use curio_core::{Checked, Classifier, ClusterMemory, TrainingSet};
+use ndarray::Array2;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+struct Problem {
+    n: usize,
+    d: usize,
+    c: usize,
+    x: Vec<f32>,      // n x (d + 1), bias column last
+    padded: Vec<f32>, // n x stride(d)
+    labels: Vec<u32>,
+    w: Vec<f32>, // c x (d + 1)
+}
+
+fn problem(n: usize, d: usize, c: usize, seed: u64) -> Problem {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let s = stride(d);
+    let mut x = Vec::new();
+    let mut padded = vec![0f32; n * s];
+    for i in 0..n {
+        for j in 0..d {
+            let v: f32 = rng.gen_range(-2.0..2.0);
+            x.push(v);
+            padded[i * s + j] = v;
+        }
+        x.push(1.0);
+        padded[i * s + d] = 1.0;
+    }
+    let labels = (0..n).map(|_| rng.gen_range(0..c as u32)).collect();
+    let w = (0..c * (d + 1)).map(|_| rng.gen_range(-0.5..0.5)).collect();
+    Problem {
+        n,
+        d,
+        c,
+        x,
+        padded,
+        labels,
+        w,
+    }
+}
+
+fn pad(w: &[f32], c: usize, d: usize) -> Vec<f32> {
+    let s = stride(d);
+    let mut out = vec![0f32; c * s];
+    for k in 0..c {
+        out[k * s..k * s + d + 1].copy_from_slice(&w[k * (d + 1)..(k + 1) * (d + 1)]);
+    }
+    out
+}
+
+fn unpad(w: &[f32], c: usize, d: usize) -> Vec<f32> {
+    let s = stride(d);
+    (0..c)
+        .flat_map(|k| w[k * s..k * s + d + 1].iter().copied())
+        .collect()
+}
+
+fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+/// The reference gradient `(softmax(x Wᵀ) - onehot)ᵀ x / b` for `rows`, with candle ops.
+fn reference_gradient(p: &Problem, w: &Tensor, rows: &[u32]) -> (Tensor, Tensor) {
+    let dev = Device::Cpu;
+    let x = Tensor::from_slice(&p.x, (p.n, p.d + 1), &dev).unwrap();
+    let idx = Tensor::from_slice(rows, rows.len(), &dev).unwrap();
+    let xb = x.index_select(&idx, 0).unwrap();
+    let mut onehot = vec![0f32; rows.len() * p.c];
+    for (i, &r) in rows.iter().enumerate() {
+        onehot[i * p.c + p.labels[r as usize] as usize] = 1.0;
+    }
+    let t = Tensor::from_vec(onehot, (rows.len(), p.c), &dev).unwrap();
+    let g = softmax_grad(&matmul_nt(&xb, w).unwrap(), &t).unwrap();
+    (matmul_tn(&g, &xb).unwrap(), xb)
+}
+
+fn flat(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1().unwrap()
+}
+
+// Shapes that hit every remainder: rows not a multiple of the row tile, classes not a multiple
+// of the class tile, d + 1 not a multiple of the lane width, a last partial batch.
+const SHAPES: [(usize, usize, usize, usize); 5] = [
+    (64, 512, 10, 64),
+    (37, 13, 3, 7),
+    (10, 7, 1, 10),
+    (100, 31, 9, 33),
+    (5, 64, 50, 5),
+];
+
+#[test]
+fn gradients_match_the_reference_within_1e5() {
+    let dev = Device::Cpu;
+    for (seed, &(n, d, c, batch)) in SHAPES.iter().enumerate() {
+        let p = problem(n, d, c, seed as u64);
+        let mut rng = ChaCha8Rng::seed_from_u64(99);
+        let mut rows: Vec<u32> = (0..n as u32).collect();
+        rand::seq::SliceRandom::shuffle(rows.as_mut_slice(), &mut rng);
+        let rows = &rows[..batch.min(n)];
+        let w = Tensor::from_slice(&p.w, (c, d + 1), &dev).unwrap();
+        let (want, _) = reference_gradient(&p, &w, rows);
+        let mut m = SoftmaxSgd::new(
+            pad(&p.w, c, d),
+            c,
+            stride(d),
+            batch,
+            SgdMomentumConfig::default(),
+        );
+        let got = m.gradient(Batch {
+            x: &p.padded,
+            rows,
+            labels: &p.labels,
+        });
+        let s = stride(d);
+        for k in 0..c {
+            assert!(got[k * s + d + 1..(k + 1) * s].iter().all(|&v| v == 0.0));
+        }
+        let diff = max_diff(&unpad(got, c, d), &flat(&want));
+        assert!(diff < 1e-5, "shape {n}x{d}x{c}: gradient differs by {diff}");
+        // One class: softmax is 1 everywhere and the gradient 0, as it should be.
+        let nontrivial = flat(&want).iter().any(|v| v.abs() > 1e-3);
+        assert_eq!(nontrivial, c > 1, "shape {n}x{d}x{c}");
+    }
+}
+
+#[test]
+fn updates_with_momentum_and_decay_match_the_reference_within_1e5() {
+    let dev = Device::Cpu;
+    for (seed, &(n, d, c, batch)) in SHAPES.iter().enumerate() {
+        for cfg in [
+            SgdMomentumConfig::default(),
+            SgdMomentumConfig {
+                lr: 0.05,
+                momentum: 0.0,
+                weight_decay: 0.01,
+            },
+        ] {
+            let p = problem(n, d, c, 10 + seed as u64);
+            let mut w = Tensor::from_slice(&p.w, (c, d + 1), &dev).unwrap();
+            let reference = SgdStep::new(cfg);
+            let mut m = SoftmaxSgd::new(pad(&p.w, c, d), c, stride(d), batch, cfg);
+            let order: Vec<u32> = (0..n as u32).rev().collect();
+            // Three passes, so the momentum buffer is used after its first step.
+            for _ in 0..3 {
+                for rows in order.chunks(batch) {
+                    let (g, _) = reference_gradient(&p, &w, rows);
+                    w = reference.apply(&w, &g).unwrap();
+                    m.step(Batch {
+                        x: &p.padded,
+                        rows,
+                        labels: &p.labels,
+                    });
+                    let diff = max_diff(&unpad(m.weights(), c, d), &flat(&w));
+                    assert!(
+                        diff < 1e-5,
+                        "shape {n}x{d}x{c}, {cfg:?}: weights differ by {diff}"
+                    );
+                }
+            }
+            assert!(
+                c == 1 || max_diff(&flat(&w), &p.w) > 1e-3,
+                "the weights moved"
+            );
+        }
+    }
+}
+
+fn training_set(seed: u64) -> TrainingSet {
+    let p = problem(300, 20, 4, seed);
+    let x = Array2::from_shape_fn((p.n, p.d), |(i, j)| {
+        p.x[i * (p.d + 1) + j] + p.labels[i] as f32
+    });
+    TrainingSet {
+        x,
+        y: p.labels.iter().map(|&y| y as usize).collect(),
+        n_classes: p.c,
+    }
+}
+
+#[test]
+fn a_fitted_head_matches_the_reference_training_and_reruns_bit_for_bit() {
+    let data = training_set(3);
+    let params = LinearHeadParams {
+        epochs: 5,
+        batch_size: 16,
+        ..Default::default()
+    };
+    let memory = ClusterMemory {
+        dim: 20,
+        classes: Vec::new(),
+    };
+    let fit = |seed| {
+        let mut head = params.check().unwrap();
+        head.fit(&data, &memory, &mut ChaCha8Rng::seed_from_u64(seed))
+            .unwrap();
+        let l = head.layer().unwrap();
+        (flat(l.weight()), flat(l.bias().unwrap()))
+    };
+    let (w, b) = fit(1);
+    let reference = params
+        .check()
+        .unwrap()
+        .train_reference(&data, &mut ChaCha8Rng::seed_from_u64(1))
+        .unwrap();
+    let (rw, rb) = (flat(reference.weight()), flat(reference.bias().unwrap()));
+    // 95 steps; rounding differences may grow a little along the way.
+    assert!(max_diff(&w, &rw) < 1e-4, "{}", max_diff(&w, &rw));
+    assert!(max_diff(&b, &rb) < 1e-4, "{}", max_diff(&b, &rb));
+    assert_eq!(
+        (w.clone(), b.clone()),
+        fit(1),
+        "a rerun gives the same bits"
+    );
+    assert_ne!(w, fit(2).0, "another seed, other weights");
+}
