@@ -1,7 +1,7 @@
 //! Class-incremental MNIST (issue 2): 5 increments of 2 digits, Agg-Var + diagonal-Gaussian
 //! rehearsal + the linear head, against joint training and against no rehearsal.
 
-use curio_classifier::LinearHeadParams;
+use curio_classifier::{HeadStep, LinearHeadParams};
 use curio_cluster::AggVarParams;
 use curio_core::{seeded_rng, Checked, Classifier, ClusterMemory, TrainingSet};
 use curio_data::mnist::Split;
@@ -12,6 +12,16 @@ use curio_tests::{mnist, Digits};
 const THRESHOLD: f64 = 5.0;
 
 fn run(train: &Digits, test: &Digits, rehearse: bool, seed: u64) -> (f64, Vec<usize>) {
+    run_with(train, test, rehearse, seed, LinearHeadParams::default())
+}
+
+fn run_with(
+    train: &Digits,
+    test: &Digits,
+    rehearse: bool,
+    seed: u64,
+    head: LinearHeadParams,
+) -> (f64, Vec<usize>) {
     let rehearsal: Box<dyn curio_core::RehearsalGenerator> = if rehearse {
         Box::new(GaussianParams::default().check().unwrap())
     } else {
@@ -26,7 +36,7 @@ fn run(train: &Digits, test: &Digits, rehearse: bool, seed: u64) -> (f64, Vec<us
             .unwrap(),
         ),
         rehearsal,
-        Box::new(LinearHeadParams::default().check().unwrap()),
+        Box::new(head.check().unwrap()),
     );
     let mut rng = seeded_rng(seed, 0);
     for inc in 0..5 {
@@ -96,4 +106,24 @@ fn same_seed_gives_identical_predictions() {
     let (b, pb) = run(&train, &test, true, 9);
     assert_eq!(pa, pb);
     assert_eq!(a.to_bits(), b.to_bits());
+}
+
+/// The fused training step against the step as first written, on the whole scenario: the
+/// summation order differs, so single predictions may too, but accuracy stays within 0.005.
+#[test]
+fn the_fused_head_step_keeps_the_scenario_accuracy_within_0_005() {
+    let Some((train, test)) = data() else { return };
+    for seed in [1, 2, 3] {
+        let (fused, _) = run(&train, &test, true, seed);
+        let reference = LinearHeadParams {
+            step: HeadStep::Reference,
+            ..Default::default()
+        };
+        let (old, _) = run_with(&train, &test, true, seed, reference);
+        println!("seed {seed}: fused {fused:.4}, reference {old:.4}");
+        assert!(
+            (fused - old).abs() <= 0.005,
+            "seed {seed}: fused {fused} vs reference {old}"
+        );
+    }
 }

@@ -49,6 +49,7 @@ fn learner_bench() -> Result<()> {
         rehearsal: Component::kind("gaussian"),
         classifier: Component::kind("linear"),
         max_clusters: None,
+        rehearsal_budget: None,
     })?;
     // Memory of 10 classes x 2,000 represented vectors, then one increment with a small new instance.
     let mut rng = seeded_rng(0, 1);
@@ -208,6 +209,7 @@ fn protocol_bench() -> Result<()> {
         rehearsal: Component::kind("gaussian"),
         classifier: Component::kind("linear"),
         max_clusters: None,
+        rehearsal_budget: None,
     };
     let registry = crate::registry();
     let strategies = [
@@ -260,6 +262,12 @@ fn protocol_bench() -> Result<()> {
     };
     let mut done = 0;
     let mut rng = seeded_rng(0, 2);
+    let budgets = [
+        None,
+        Some(curio_learner::RehearsalBudget::PerClass(2000)),
+        Some(curio_learner::RehearsalBudget::PerClass(500)),
+        Some(curio_learner::RehearsalBudget::Total(2000)),
+    ];
     for t in [10usize, 50, 200, 400] {
         while done < t - 1 {
             let i = done;
@@ -267,22 +275,50 @@ fn protocol_bench() -> Result<()> {
             clusterer.update(&mut memory.classes[c], prep.instances[i].view(), &mut rng)?;
             done += 1;
         }
-        let mut l = registry.learner(&learner)?;
-        l.restore(memory.clone(), &Default::default(), t - 1)?;
-        let start = Instant::now();
-        let pool: Vec<usize> = (t - 1..400).collect();
-        let cands = curio_eval::draw_candidates(&prep, &pool, 5, &mut rng);
-        let sel = strat.select(&l, &cands, 1, &mut rng)?;
-        let i = cands[sel.chosen[0]].id;
-        l.learn(prep.instances[i].view(), prep.labels[i], &mut rng)?;
-        let _acc = l.accuracy(prep.test_x.view(), &prep.test_y)?;
-        println!(
-            "increment {t}: {:.2} s ({} clusters, {} pseudo-exemplars + 300 new vectors trained on)",
-            start.elapsed().as_secs_f64(),
-            l.memory().n_clusters(),
-            memory.represented()
-        );
+        for budget in budgets
+            .iter()
+            .take(if t == 400 { budgets.len() } else { 1 })
+        {
+            let cfg = LearnerConfig {
+                rehearsal_budget: *budget,
+                ..learner.clone()
+            };
+            let mut l = registry.learner(&cfg)?;
+            l.restore(memory.clone(), &Default::default(), t - 1)?;
+            let start = Instant::now();
+            let pool: Vec<usize> = (t - 1..400).collect();
+            let cands = curio_eval::draw_candidates(&prep, &pool, 5, &mut rng);
+            let sel = strat.select(&l, &cands, 1, &mut rng)?;
+            let i = cands[sel.chosen[0]].id;
+            l.learn(prep.instances[i].view(), prep.labels[i], &mut rng)?;
+            let _acc = l.accuracy(prep.test_x.view(), &prep.test_y)?;
+            let rehearsed = match budget {
+                None => memory.represented(),
+                Some(b) => {
+                    let sizes: Vec<usize> = memory
+                        .classes
+                        .iter()
+                        .map(|c| c.represented() as usize)
+                        .collect();
+                    b.caps(&sizes).iter().sum::<usize>() as u64
+                }
+            };
+            println!(
+                "increment {t}{}: {:.2} s ({} clusters, {rehearsed} pseudo-exemplars + 300 new vectors trained on){}",
+                budget.map_or(String::new(), |b| format!(", rehearsal_budget {b:?}")),
+                start.elapsed().as_secs_f64(),
+                l.memory().n_clusters(),
+                if t == 400 && budget.is_none() { " (target < 2.5 s)" } else { "" }
+            );
+        }
     }
+    println!(
+        "peak memory of the process (protocol and increments): {}",
+        curio_eval::peak_memory_bytes().map_or("unknown".into(), |b| format!(
+            "{:.0} MiB",
+            b as f64 / 1048576.0
+        ))
+    );
     Ok(())
 }
 

@@ -69,6 +69,14 @@ enum Cmd {
         #[command(flatten)]
         slurm: SlurmArgs,
     },
+    /// Compare two evaluations of the same strategies and seeds (e.g. before and after a
+    /// change): paired differences, second minus first, with 95% CIs.
+    Compare {
+        /// The first evaluation's output folder (with results.json).
+        first: PathBuf,
+        /// The second evaluation's output folder.
+        second: PathBuf,
+    },
     /// Merge a Slurm plan's runs (as its merge job does): results, report, figures, sweep table.
     Merge {
         /// The plan's folder (the --slurm DIR).
@@ -272,6 +280,46 @@ fn eval(
     Ok(res)
 }
 
+fn load_results(dir: &Path) -> Result<curio_eval::Results> {
+    let path = dir.join("results.json");
+    let text = std::fs::read_to_string(&path).with_context(|| path.display().to_string())?;
+    serde_json::from_str(&text).with_context(|| path.display().to_string())
+}
+
+fn compare(first: &Path, second: &Path) -> Result<()> {
+    let (a, b) = (load_results(first)?, load_results(second)?);
+    let order: Vec<String> = a.summaries.iter().map(|s| s.strategy.clone()).collect();
+    let rows = curio_eval::between(&a.runs, &b.runs, &order, a.config.protocol.increments);
+    anyhow::ensure!(
+        !rows.is_empty(),
+        "no strategy with the same seeds in {} and {}",
+        first.display(),
+        second.display()
+    );
+    let ci = |d: &curio_eval::PairedDifference, p: usize| match d.ci95 {
+        Some([lo, hi]) => format!("{:+.p$} [{lo:+.p$}, {hi:+.p$}]", d.mean),
+        None => format!("{:+.p$}", d.mean),
+    };
+    println!(
+        "second ({}) minus first ({}), seed by seed, 95% paired-t CI\n",
+        second.display(),
+        first.display()
+    );
+    println!(
+        "| strategy | pairs | AIA difference | all classes at, difference |\n|---|---|---|---|"
+    );
+    for r in rows {
+        println!(
+            "| {} | {} | {} | {} |",
+            r.strategy,
+            r.aia.pairs,
+            ci(&r.aia, 4),
+            ci(&r.all_classes, 2)
+        );
+    }
+    Ok(())
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
     let cache = curio_weights::cache_dir(cli.cache_dir.as_deref());
@@ -352,6 +400,7 @@ fn main() -> Result<()> {
             }
             None => sweep::run(&cache, &config, &out, root, &features.options())?,
         },
+        Cmd::Compare { first, second } => compare(&first, &second)?,
         Cmd::Merge { dir } => {
             for r in curio_slurm::merge(&dir, &registry())? {
                 println!("{}", curio_eval::report::table(&r));

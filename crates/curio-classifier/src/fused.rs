@@ -11,8 +11,14 @@ use crate::SgdMomentumConfig;
 
 /// Width of the blocks the kernels work on; a row's stride is a multiple of it.
 pub const LANES: usize = 8;
+/// Rows whose logits are computed together.
 const ROW_TILE: usize = 2;
+/// Classes whose logits are computed together.
 const CLASS_TILE: usize = 4;
+/// Rows whose gradients are accumulated together (each `dw` block is loaded and stored once
+/// per this many rows), and classes per accumulation pass.
+const ACC_ROWS: usize = 4;
+const ACC_CLASSES: usize = 2;
 
 /// The stride of a row of `dim` features plus the bias column.
 pub fn stride(dim: usize) -> usize {
@@ -128,11 +134,8 @@ trait Lanes: Copy {
     /// `a * b + c`, lane by lane.
     fn madd(a: Self, b: Self, c: Self) -> Self;
     fn store(self, x: &mut [f32], o: usize);
-    fn to_array(self) -> [f32; LANES] {
-        let mut v = [0f32; LANES];
-        self.store(&mut v, 0);
-        v
-    }
+    /// The lanes' sum in a fixed order: `((v0 + v4) + (v2 + v6)) + ((v1 + v5) + (v3 + v7))`.
+    fn sum(self) -> f32;
 }
 
 /// The portable blocks: plain arrays, a separate multiply and add.
@@ -160,13 +163,11 @@ impl Lanes for Portable {
     fn store(self, x: &mut [f32], o: usize) {
         x[o..o + LANES].copy_from_slice(&self.0);
     }
-}
-
-/// Pairwise sum of one block, in a fixed order.
-#[inline(always)]
-fn reduce<V: Lanes>(v: V) -> f32 {
-    let v = v.to_array();
-    ((v[0] + v[4]) + (v[2] + v[6])) + ((v[1] + v[5]) + (v[3] + v[7]))
+    #[inline(always)]
+    fn sum(self) -> f32 {
+        let v = self.0;
+        ((v[0] + v[4]) + (v[2] + v[6])) + ((v[1] + v[5]) + (v[3] + v[7]))
+    }
 }
 
 /// Logits for `R` rows (offsets into `x`) and `K` classes (offsets into `w`) at once.
@@ -190,7 +191,7 @@ fn dot_tile<V: Lanes, const R: usize, const K: usize>(
         }
         o += LANES;
     }
-    acc.map(|a| a.map(reduce))
+    acc.map(|a| a.map(V::sum))
 }
 
 #[inline(always)]
@@ -237,71 +238,56 @@ fn logits_tail<V: Lanes, const R: usize, const K: usize>(
     }
 }
 
-/// `dw[k] = Σ_i g[i][k] x_i` for `K` classes from `k0`, `B` blocks of columns at a time.
+/// `dw[k] += Σ_r g[i0 + r][k] x_{i0 + r}` for `K` classes from `k0`: the rows are still in
+/// L1 from their logits, and `dw` (classes x stride) stays there too.
 #[inline(always)]
-fn grad_tile<V: Lanes, const K: usize, const B: usize>(
+fn accumulate<V: Lanes, const R: usize, const K: usize>(
     m: &mut SoftmaxSgd,
     x: &[f32],
-    offsets: &[usize],
+    xs: [usize; R],
+    i0: usize,
     k0: usize,
-    o: usize,
 ) {
     let (s, c) = (m.stride, m.classes);
-    let mut acc = [[V::zero(); B]; K];
-    for (gi, &xo) in m.g.chunks_exact(c).zip(offsets) {
-        let xv: [V; B] = std::array::from_fn(|j| V::load(x, xo + o + j * LANES));
-        let gi = &gi[k0..k0 + K];
-        for k in 0..K {
-            let gk = V::splat(gi[k]);
-            for j in 0..B {
-                acc[k][j] = V::madd(gk, xv[j], acc[k][j]);
-            }
-        }
-    }
-    for (k, a) in acc.into_iter().enumerate() {
-        for (j, v) in a.into_iter().enumerate() {
-            v.store(&mut m.dw, (k0 + k) * s + o + j * LANES);
-        }
-    }
-}
-
-/// [`grad_tile`] over every column for `K` classes from `k0`.
-#[inline(always)]
-fn grad_classes<V: Lanes, const K: usize>(
-    m: &mut SoftmaxSgd,
-    x: &[f32],
-    offsets: &[usize],
-    k0: usize,
-) {
-    let s = m.stride;
+    let gk: [[V; K]; R] =
+        std::array::from_fn(|r| std::array::from_fn(|k| V::splat(m.g[(i0 + r) * c + k0 + k])));
+    let dw = &mut m.dw[k0 * s..(k0 + K) * s];
     let mut o = 0;
-    while o + 2 * LANES <= s {
-        grad_tile::<V, K, 2>(m, x, offsets, k0, o);
-        o += 2 * LANES;
-    }
-    if o < s {
-        grad_tile::<V, K, 1>(m, x, offsets, k0, o);
+    while o < s {
+        let xv: [V; R] = std::array::from_fn(|r| V::load(x, xs[r] + o));
+        for k in 0..K {
+            let at = k * s + o;
+            let mut d = V::load(dw, at);
+            for r in 0..R {
+                d = V::madd(gk[r][k], xv[r], d);
+            }
+            d.store(dw, at);
+        }
+        o += LANES;
     }
 }
 
+/// Logits, softmax gradient and the gradient's accumulation for rows `i0..i0 + R`.
 #[inline(always)]
-fn body<V: Lanes>(m: &mut SoftmaxSgd, batch: Batch<'_>, update: bool) {
-    let (c, b, s) = (m.classes, batch.rows.len(), m.stride);
-    let mut offsets = std::mem::take(&mut m.offsets);
-    offsets.clear();
-    offsets.extend(batch.rows.iter().map(|&r| r as usize * s));
+fn rows<V: Lanes, const R: usize>(
+    m: &mut SoftmaxSgd,
+    batch: &Batch<'_>,
+    offsets: &[usize],
+    i0: usize,
+) {
+    let (c, b) = (m.classes, offsets.len());
     let mut g = std::mem::take(&mut m.g);
-    let mut i0 = 0;
-    while i0 + ROW_TILE <= b {
-        logits_rows::<V, ROW_TILE>(m, batch.x, &offsets, i0, &mut g);
-        i0 += ROW_TILE;
-    }
-    while i0 < b {
-        logits_rows::<V, 1>(m, batch.x, &offsets, i0, &mut g);
-        i0 += 1;
+    if R % ROW_TILE == 0 {
+        for p in (0..R).step_by(ROW_TILE) {
+            logits_rows::<V, ROW_TILE>(m, batch.x, offsets, i0 + p, &mut g);
+        }
+    } else {
+        for p in 0..R {
+            logits_rows::<V, 1>(m, batch.x, offsets, i0 + p, &mut g);
+        }
     }
     // (softmax(z) - onehot(y)) / b, row by row.
-    for i in 0..b {
+    for i in i0..i0 + R {
         let z = &mut g[i * c..(i + 1) * c];
         let top = z.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
         let mut sum = 0f32;
@@ -315,31 +301,57 @@ fn body<V: Lanes>(m: &mut SoftmaxSgd, batch: Batch<'_>, update: bool) {
         }
     }
     m.g = g;
+    let xs: [usize; R] = std::array::from_fn(|r| offsets[i0 + r]);
     let mut k0 = 0;
-    while k0 + CLASS_TILE <= c {
-        grad_classes::<V, CLASS_TILE>(m, batch.x, &offsets, k0);
-        k0 += CLASS_TILE;
+    while k0 + ACC_CLASSES <= c {
+        accumulate::<V, R, ACC_CLASSES>(m, batch.x, xs, i0, k0);
+        k0 += ACC_CLASSES;
     }
-    match c - k0 {
-        0 => {}
-        1 => grad_classes::<V, 1>(m, batch.x, &offsets, k0),
-        2 => grad_classes::<V, 2>(m, batch.x, &offsets, k0),
-        _ => grad_classes::<V, 3>(m, batch.x, &offsets, k0),
+    if k0 < c {
+        accumulate::<V, R, 1>(m, batch.x, xs, i0, k0);
+    }
+}
+
+#[inline(always)]
+fn body<V: Lanes>(m: &mut SoftmaxSgd, batch: Batch<'_>, update: bool) {
+    let (b, s) = (batch.rows.len(), m.stride);
+    let mut offsets = std::mem::take(&mut m.offsets);
+    offsets.clear();
+    offsets.extend(batch.rows.iter().map(|&r| r as usize * s));
+    m.dw.fill(0.0);
+    let mut i0 = 0;
+    while i0 + ACC_ROWS <= b {
+        rows::<V, ACC_ROWS>(m, &batch, &offsets, i0);
+        i0 += ACC_ROWS;
+    }
+    while i0 < b {
+        rows::<V, 1>(m, &batch, &offsets, i0);
+        i0 += 1;
     }
     m.offsets = offsets;
     if !update {
         return;
     }
+    // d = dw + wd w; buf = d at the first step, else mu buf + d; w -= lr buf (buf = d when mu
+    // is 0), block by block.
     let (lr, mu, wd, first) = (m.lr, m.momentum, m.weight_decay, !m.started);
-    for ((w, buf), &dw) in m.w.iter_mut().zip(m.buf.iter_mut()).zip(&m.dw) {
-        let d = dw + *w * wd;
+    let (vlr, vmu, vwd) = (V::splat(-lr), V::splat(mu), V::splat(wd));
+    let mut o = 0;
+    while o < m.w.len() {
+        let w = V::load(&m.w, o);
+        let d = V::madd(w, vwd, V::load(&m.dw, o));
         let dir = if mu == 0.0 {
             d
+        } else if first {
+            d.store(&mut m.buf, o);
+            d
         } else {
-            *buf = if first { d } else { *buf * mu + d };
-            *buf
+            let b = V::madd(V::load(&m.buf, o), vmu, d);
+            b.store(&mut m.buf, o);
+            b
         };
-        *w -= dir * lr;
+        V::madd(dir, vlr, w).store(&mut m.w, o);
+        o += LANES;
     }
 }
 
@@ -382,8 +394,20 @@ mod simd {
             Avx(unsafe { _mm256_fmadd_ps(a.0, b.0, c.0) })
         }
         #[inline(always)]
+        fn sum(self) -> f32 {
+            // The same order as the portable sum: halves, then pairs, then the last two.
+            unsafe {
+                let h = _mm_add_ps(
+                    _mm256_castps256_ps128(self.0),
+                    _mm256_extractf128_ps::<1>(self.0),
+                );
+                let q = _mm_add_ps(h, _mm_movehl_ps(h, h));
+                _mm_cvtss_f32(_mm_add_ss(q, _mm_shuffle_ps::<1>(q, q)))
+            }
+        }
+        #[inline(always)]
         fn store(self, x: &mut [f32], o: usize) {
-            assert!(o + LANES <= x.len());
+            debug_assert!(o + LANES <= x.len());
             unsafe { _mm256_storeu_ps(x.as_mut_ptr().add(o), self.0) }
         }
     }

@@ -15,7 +15,7 @@ mod nearest;
 pub mod ops;
 mod sgd;
 
-pub use linear::{LinearHead, LinearHeadParams};
+pub use linear::{HeadStep, LinearHead, LinearHeadParams};
 pub use nearest::{NearestCentroid, NearestCentroidParams};
 pub use sgd::{SgdMomentum, SgdMomentumConfig};
 

@@ -27,6 +27,21 @@ pub struct LinearHeadParams {
     pub epochs: usize,
     /// Mini-batch size.
     pub batch_size: usize,
+    /// How a training step is computed: `fused` (one SIMD pass, the default) or `reference`
+    /// (ten candle ops per step, as first written; slower, for checking and before/after runs).
+    pub step: HeadStep,
+}
+
+/// The implementation of the head's training step; both compute the same SGD update and differ
+/// only in summation order (rounding).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum HeadStep {
+    /// [`crate::fused::SoftmaxSgd`]: logits, softmax, gradient and update in one pass.
+    #[default]
+    Fused,
+    /// Candle ops with serial kernels ([`crate::ops`]).
+    Reference,
 }
 
 impl Default for LinearHeadParams {
@@ -37,6 +52,7 @@ impl Default for LinearHeadParams {
             weight_decay: 5e-4,
             epochs: 25,
             batch_size: 64,
+            step: HeadStep::Fused,
         }
     }
 }
@@ -138,9 +154,8 @@ impl LinearHead {
     }
 
     /// The head's training as first written, ten candle ops per step ([`crate::ops`]): the
-    /// oracle the fused step is tested against. Same initialisation and batch order as
-    /// [`Classifier::fit`] for the same generator.
-    #[doc(hidden)]
+    /// oracle the fused step is tested against (`step = "reference"`). Same initialisation and
+    /// batch order as the fused training for the same generator.
     pub fn train_reference(
         &self,
         data: &TrainingSet,
@@ -214,7 +229,11 @@ impl Classifier for LinearHead {
                 ..data.clone()
             }
         };
-        self.layer = Some(self.train(&data, rng).map_err(tensor_err)?);
+        let layer = match self.params.step {
+            HeadStep::Fused => self.train(&data, rng),
+            HeadStep::Reference => self.train_reference(&data, rng),
+        };
+        self.layer = Some(layer.map_err(tensor_err)?);
         Ok(())
     }
 

@@ -12,39 +12,7 @@ pub fn allocate(sizes: &[usize], max: usize) -> Result<Vec<usize>> {
             sizes.len()
         )));
     }
-    let total: usize = sizes.iter().sum();
-    if total <= max {
-        return Ok(sizes.to_vec());
-    }
-    let share = |n: usize| max as f64 * n as f64 / total as f64;
-    let mut keep: Vec<usize> = sizes
-        .iter()
-        .map(|&n| (share(n).floor() as usize).clamp(1, n.max(1)))
-        .collect();
-    // The minimum of one can overshoot: take back from the largest allocations.
-    while keep.iter().sum::<usize>() > max {
-        let j = (0..keep.len())
-            .max_by_key(|&j| (keep[j], j))
-            .expect("classes");
-        keep[j] -= 1;
-    }
-    // Hand what is left to the largest remainders.
-    let mut order: Vec<usize> = (0..sizes.len()).collect();
-    order.sort_by(|&a, &b| {
-        let r = |j: usize| share(sizes[j]) - keep[j] as f64;
-        r(b).total_cmp(&r(a)).then(a.cmp(&b))
-    });
-    let mut left = max - keep.iter().sum::<usize>();
-    for &j in order.iter().cycle().take(order.len() * 2) {
-        if left == 0 {
-            break;
-        }
-        if keep[j] < sizes[j] {
-            keep[j] += 1;
-            left -= 1;
-        }
-    }
-    Ok(keep)
+    Ok(curio_core::apportion(sizes, max))
 }
 
 /// Enforce a cap of `max_clusters` clusters over all classes (SPEC section 3, from the authors'

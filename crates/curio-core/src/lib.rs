@@ -8,12 +8,14 @@
 //! retrained on them. Implementations live in their own crates and depend only on this one.
 #![deny(missing_docs)]
 
+mod apportion;
 mod error;
 mod memory;
 mod params;
 mod rng;
 mod roles;
 
+pub use apportion::apportion;
 pub use error::{CurioError, ParamError, Result};
 pub use memory::{ClassClusters, Cluster, ClusterMemory};
 pub use params::{check_finite, check_positive, check_range, Checked};

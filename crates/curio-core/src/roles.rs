@@ -75,6 +75,25 @@ pub trait RehearsalGenerator: Send + Sync + Debug {
     fn name(&self) -> &str;
     /// Pseudo-exemplars (rows) for `class`; `dim` columns even when empty.
     fn generate(&self, class: &ClassClusters, dim: usize, rng: &mut dyn RngCore) -> Array2<f32>;
+
+    /// At most `n` pseudo-exemplars for `class` (a rehearsal budget). The default draws all of
+    /// them with [`generate`](Self::generate) and keeps `n` rows chosen uniformly; generators
+    /// that can draw fewer directly should.
+    fn generate_at_most(
+        &self,
+        class: &ClassClusters,
+        dim: usize,
+        n: usize,
+        rng: &mut dyn RngCore,
+    ) -> Array2<f32> {
+        let all = self.generate(class, dim, rng);
+        if all.nrows() <= n {
+            return all;
+        }
+        let mut rows = sample(rng, all.nrows(), n).into_vec();
+        rows.sort_unstable();
+        all.select(ndarray::Axis(0), &rows)
+    }
 }
 
 /// Training data for a classifier: rows of `x` with class indices `y` (indices into the

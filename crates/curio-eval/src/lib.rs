@@ -33,7 +33,7 @@ pub use prepare::{
     draw_candidates, prepare, prepare_cached, prepare_with, Extraction, PrepareOptions, Prepared,
 };
 pub use protocol::{run_protocol, IncrementRecord, RunRecord};
-pub use stats::{paired_t, Comparison, PairedDifference};
+pub use stats::{between, paired_t, Between, Comparison, PairedDifference};
 pub use summary::{summarise, Discovery, StrategySummary};
 
 /// Errors of an evaluation; each names the file, section or run involved.

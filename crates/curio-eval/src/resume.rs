@@ -8,8 +8,9 @@ use sha2::{Digest, Sha256};
 
 use crate::{EvalConfig, Prepared, RunRecord};
 
-/// Bumped whenever a run record gains information, so that older run files are recomputed.
-const RECORD_VERSION: u32 = 2;
+/// Bumped whenever a run record gains information or the computation changes its rounding (3:
+/// the fused head step), so that older run files are recomputed.
+const RECORD_VERSION: u32 = 3;
 
 /// A hash of everything that determines one run: Curio's version, the record format, the
 /// learner, the protocol (including the reported window), the strategy, the seed and the

@@ -135,6 +135,54 @@ pub fn compare(
         .collect()
 }
 
+/// One strategy in two evaluations (e.g. before and after a change), seed by seed.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Between {
+    /// The strategy.
+    pub strategy: String,
+    /// Average incremental accuracy, second minus first.
+    pub aia: PairedDifference,
+    /// The increment at which every class was learned, second minus first.
+    pub all_classes: PairedDifference,
+}
+
+/// Every strategy of `order` run in both `first` and `second`, paired by seed (second minus
+/// first); `increments` is the protocol's length (for censoring).
+pub fn between(
+    first: &[RunRecord],
+    second: &[RunRecord],
+    order: &[String],
+    increments: usize,
+) -> Vec<Between> {
+    let censor = increments + 1;
+    order
+        .iter()
+        .filter_map(|name| {
+            let pairs: Vec<(&RunRecord, &RunRecord)> = second
+                .iter()
+                .filter(|r| &r.strategy == name)
+                .filter_map(|r| {
+                    first
+                        .iter()
+                        .find(|f| &f.strategy == name && f.seed == r.seed)
+                        .map(|f| (r, f))
+                })
+                .collect();
+            let col = |f: &dyn Fn(&RunRecord) -> f64| -> (Vec<f64>, Vec<f64>) {
+                pairs.iter().map(|(a, b)| (f(a), f(b))).unzip()
+            };
+            let (a, b) = col(&|r| r.average_incremental_accuracy);
+            let aia = paired_t(&a, &b)?;
+            let (a, b) = col(&|r| all_at(r, censor));
+            Some(Between {
+                strategy: name.clone(),
+                aia,
+                all_classes: paired_t(&a, &b)?,
+            })
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -16,6 +16,7 @@ use curio_core::{
 };
 use ndarray::{concatenate, Array2, ArrayView2, Axis};
 use rand::RngCore;
+use serde::{Deserialize, Serialize};
 
 /// A labeled instance: all of its images' features and its class.
 #[derive(Debug, Clone, Copy)]
@@ -26,6 +27,36 @@ pub struct Labeled<'a> {
     pub label: Label,
 }
 
+/// A cap on the pseudo-exemplars rehearsed per increment, so that an increment's cost stops
+/// growing with everything learned (beyond the paper, which rehearses one per image seen).
+/// In a config: `rehearsal_budget = { per_class = 500 }` or `{ total = 5000 }`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum RehearsalBudget {
+    /// At most this many per old class.
+    PerClass(usize),
+    /// At most this many over all old classes, shared in proportion to the images each
+    /// represents (at least one each while there are fewer classes than the budget).
+    Total(usize),
+}
+
+impl RehearsalBudget {
+    /// How many pseudo-exemplars each class gets, given how many images each represents.
+    pub fn caps(&self, represented: &[usize]) -> Vec<usize> {
+        match *self {
+            RehearsalBudget::PerClass(b) => represented.iter().map(|&n| n.min(b)).collect(),
+            RehearsalBudget::Total(t) => curio_core::apportion(represented, t),
+        }
+    }
+
+    /// The budget's size (for validation: it must be at least 1).
+    pub fn size(&self) -> usize {
+        match *self {
+            RehearsalBudget::PerClass(n) | RehearsalBudget::Total(n) => n,
+        }
+    }
+}
+
 /// The composed learner.
 #[derive(Debug)]
 pub struct Learner {
@@ -34,6 +65,7 @@ pub struct Learner {
     classifier: Box<dyn Classifier>,
     memory: ClusterMemory,
     max_clusters: Option<usize>,
+    rehearsal_budget: Option<RehearsalBudget>,
     threshold: Option<f64>,
     increments: usize,
 }
@@ -51,6 +83,7 @@ impl Learner {
             classifier,
             memory: ClusterMemory::default(),
             max_clusters: None,
+            rehearsal_budget: None,
             threshold: None,
             increments: 0,
         }
@@ -59,6 +92,12 @@ impl Learner {
     /// Cap the total number of clusters (SPEC section 3's memory budget).
     pub fn with_max_clusters(mut self, max: Option<usize>) -> Self {
         self.max_clusters = max;
+        self
+    }
+
+    /// Cap the pseudo-exemplars rehearsed per increment.
+    pub fn with_rehearsal_budget(mut self, budget: Option<RehearsalBudget>) -> Self {
+        self.rehearsal_budget = budget;
         self
     }
 
@@ -106,8 +145,22 @@ impl Learner {
         // 1. Pseudo-exemplars of what every class held before this increment.
         let mut parts: Vec<Array2<f32>> = Vec::new();
         let mut y: Vec<usize> = Vec::new();
+        let represented: Vec<usize> = self
+            .memory
+            .classes
+            .iter()
+            .map(|c| c.represented() as usize)
+            .collect();
+        let caps = match &self.rehearsal_budget {
+            Some(b) => b.caps(&represented),
+            None => represented.clone(),
+        };
         for (i, class) in self.memory.classes.iter().enumerate() {
-            let p = self.rehearsal.generate(class, dim, rng);
+            let p = if caps[i] < represented[i] {
+                self.rehearsal.generate_at_most(class, dim, caps[i], rng)
+            } else {
+                self.rehearsal.generate(class, dim, rng)
+            };
             y.extend(std::iter::repeat_n(i, p.nrows()));
             parts.push(p);
         }
@@ -286,5 +339,73 @@ mod tests {
         l.learn(ndarray::array![[9.0f32, 0.0]].view(), 7, &mut rng)
             .unwrap();
         assert_eq!(origin(&l, 0), vec![Some(1), Some(4)]);
+    }
+
+    /// Records how many rows each fit trains on.
+    #[derive(Debug, Default)]
+    struct Counting(std::sync::Arc<std::sync::Mutex<Vec<(usize, Vec<usize>)>>>);
+
+    impl Classifier for Counting {
+        fn name(&self) -> &str {
+            "counting"
+        }
+        fn fit(
+            &mut self,
+            data: &TrainingSet,
+            _memory: &ClusterMemory,
+            _rng: &mut dyn RngCore,
+        ) -> Result<()> {
+            let mut per = vec![0; data.n_classes];
+            for &y in &data.y {
+                per[y] += 1;
+            }
+            self.0.lock().unwrap().push((data.x.nrows(), per));
+            Ok(())
+        }
+        fn predict_proba(&self, x: ArrayView2<'_, f32>) -> Result<Array2<f32>> {
+            Ok(Array2::zeros((x.nrows(), 1)))
+        }
+        fn state(&self) -> curio_core::ClassifierState {
+            Default::default()
+        }
+        fn load_state(&mut self, _state: &curio_core::ClassifierState) -> Result<()> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_rehearsal_budget_caps_the_pseudo_exemplars_per_increment() {
+        // Three classes of 40, 20 and 10 points in tight blobs, then a fourth of 5.
+        let blob = |c: f32, n: usize| {
+            Array2::from_shape_fn((n, 2), |(i, j)| c * 10.0 + (i * 2 + j) as f32 * 0.01)
+        };
+        let run = |budget: Option<RehearsalBudget>| {
+            let seen = Counting::default();
+            let log = seen.0.clone();
+            let mut l = Learner::new(
+                Box::new(AggVarParams { threshold: 0.05 }.check().unwrap()),
+                Box::new(GaussianParams::default().check().unwrap()),
+                Box::new(seen),
+            )
+            .with_rehearsal_budget(budget);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+            for (label, n) in [(0, 40), (1, 20), (2, 10), (3, 5)] {
+                l.learn(blob(label as f32, n).view(), label, &mut rng)
+                    .unwrap();
+            }
+            let last = log.lock().unwrap().last().cloned().unwrap();
+            last
+        };
+        // Without a budget: one pseudo-exemplar per point seen, plus the 5 new rows.
+        assert_eq!(run(None), (75, vec![40, 20, 10, 5]));
+        assert_eq!(
+            run(Some(RehearsalBudget::PerClass(15))),
+            (15 + 15 + 10 + 5, vec![15, 15, 10, 5])
+        );
+        // 21 in all, shared 40 : 20 : 10.
+        assert_eq!(
+            run(Some(RehearsalBudget::Total(21))),
+            (21 + 5, vec![12, 6, 3, 5])
+        );
     }
 }

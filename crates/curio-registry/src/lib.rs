@@ -470,6 +470,15 @@ impl Registry {
             )
             .into());
         }
+        if let Some(b) = cfg.rehearsal_budget.filter(|b| b.size() == 0) {
+            return Err(curio_core::ParamError::new(
+                "learner",
+                "rehearsal_budget",
+                format!("{b:?}"),
+                "a budget >= 1 (leave it out to rehearse everything)",
+            )
+            .into());
+        }
         let threshold = cfg
             .clusterer
             .params
@@ -481,6 +490,7 @@ impl Registry {
             self.classifier(&cfg.classifier)?,
         )
         .with_max_clusters(cfg.max_clusters)
+        .with_rehearsal_budget(cfg.rehearsal_budget)
         .with_threshold(threshold))
     }
 }
@@ -498,6 +508,9 @@ pub struct LearnerConfig {
     /// Cap on the total number of clusters.
     #[serde(default)]
     pub max_clusters: Option<usize>,
+    /// Cap on the pseudo-exemplars rehearsed per increment (none: one per image represented).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rehearsal_budget: Option<curio_learner::RehearsalBudget>,
 }
 
 impl Default for LearnerConfig {
@@ -507,6 +520,7 @@ impl Default for LearnerConfig {
             rehearsal: Component::kind("gaussian"),
             classifier: Component::kind("linear"),
             max_clusters: None,
+            rehearsal_budget: None,
         }
     }
 }

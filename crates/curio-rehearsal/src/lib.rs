@@ -52,17 +52,47 @@ impl RehearsalGenerator for Gaussian {
     }
 
     fn generate(&self, class: &ClassClusters, dim: usize, rng: &mut dyn RngCore) -> Array2<f32> {
-        let rows = class.represented() as usize;
+        let counts: Vec<usize> = class.clusters.iter().map(|c| c.count as usize).collect();
+        self.draw(class, dim, &counts, rng)
+    }
+
+    /// `n` draws shared among the clusters in proportion to their counts.
+    fn generate_at_most(
+        &self,
+        class: &ClassClusters,
+        dim: usize,
+        n: usize,
+        rng: &mut dyn RngCore,
+    ) -> Array2<f32> {
+        let counts: Vec<usize> = class.clusters.iter().map(|c| c.count as usize).collect();
+        self.draw(class, dim, &curio_core::apportion(&counts, n), rng)
+    }
+}
+
+impl Gaussian {
+    /// `draws[k]` pseudo-exemplars of cluster k (a one-point cluster replays its point).
+    fn draw(
+        &self,
+        class: &ClassClusters,
+        dim: usize,
+        draws: &[usize],
+        rng: &mut dyn RngCore,
+    ) -> Array2<f32> {
+        let rows: usize = draws.iter().sum();
         let mut out = Vec::with_capacity(rows * dim);
-        for c in &class.clusters {
+        for (c, &times) in class.clusters.iter().zip(draws) {
             match c.variance() {
-                None => out.extend(c.mean.iter().map(|&m| m as f32)),
+                None => {
+                    for _ in 0..times {
+                        out.extend(c.mean.iter().map(|&m| m as f32));
+                    }
+                }
                 Some(var) => {
                     let std: Vec<f64> = var
                         .iter()
                         .map(|v| (v + self.variance_floor).max(0.0).sqrt())
                         .collect();
-                    for _ in 0..c.count {
+                    for _ in 0..times {
                         for (m, s) in c.mean.iter().zip(&std) {
                             let z: f64 = StandardNormal.sample(rng);
                             out.push((m + s * z) as f32);
@@ -110,10 +140,34 @@ impl RehearsalGenerator for CentroidReplay {
     }
 
     fn generate(&self, class: &ClassClusters, dim: usize, _rng: &mut dyn RngCore) -> Array2<f32> {
+        self.replay(class, dim, &self.times(class))
+    }
+
+    /// `n` means shared among the clusters in proportion to their repeat counts.
+    fn generate_at_most(
+        &self,
+        class: &ClassClusters,
+        dim: usize,
+        n: usize,
+        _rng: &mut dyn RngCore,
+    ) -> Array2<f32> {
+        self.replay(class, dim, &curio_core::apportion(&self.times(class), n))
+    }
+}
+
+impl CentroidReplay {
+    fn times(&self, class: &ClassClusters) -> Vec<usize> {
+        class
+            .clusters
+            .iter()
+            .map(|c| if self.weighted { c.count as usize } else { 1 })
+            .collect()
+    }
+
+    fn replay(&self, class: &ClassClusters, dim: usize, times: &[usize]) -> Array2<f32> {
         let mut out = Vec::new();
-        for c in &class.clusters {
-            let times = if self.weighted { c.count } else { 1 };
-            for _ in 0..times {
+        for (c, &t) in class.clusters.iter().zip(times) {
+            for _ in 0..t {
                 out.extend(c.mean.iter().map(|&m| m as f32));
             }
         }
@@ -210,6 +264,33 @@ mod tests {
             .generate(&class(), 2, &mut rng);
         assert_eq!(once.nrows(), 2);
         assert_eq!(NoRehearsal.generate(&class(), 2, &mut rng).dim(), (0, 2));
+    }
+
+    #[test]
+    fn at_most_n_draws_are_shared_among_clusters_by_count() {
+        let mut c = class(); // clusters of 4 points (mean 1, 12) and 1 point (-5, 3)
+        c.clusters[0].count = 40;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let g = GaussianParams::default().check().unwrap();
+        let x = g.generate_at_most(&c, 2, 10, &mut rng);
+        // 41 points shared over 10 rows: 9 from the big cluster, and the point (every cluster
+        // keeps one while there are fewer clusters than rows).
+        assert_eq!(x.nrows(), 10);
+        assert_eq!(
+            x.rows().into_iter().filter(|r| r[1] > 5.0).count(),
+            9,
+            "{x}"
+        );
+        assert_eq!(x.row(9).to_vec(), vec![-5.0, 3.0]);
+        let x = g.generate_at_most(&c, 2, 100, &mut rng);
+        assert_eq!(x.nrows(), 41, "a budget above the count draws everything");
+        let once = CentroidParams::default().check().unwrap();
+        let x = once.generate_at_most(&c, 2, 3, &mut rng);
+        assert_eq!(x.nrows(), 3);
+        assert_eq!(x.row(0).to_vec(), vec![1.0, 12.0]);
+        // The trait's default keeps a uniform subset of a full draw.
+        let x = NoRehearsal.generate_at_most(&c, 2, 3, &mut rng);
+        assert_eq!(x.dim(), (0, 2));
     }
 
     #[test]
