@@ -167,7 +167,7 @@ fn extract_bench(cache: &Path, root: &Path) -> Result<()> {
     Ok(())
 }
 
-fn protocol_bench() -> Result<()> {
+fn protocol_bench(step: &str) -> Result<()> {
     // CORe50's size: 400 training instances of 300 frames, 45,000 test vectors, 512-d, 10 classes.
     let (dim, per, classes) = (512usize, 300usize, 10usize);
     let mut rng = seeded_rng(7, 0);
@@ -203,11 +203,11 @@ fn protocol_bench() -> Result<()> {
             .collect::<Vec<_>>(),
         0.1,
     )?;
-    println!("synthetic CORe50-size features; Agg-Var D = {d:.3} (memory ratio {ratio:.3})");
+    println!("synthetic CORe50-size features; Agg-Var D = {d:.3} (memory ratio {ratio:.3}); head step {step}");
     let learner = LearnerConfig {
         clusterer: Component::kind("agg-var").with("threshold", d),
         rehearsal: Component::kind("gaussian"),
-        classifier: Component::kind("linear"),
+        classifier: Component::kind("linear").with("step", step),
         max_clusters: None,
         rehearsal_budget: None,
     };
@@ -323,11 +323,11 @@ fn protocol_bench() -> Result<()> {
 }
 
 /// Run one benchmark.
-pub fn run(what: &str, cache: &Path, root: &Path) -> Result<()> {
+pub fn run(what: &str, cache: &Path, root: &Path, head_step: &str) -> Result<()> {
     match what {
         "learner" => learner_bench(),
         "extract" => extract_bench(cache, root),
-        "protocol" => protocol_bench(),
+        "protocol" => protocol_bench(head_step),
         other => bail!("unknown benchmark `{other}`; expected learner, extract or protocol"),
     }
 }

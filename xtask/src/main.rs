@@ -101,6 +101,10 @@ enum Cmd {
         /// Data set root for `extract` (ETH-80).
         #[arg(long, default_value = "../shared/data/eth80-128")]
         root: PathBuf,
+        /// The head's training step for `protocol`: `fused`, or `reference` (the candle-op step,
+        /// for before/after figures).
+        #[arg(long, default_value = "fused")]
+        head_step: String,
     },
 }
 
@@ -407,7 +411,11 @@ fn main() -> Result<()> {
             }
         }
         Cmd::FigureMnist { config, root, out } => figure::run(&config, root, &out)?,
-        Cmd::Bench { what, root } => bench::run(&what, &cache, &root)?,
+        Cmd::Bench {
+            what,
+            root,
+            head_step,
+        } => bench::run(&what, &cache, &root, &head_step)?,
     }
     Ok(())
 }

@@ -258,8 +258,8 @@ fn accumulate<V: Lanes, const R: usize, const K: usize>(
         for k in 0..K {
             let at = k * s + o;
             let mut d = V::load(dw, at);
-            for r in 0..R {
-                d = V::madd(gk[r][k], xv[r], d);
+            for (g, xr) in gk.iter().zip(&xv) {
+                d = V::madd(g[k], *xr, d);
             }
             d.store(dw, at);
         }
@@ -277,7 +277,7 @@ fn rows<V: Lanes, const R: usize>(
 ) {
     let (c, b) = (m.classes, offsets.len());
     let mut g = std::mem::take(&mut m.g);
-    if R % ROW_TILE == 0 {
+    if R.is_multiple_of(ROW_TILE) {
         for p in (0..R).step_by(ROW_TILE) {
             logits_rows::<V, ROW_TILE>(m, batch.x, offsets, i0 + p, &mut g);
         }

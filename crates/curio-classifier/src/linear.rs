@@ -221,17 +221,9 @@ impl Classifier for LinearHead {
                 "no training vectors for the linear head".into(),
             ));
         }
-        let data = if data.x.is_standard_layout() {
-            data.clone()
-        } else {
-            TrainingSet {
-                x: data.x.as_standard_layout().to_owned(),
-                ..data.clone()
-            }
-        };
         let layer = match self.params.step {
-            HeadStep::Fused => self.train(&data, rng),
-            HeadStep::Reference => self.train_reference(&data, rng),
+            HeadStep::Fused => self.train(data, rng),
+            HeadStep::Reference => self.train_reference(data, rng),
         };
         self.layer = Some(layer.map_err(tensor_err)?);
         Ok(())

@@ -225,13 +225,16 @@ fn plan_jobs(cfg: &EvalConfig, prep: &Prepared, runs_dir: &Path) -> Vec<Job> {
         .collect()
 }
 
+/// A run, as (strategy index, seed), and whether it is finished.
+pub type RunStatus = ((usize, u64), bool);
+
 /// Every (strategy index, seed) run of `cfg` with whether it is finished under `out`,
 /// calibrating first exactly as [`evaluate`] does.
 pub fn run_status(
     cfg: &EvalConfig,
     prep: &Prepared,
     out: &Path,
-) -> Result<Vec<((usize, u64), bool)>, EvalError> {
+) -> Result<Vec<RunStatus>, EvalError> {
     let mut cfg = cfg.clone();
     calibrate(&mut cfg, prep)?;
     Ok(plan_jobs(&cfg, prep, &out.join("runs"))

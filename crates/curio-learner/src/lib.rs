@@ -342,8 +342,9 @@ mod tests {
     }
 
     /// Records how many rows each fit trains on.
+    type Fits = std::sync::Arc<std::sync::Mutex<Vec<(usize, Vec<usize>)>>>;
     #[derive(Debug, Default)]
-    struct Counting(std::sync::Arc<std::sync::Mutex<Vec<(usize, Vec<usize>)>>>);
+    struct Counting(Fits);
 
     impl Classifier for Counting {
         fn name(&self) -> &str {
