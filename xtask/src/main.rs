@@ -180,8 +180,21 @@ impl SlurmArgs {
         Ok(curio)
     }
 
-    /// Write `plan` and print how to submit it.
-    fn announce(plan: &curio_slurm::Plan) -> Result<()> {
+    /// Build the plan with `build` (given the curio binary and the resources), write it and
+    /// print how to submit it. Feature files are refused: the feature job fills the cache.
+    fn plan(
+        &self,
+        features: &FeatureArgs,
+        build: impl FnOnce(
+            &Path,
+            curio_slurm::Resources,
+        ) -> Result<curio_slurm::Plan, curio_slurm::SlurmError>,
+    ) -> Result<()> {
+        anyhow::ensure!(
+            features.features.is_none(),
+            "--features cannot be used with --slurm: the feature job extracts into the cache"
+        );
+        let plan = build(&self.curio()?, self.resources())?;
         let submit = plan.write()?;
         println!(
             "plan: {} runs, {} pending, {} array tasks of up to {} runs\nsubmit with: bash {}",
@@ -357,23 +370,13 @@ fn main() -> Result<()> {
             slurm,
         } => match &slurm.slurm {
             Some(dir) => {
-                anyhow::ensure!(
-                    features.features.is_none(),
-                    "--features cannot be used with --slurm: the feature job extracts into the cache"
-                );
                 let mut cfg = curio_eval::EvalConfig::load(&config)?;
                 if let Some(r) = root {
                     cfg.dataset.set_root(r);
                 }
-                let plan = curio_slurm::Plan::for_eval(
-                    cfg,
-                    dir,
-                    &slurm.curio()?,
-                    &cache,
-                    slurm.resources(),
-                    &registry(),
-                )?;
-                SlurmArgs::announce(&plan)?;
+                slurm.plan(&features, |curio, resources| {
+                    curio_slurm::Plan::for_eval(cfg, dir, curio, &cache, resources, &registry())
+                })?;
             }
             None => {
                 eval(&cache, &config, &out, root, features.options())?;
@@ -387,20 +390,10 @@ fn main() -> Result<()> {
             slurm,
         } => match &slurm.slurm {
             Some(dir) => {
-                anyhow::ensure!(
-                    features.features.is_none(),
-                    "--features cannot be used with --slurm: the feature job extracts into the cache"
-                );
                 let sweep = curio_eval::sweep::Sweep::load(&config, root)?;
-                let plan = curio_slurm::Plan::for_sweep(
-                    &sweep,
-                    dir,
-                    &slurm.curio()?,
-                    &cache,
-                    slurm.resources(),
-                    &registry(),
-                )?;
-                SlurmArgs::announce(&plan)?;
+                slurm.plan(&features, |curio, resources| {
+                    curio_slurm::Plan::for_sweep(&sweep, dir, curio, &cache, resources, &registry())
+                })?;
             }
             None => sweep::run(&cache, &config, &out, root, &features.options())?,
         },

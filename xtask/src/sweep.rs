@@ -28,7 +28,7 @@ pub fn run(
     for (n, cell) in sweep.cells.iter().enumerate() {
         let cfg = &cell.config;
         // Features are extracted once per data set and backbone.
-        let key = serde_json::to_string(&(&cfg.dataset, &cfg.backbone))?;
+        let key = cfg.features_key();
         if !prepared.contains_key(&key) {
             prepared.insert(
                 key.clone(),

@@ -29,20 +29,7 @@ kind = "curiosity"
 
 /// MNIST pixels of digits 0-3, 5 instances of 8 images each per digit, as a feature file.
 fn features(dir: &Path) -> Option<PathBuf> {
-    let mnist = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/mnist");
-    if !mnist.is_dir() {
-        if std::env::var_os("CURIO_SKIP_MISSING_DATA").is_some() {
-            eprintln!(
-                "skipped: {} is absent (CURIO_SKIP_MISSING_DATA is set)",
-                mnist.display()
-            );
-            return None;
-        }
-        panic!(
-            "{} is absent: the real-data tests need ../shared beside the repository (set CURIO_SKIP_MISSING_DATA=1 to skip them instead)",
-            mnist.display()
-        );
-    }
+    let mnist = curio_testkit::system::shared("data/mnist")?;
     let d = curio_data::mnist::load(&mnist, curio_data::mnist::Split::Train).unwrap();
     let (mut rows, mut labels, mut instance, mut sources, mut names) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());

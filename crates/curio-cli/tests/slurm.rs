@@ -7,27 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use curio_testkit::system::{apt_install, free_port, tail, wait_for, Daemons};
-
-fn shared(rel: &str) -> Option<PathBuf> {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared")
-        .join(rel);
-    if p.exists() {
-        return Some(p);
-    }
-    if std::env::var_os("CURIO_SKIP_MISSING_DATA").is_some() {
-        eprintln!(
-            "skipped: {} is absent (CURIO_SKIP_MISSING_DATA is set)",
-            p.display()
-        );
-        return None;
-    }
-    panic!(
-        "{} is absent: the real-data tests need ../shared beside the repository",
-        p.display()
-    );
-}
+use curio_testkit::system::{apt_install, free_port, shared, tail, wait_for, Daemons};
 
 /// 2 strategies x 3 seeds x 10 increments on ETH-80, MobileNetV2 features at 64 x 64.
 const SWEEP: &str = r#"

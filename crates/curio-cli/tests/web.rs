@@ -9,6 +9,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use curio_core::{FeatureExtractor, Preprocessing};
+use curio_testkit::system::shared;
 use ndarray::Array2;
 
 /// Mean colour of a 4 x 4 grid of cells: a real (if simple) image feature, cheap enough to
@@ -49,26 +50,6 @@ impl FeatureExtractor for GridColour {
 
 /// The two tests each run a server (and one a browser): one at a time, so neither starves.
 static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn shared(rel: &str) -> Option<PathBuf> {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared")
-        .join(rel);
-    if p.exists() {
-        return Some(p);
-    }
-    if std::env::var_os("CURIO_SKIP_MISSING_DATA").is_some() {
-        eprintln!(
-            "skipped: {} is absent (CURIO_SKIP_MISSING_DATA is set)",
-            p.display()
-        );
-        return None;
-    }
-    panic!(
-        "{} is absent: the real-data tests need ../shared beside the repository",
-        p.display()
-    );
-}
 
 const CONFIG: &str = r#"
 name = "web-ask"

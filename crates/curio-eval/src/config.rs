@@ -94,6 +94,12 @@ pub struct EvalConfig {
 }
 
 impl EvalConfig {
+    /// What determines the features (data set and backbone): configs with equal keys share one
+    /// feature file, so it is prepared once.
+    pub fn features_key(&self) -> String {
+        serde_json::to_string(&(&self.dataset, &self.backbone)).expect("a config serialises")
+    }
+
     /// The baseline's display name.
     pub fn baseline_name(&self) -> String {
         self.baseline

@@ -84,6 +84,26 @@ fn all_at(r: &RunRecord, censor: usize) -> f64 {
     r.all_classes_at.unwrap_or(censor) as f64
 }
 
+/// `f` of the first and of the second run of every pair.
+fn columns(
+    pairs: &[(&RunRecord, &RunRecord)],
+    f: impl Fn(&RunRecord) -> f64,
+) -> (Vec<f64>, Vec<f64>) {
+    pairs.iter().map(|(a, b)| (f(a), f(b))).unzip()
+}
+
+/// The paired differences (first minus second) of AIA and of the all-classes increment, a run
+/// that never learns every class counting as `censor`.
+fn aia_and_all_classes(
+    pairs: &[(&RunRecord, &RunRecord)],
+    censor: usize,
+) -> Option<(PairedDifference, PairedDifference)> {
+    let (a, b) = columns(pairs, |r| r.average_incremental_accuracy);
+    let aia = paired_t(&a, &b)?;
+    let (a, b) = columns(pairs, |r| all_at(r, censor));
+    Some((aia, paired_t(&a, &b)?))
+}
+
 /// Compare every strategy in `order` but the baseline with `baseline`, over the first `report`
 /// increments (all when `None`); `increments` is the protocol's length (for censoring).
 pub fn compare(
@@ -104,13 +124,7 @@ pub fn compare(
                 .filter(|r| &r.strategy == name)
                 .filter_map(|r| base.iter().find(|b| b.seed == r.seed).map(|b| (r, *b)))
                 .collect();
-            let col = |f: &dyn Fn(&RunRecord) -> f64| -> (Vec<f64>, Vec<f64>) {
-                pairs.iter().map(|(a, b)| (f(a), f(b))).unzip()
-            };
-            let (a, b) = col(&|r| r.average_incremental_accuracy);
-            let aia = paired_t(&a, &b)?;
-            let (a, b) = col(&|r| all_at(r, censor));
-            let all_classes = paired_t(&a, &b)?;
+            let (aia, all_classes) = aia_and_all_classes(&pairs, censor)?;
             let len = pairs
                 .iter()
                 .map(|(a, b)| a.increments.len().min(b.increments.len()))
@@ -119,7 +133,7 @@ pub fn compare(
             let len = report.unwrap_or(len).min(len);
             let accuracy = (0..len)
                 .filter_map(|i| {
-                    let (a, b) = col(&|r| r.increments[i].accuracy);
+                    let (a, b) = columns(&pairs, |r| r.increments[i].accuracy);
                     paired_t(&a, &b)
                 })
                 .collect();
@@ -168,16 +182,11 @@ pub fn between(
                         .map(|f| (r, f))
                 })
                 .collect();
-            let col = |f: &dyn Fn(&RunRecord) -> f64| -> (Vec<f64>, Vec<f64>) {
-                pairs.iter().map(|(a, b)| (f(a), f(b))).unzip()
-            };
-            let (a, b) = col(&|r| r.average_incremental_accuracy);
-            let aia = paired_t(&a, &b)?;
-            let (a, b) = col(&|r| all_at(r, censor));
+            let (aia, all_classes) = aia_and_all_classes(&pairs, censor)?;
             Some(Between {
                 strategy: name.clone(),
                 aia,
-                all_classes: paired_t(&a, &b)?,
+                all_classes,
             })
         })
         .collect()

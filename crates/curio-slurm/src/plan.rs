@@ -1,9 +1,10 @@
 //! The plan: every run of an evaluation or a sweep, which of them are pending, and the
 //! resources each job asks for.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use curio_eval::{EvalConfig, EvalError};
+use curio_eval::{EvalConfig, Prepared};
 use curio_registry::Registry;
 use serde::{Deserialize, Serialize};
 
@@ -12,9 +13,9 @@ use crate::SlurmError;
 /// Bumped when the plan's layout changes; an older plan is refused with a hint to plan again.
 const PLAN_VERSION: u32 = 1;
 
-/// Measured on this project's 2-core machine (docs/scale-out.md): one ETH-80 run of 50
-/// increments takes about 6 s and a task's peak memory is about 0.4 GiB. The defaults below
-/// leave a wide margin, since cluster nodes and data sets differ.
+/// Measured on this project's 2-core machine (docs/scale-out.md): an ETH-80 task of 4 runs x 50
+/// increments takes 1.2-1.7 s and peaks at about 100 MiB. The defaults leave room for CORe50
+/// (about 15 min per run, 1 GiB of features) and slower nodes.
 const DEFAULT_TIME: &str = "01:00:00";
 const DEFAULT_EXTRACT_TIME: &str = "02:00:00";
 const DEFAULT_MEM: &str = "4G";
@@ -225,11 +226,10 @@ impl Plan {
         let mut runs = Vec::new();
         for (i, cell) in cells.iter_mut().enumerate() {
             let cfg = &mut cell.config;
-            // Every component is built here, before anything is submitted.
+            // Every component is built here, and the data set indexed by `refresh` below
+            // (once per data set and backbone), before anything is submitted.
             cfg.check_components(registry)?;
             cfg.check_learner(registry)?;
-            // The data set is indexed here too, so a bad root fails before submission.
-            cfg.dataset.load().map_err(EvalError::from)?;
             let root = absolute(cfg.dataset.root())?;
             cfg.dataset.set_root(root);
             for (s, sc) in cfg.strategies.iter().enumerate() {
@@ -263,12 +263,18 @@ impl Plan {
     /// features are in the cache (after a first feature job); until then all are pending.
     pub fn refresh(&mut self, registry: &Registry) -> Result<(), SlurmError> {
         let mut done = vec![false; self.runs.len()];
+        // Cells sharing a data set and backbone share their cached features.
+        let mut cached: BTreeMap<String, Option<Prepared>> = BTreeMap::new();
         for (c, cell) in self.cells.iter().enumerate() {
-            let Some(prep) = curio_eval::prepare_cached(&cell.config, &self.cache, registry)?
-            else {
+            let key = cell.config.features_key();
+            if !cached.contains_key(&key) {
+                let prep = curio_eval::prepare_cached(&cell.config, &self.cache, registry)?;
+                cached.insert(key.clone(), prep);
+            }
+            let Some(prep) = &cached[&key] else {
                 continue;
             };
-            let status = curio_eval::run_status(&cell.config, &prep, &self.cell_dir(c))?;
+            let status = curio_eval::run_status(&cell.config, prep, &self.cell_dir(c))?;
             for (i, r) in self.runs.iter().enumerate() {
                 if r.cell == c && status.contains(&((r.strategy, r.seed), true)) {
                     done[i] = true;

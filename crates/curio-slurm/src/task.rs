@@ -9,29 +9,46 @@ use curio_registry::Registry;
 
 use crate::{Plan, SlurmError};
 
-fn prepare(plan: &Plan, cell: usize, registry: &Registry) -> Result<Prepared, SlurmError> {
-    let opts = PrepareOptions::default();
-    Ok(curio_eval::prepare_with(
-        &plan.cells[cell].config,
-        &plan.cache,
-        registry,
-        &opts,
-    )?)
+/// Each cell's prepared features, prepared once per data set and backbone (sweep cells
+/// usually share them).
+#[derive(Default)]
+struct Preparer {
+    by_key: BTreeMap<String, Prepared>,
+}
+
+impl Preparer {
+    fn get(
+        &mut self,
+        plan: &Plan,
+        cell: usize,
+        registry: &Registry,
+    ) -> Result<&Prepared, SlurmError> {
+        let cfg = &plan.cells[cell].config;
+        let key = cfg.features_key();
+        if !self.by_key.contains_key(&key) {
+            let prep =
+                curio_eval::prepare_with(cfg, &plan.cache, registry, &PrepareOptions::default())?;
+            self.by_key.insert(key.clone(), prep);
+        }
+        Ok(&self.by_key[&key])
+    }
 }
 
 /// The feature job: extract every cell's features into the cache, once per data set and
 /// backbone (cells sharing them reuse the file). Returns the feature files.
 pub fn extract(dir: &Path, registry: &Registry) -> Result<Vec<PathBuf>, SlurmError> {
     let plan = Plan::load(dir)?;
-    let mut seen: BTreeMap<String, PathBuf> = BTreeMap::new();
-    for (c, cell) in plan.cells.iter().enumerate() {
-        let key =
-            serde_json::to_string(&(&cell.config.dataset, &cell.config.backbone)).expect("json");
-        if seen.contains_key(&key) {
+    let mut preparer = Preparer::default();
+    let mut files = Vec::new();
+    for c in 0..plan.cells.len() {
+        if preparer
+            .by_key
+            .contains_key(&plan.cells[c].config.features_key())
+        {
             continue;
         }
         let t = Instant::now();
-        let prep = prepare(&plan, c, registry)?;
+        let prep = preparer.get(&plan, c, registry)?;
         let path = prep
             .features
             .as_ref()
@@ -43,9 +60,9 @@ pub fn extract(dir: &Path, registry: &Registry) -> Result<Vec<PathBuf>, SlurmErr
             prep.instances.len(),
             t.elapsed().as_secs_f64()
         );
-        seen.insert(key, path);
+        files.push(path);
     }
-    Ok(seen.into_values().collect())
+    Ok(files)
 }
 
 /// What one array task did.
@@ -85,11 +102,12 @@ pub fn run_task(dir: &Path, task: usize, registry: &Registry) -> Result<TaskRepo
         verbose: true,
         ..Default::default()
     };
+    let mut preparer = Preparer::default();
     for (cell, which) in &by_cell {
-        let prep = prepare(&plan, *cell, registry)?;
+        let prep = preparer.get(&plan, *cell, registry)?;
         curio_eval::evaluate_selected(
             &plan.cells[*cell].config,
-            &prep,
+            prep,
             &plan.cell_dir(*cell),
             registry,
             &opts,
@@ -182,15 +200,15 @@ fn sweep_temporaries(runs: &Path) -> usize {
 /// [`SlurmError::Missing`] lists the missing runs with their tasks' logs.
 pub fn merge(dir: &Path, registry: &Registry) -> Result<Vec<curio_eval::Results>, SlurmError> {
     let plan = Plan::load(dir)?;
-    let mut preps = Vec::new();
+    let mut preparer = Preparer::default();
     let mut missing = Vec::new();
     for c in 0..plan.cells.len() {
         let removed = sweep_temporaries(&plan.cell_dir(c).join("runs"));
         if removed > 0 {
             eprintln!("removed {removed} temporary files left by killed tasks");
         }
-        let prep = prepare(&plan, c, registry)?;
-        let status = curio_eval::run_status(&plan.cells[c].config, &prep, &plan.cell_dir(c))?;
+        let prep = preparer.get(&plan, c, registry)?;
+        let status = curio_eval::run_status(&plan.cells[c].config, prep, &plan.cell_dir(c))?;
         for ((strategy, seed), done) in status {
             if done {
                 continue;
@@ -210,7 +228,6 @@ pub fn merge(dir: &Path, registry: &Registry) -> Result<Vec<curio_eval::Results>
                 task,
             });
         }
-        preps.push(prep);
     }
     if !missing.is_empty() {
         return Err(SlurmError::Missing(MergeReport {
@@ -221,10 +238,10 @@ pub fn merge(dir: &Path, registry: &Registry) -> Result<Vec<curio_eval::Results>
     }
     let mut results = Vec::new();
     let mut rows = Vec::new();
-    for (c, prep) in preps.iter().enumerate() {
+    for c in 0..plan.cells.len() {
         let res = curio_eval::evaluate_selected(
             &plan.cells[c].config,
-            prep,
+            preparer.get(&plan, c, registry)?,
             &plan.cell_dir(c),
             registry,
             &EvalOptions::default(),

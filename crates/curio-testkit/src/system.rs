@@ -6,6 +6,31 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+/// Set to skip (not fail) the real-data tests when `../shared` or a file in it is absent.
+pub const SKIP_VAR: &str = "CURIO_SKIP_MISSING_DATA";
+
+/// `../shared` beside the repository.
+pub fn shared_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared")
+}
+
+/// A path under `../shared`. When it is absent the test fails saying what is missing, unless
+/// [`SKIP_VAR`] is set: then it prints that the test was skipped and returns `None`.
+pub fn shared(rel: &str) -> Option<PathBuf> {
+    let p = shared_dir().join(rel);
+    if p.exists() {
+        return Some(p);
+    }
+    if std::env::var_os(SKIP_VAR).is_some() {
+        eprintln!("skipped: {} is absent ({SKIP_VAR} is set)", p.display());
+        return None;
+    }
+    panic!(
+        "{} is absent: the real-data tests need ../shared beside the repository (set {SKIP_VAR}=1 to skip them instead)",
+        p.display()
+    );
+}
+
 /// `program` found on `PATH` or in the sbin folders.
 pub fn find(program: &str) -> Option<PathBuf> {
     let path = std::env::var_os("PATH").unwrap_or_default();
