@@ -98,3 +98,35 @@ fn efficientnet_lite0_head_recognises_the_images() {
         .collect();
     assert_eq!(chelsea, want);
 }
+
+/// The channels-last engine against the candle layers it replaced, on odd sizes (TF SAME padding
+/// differs on every side there) and a batch of several images.
+fn engine_matches_candle_layers(kind: BackboneKind) {
+    let net = backbone(kind);
+    for (n, h, w) in [(3, 97, 83), (1, 32, 32), (2, 128, 128)] {
+        let x = Tensor::randn(0f32, 1.0, (n, 3, h, w), &Device::Cpu).unwrap();
+        let fast = net.features_tensor(&x).unwrap();
+        let reference = net.features_reference(&x).unwrap();
+        assert_eq!(fast.dims(), reference.dims());
+        let max = (fast - reference)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        println!("{} {n}x{h}x{w}: max abs diff {max:.2e}", kind.name());
+        assert!(max < 1e-4, "{} {n}x{h}x{w}: max abs diff {max}", kind.name());
+    }
+}
+
+#[test]
+fn efficientnet_lite0_engine_matches_candle_layers() {
+    engine_matches_candle_layers(BackboneKind::EfficientnetLite0);
+}
+
+#[test]
+fn mobilenet_v2_engine_matches_candle_layers() {
+    engine_matches_candle_layers(BackboneKind::MobilenetV2);
+}

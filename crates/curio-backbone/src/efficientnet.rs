@@ -5,6 +5,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
 use crate::layers::{pooled, Act, ConvBn, ConvSpec, Padding};
+use crate::nhwc::{BlockConvs, Engine};
 
 /// (repeats, kernel, stride, expand, out) per stage.
 const STAGES: [(usize, usize, usize, usize, usize); 7] = [
@@ -123,7 +124,18 @@ impl EfficientNetLite0 {
         })
     }
 
-    /// Pooled 1280-d features of a preprocessed (N, 3, H, W) batch.
+    /// The channels-last engine with these weights.
+    pub fn engine(&self) -> Result<Engine> {
+        let blocks = self.blocks.iter().map(|b| BlockConvs {
+            expand: b.expand.as_ref(),
+            depthwise: &b.depthwise,
+            project: &b.project,
+            residual: b.residual,
+        });
+        Engine::new(&self.stem, blocks, &self.head)
+    }
+
+    /// Pooled 1280-d features of a preprocessed (N, 3, H, W) batch (candle layers).
     pub fn features(&self, x: &Tensor) -> Result<Tensor> {
         pooled(&self.stem, &self.blocks, &self.head, x)
     }

@@ -108,6 +108,31 @@ impl ConvBn {
         })
     }
 
+    /// The folded weight, (cout, cin / groups, k, k).
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// The folded bias, one per output channel.
+    pub fn bias(&self) -> &[f32] {
+        &self.bias
+    }
+
+    /// Stride.
+    pub fn stride(&self) -> usize {
+        self.stride
+    }
+
+    /// Padding rule.
+    pub fn padding(&self) -> Padding {
+        self.padding
+    }
+
+    /// Activation.
+    pub fn act(&self) -> Act {
+        self.act
+    }
+
     fn pad_for(&self, h: usize, w: usize) -> Pad {
         match self.padding {
             Padding::TfSame => Pad::tf_same(h, w, self.k, self.stride),

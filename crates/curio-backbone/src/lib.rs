@@ -6,17 +6,21 @@
 //! - [`ResNet18`] — 512-d, torchvision names; weights supplied by the user.
 //!
 //! [`Backbone`] wraps one of them with its preprocessing and implements
-//! [`curio_core::FeatureExtractor`]. Batch norm is folded into the convolutions at load time and
-//! depthwise convolutions run through a custom op ([`ops::DepthwiseConv`]).
+//! [`curio_core::FeatureExtractor`]. Batch norm is folded into the convolutions at load time.
+//! The two mobile backbones run on the channels-last engine in [`nhwc`]; their candle layers
+//! (depthwise convolutions through the custom op [`ops::DepthwiseConv`]) are kept as its
+//! reference ([`Backbone::features_reference`]).
 #![deny(missing_docs)]
 
 pub mod efficientnet;
 pub mod layers;
 pub mod mobilenet;
+pub mod nhwc;
 pub mod ops;
 pub mod resnet;
 
 use std::path::Path;
+use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
@@ -105,6 +109,7 @@ enum Net {
 pub struct Backbone {
     kind: BackboneKind,
     net: Net,
+    engine: Option<Arc<nhwc::Engine>>,
     pre: Preprocessing,
     fingerprint: String,
 }
@@ -127,9 +132,15 @@ impl Backbone {
             BackboneKind::MobilenetV2 => Net::Mobile(MobileNetV2::load(vb).map_err(terr)?),
             BackboneKind::Resnet18 => Net::Res(ResNet18::load(vb).map_err(terr)?),
         };
+        let engine = match &net {
+            Net::Efficient(m) => Some(Arc::new(m.engine().map_err(terr)?)),
+            Net::Mobile(m) => Some(Arc::new(m.engine().map_err(terr)?)),
+            Net::Res(_) => None,
+        };
         Ok(Self {
             kind,
             net,
+            engine,
             pre,
             fingerprint: format!("{}:in-memory", kind.name()),
         })
@@ -168,8 +179,17 @@ impl Backbone {
         self.kind
     }
 
-    /// Pooled features of a preprocessed (N, 3, H, W) tensor.
+    /// Pooled features of a preprocessed (N, 3, H, W) tensor: the channels-last engine for the
+    /// mobile backbones, candle layers for ResNet-18.
     pub fn features_tensor(&self, x: &Tensor) -> Result<Tensor> {
+        match &self.engine {
+            Some(e) => e.features(x).map_err(terr),
+            None => self.features_reference(x),
+        }
+    }
+
+    /// Pooled features through the candle layers: the reference the engine is tested against.
+    pub fn features_reference(&self, x: &Tensor) -> Result<Tensor> {
         match &self.net {
             Net::Efficient(m) => m.features(x),
             Net::Mobile(m) => m.features(x),

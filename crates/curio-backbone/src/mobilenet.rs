@@ -6,6 +6,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::layers::{pooled, Act, ConvBn, ConvSpec, Padding};
+use crate::nhwc::{BlockConvs, Engine};
 
 /// (expand t, out c, repeats n, stride s) per stage.
 const STAGES: [(usize, usize, usize, usize); 7] = [
@@ -115,7 +116,21 @@ impl MobileNetV2 {
         Ok(Self { stem, blocks, head })
     }
 
-    /// Pooled 1280-d features of a preprocessed (N, 3, H, W) batch.
+    /// The channels-last engine with these weights.
+    pub fn engine(&self) -> Result<Engine> {
+        let blocks = self.blocks.iter().map(|b| {
+            let n = b.layers.len();
+            BlockConvs {
+                expand: (n == 3).then(|| &b.layers[0]),
+                depthwise: &b.layers[n - 2],
+                project: &b.layers[n - 1],
+                residual: b.residual,
+            }
+        });
+        Engine::new(&self.stem, blocks, &self.head)
+    }
+
+    /// Pooled 1280-d features of a preprocessed (N, 3, H, W) batch (candle layers).
     pub fn features(&self, x: &Tensor) -> Result<Tensor> {
         pooled(&self.stem, &self.blocks, &self.head, x)
     }
