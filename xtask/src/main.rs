@@ -105,6 +105,10 @@ enum Cmd {
         /// for before/after figures).
         #[arg(long, default_value = "fused")]
         head_step: String,
+        /// For `extract`: run the same images through PyTorch too (installed with pip into the
+        /// cache on first use) and print the ratios.
+        #[arg(long)]
+        against_pytorch: bool,
     },
 }
 
@@ -408,7 +412,8 @@ fn main() -> Result<()> {
             what,
             root,
             head_step,
-        } => bench::run(&what, &cache, &root, &head_step)?,
+            against_pytorch,
+        } => bench::run(&what, &cache, &root, &head_step, against_pytorch)?,
     }
     Ok(())
 }

@@ -54,7 +54,7 @@ fn bias_act(out: &mut [f32], bias: &[f32], act: Act, residual: Option<&[f32]>) {
 fn activate(v: f32, act: Act) -> f32 {
     match act {
         Act::None => v,
-        Act::Relu6 => v.max(0.0).min(6.0),
+        Act::Relu6 => v.clamp(0.0, 6.0),
         Act::Relu => v.max(0.0),
     }
 }
@@ -217,9 +217,6 @@ struct Depthwise {
     act: Act,
 }
 
-/// Channels summed in registers at a time.
-const BLOCK: usize = 32;
-
 impl Depthwise {
     fn from_conv(conv: &ConvBn) -> Result<Self> {
         let (c, _, k, _) = conv.weight().dims4()?;
@@ -243,76 +240,163 @@ impl Depthwise {
         let oh = Pad::out_len(x.h, k, s, p.top, p.bottom);
         let ow = Pad::out_len(x.w, k, s, p.left, p.right);
         let mut data = vec![0f32; oh * ow * self.c];
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the CPU has AVX2 and FMA (checked just above).
-            unsafe { self.run_fma(x, p, ow, &mut data) };
-            return Map {
-                h: oh,
-                w: ow,
-                c: self.c,
-                data,
+        let c = self.c;
+        for (oy, out) in data.chunks_exact_mut(ow * c).enumerate() {
+            // In-bounds kernel rows: input row oy * s + ky - top.
+            let y0 = oy * s;
+            let ky0 = p.top.saturating_sub(y0);
+            let ky1 = k.min((x.h + p.top).saturating_sub(y0));
+            let rows = ky0..ky1;
+            // Columns whose taps are all in bounds: ox * s >= left and ox * s + k <= w + left.
+            let lo = p.left.div_ceil(s).min(ow);
+            let hi = if x.w + p.left >= k {
+                ((x.w + p.left - k) / s + 1).clamp(lo, ow)
+            } else {
+                lo
             };
+            #[cfg(target_arch = "x86_64")]
+            if c % 8 == 0 && fma() {
+                for ox in (0..lo).chain(hi..ow) {
+                    // SAFETY (both calls): the CPU has AVX2 and FMA (checked by `fma`).
+                    unsafe { self.pixel_fma(x, p, oy, ox, rows.clone(), &mut out[ox * c..][..c]) };
+                }
+                // SAFETY: as above; `lo..hi` are columns whose taps are all in bounds.
+                unsafe { self.interior_avx2(x, p, oy, lo..hi, rows, out) };
+                continue;
+            }
+            for ox in 0..ow {
+                self.pixel::<false>(x, p, oy, ox, rows.clone(), &mut out[ox * c..][..c]);
+            }
         }
-        self.run_into::<false>(x, p, ow, &mut data);
         Map {
             h: oh,
             w: ow,
-            c: self.c,
+            c,
             data,
         }
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn run_fma(&self, x: &Map, p: Pad, ow: usize, out: &mut [f32]) {
-        self.run_into::<true>(x, p, ow, out)
+    unsafe fn pixel_fma(
+        &self,
+        x: &Map,
+        p: Pad,
+        oy: usize,
+        ox: usize,
+        rows: std::ops::Range<usize>,
+        out: &mut [f32],
+    ) {
+        self.pixel::<true>(x, p, oy, ox, rows, out)
     }
 
-    /// Every output pixel sums its in-bounds taps; `FMA` selects fused multiply-adds (the
-    /// caller has checked the CPU for them).
+    /// One output pixel, any position: its in-bounds taps summed in (ky, kx) order after the
+    /// bias; `FMA` selects fused multiply-adds (the caller has checked the CPU for them).
     #[inline(always)]
-    fn run_into<const FMA: bool>(&self, x: &Map, p: Pad, ow: usize, out: &mut [f32]) {
+    fn pixel<const FMA: bool>(
+        &self,
+        x: &Map,
+        p: Pad,
+        oy: usize,
+        ox: usize,
+        rows: std::ops::Range<usize>,
+        out: &mut [f32],
+    ) {
         let (k, s, c) = (self.k, self.stride, self.c);
         let madd = |a: f32, b: f32, acc: f32| if FMA { a.mul_add(b, acc) } else { a * b + acc };
-        for (o, px) in out.chunks_exact_mut(c).enumerate() {
-            let (oy, ox) = (o / ow, o % ow);
-            // In-bounds taps: input row oy * s + ky - top, column ox * s + kx - left.
-            let (y0, x0) = (oy * s, ox * s);
-            let ky0 = p.top.saturating_sub(y0);
-            let ky1 = k.min((x.h + p.top).saturating_sub(y0));
-            let kx0 = p.left.saturating_sub(x0);
-            let kx1 = k.min((x.w + p.left).saturating_sub(x0));
-            let mut start = 0;
-            while start < c {
-                let len = if c - start >= BLOCK { BLOCK } else { (c - start).min(8) };
-                let mut acc = [0f32; BLOCK];
-                acc[..len].copy_from_slice(&self.bias[start..start + len]);
-                for ky in ky0..ky1 {
-                    let row = (y0 + ky - p.top) * x.w;
-                    for kx in kx0..kx1 {
-                        let at = (row + x0 + kx - p.left) * c + start;
-                        let xin = &x.data[at..at + len];
-                        let wt = &self.w[(ky * k + kx) * c + start..][..len];
-                        if len == BLOCK {
-                            for i in 0..BLOCK {
-                                acc[i] = madd(xin[i], wt[i], acc[i]);
+        let x0 = ox * s;
+        let kx0 = p.left.saturating_sub(x0);
+        let kx1 = k.min((x.w + p.left).saturating_sub(x0));
+        out.copy_from_slice(&self.bias);
+        for ky in rows {
+            let row = (oy * s + ky - p.top) * x.w;
+            for kx in kx0..kx1 {
+                let at = (row + x0 + kx - p.left) * c;
+                let xin = &x.data[at..at + c];
+                let wt = &self.w[(ky * k + kx) * c..][..c];
+                for ((o, a), b) in out.iter_mut().zip(xin).zip(wt) {
+                    *o = madd(*a, *b, *o);
+                }
+            }
+        }
+        for v in out.iter_mut() {
+            *v = activate(*v, self.act);
+        }
+    }
+
+    /// Output columns `cols` of row `oy`, all of whose taps are in bounds, 8 channels by
+    /// `PIXELS` pixels per register block; the same sums in the same order as [`Self::pixel`].
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA, `c` must be a multiple of 8, and every tap of `cols` in
+    /// kernel rows `rows` must lie inside `x`.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn interior_avx2(
+        &self,
+        x: &Map,
+        p: Pad,
+        oy: usize,
+        cols: std::ops::Range<usize>,
+        rows: std::ops::Range<usize>,
+        out: &mut [f32],
+    ) {
+        use std::arch::x86_64::*;
+        const PIXELS: usize = 4;
+        let (k, s, c) = (self.k, self.stride, self.c);
+        assert!(cols.end * c <= out.len() && self.w.len() == k * k * c);
+        if !rows.is_empty() && !cols.is_empty() {
+            let last = ((oy * s + rows.end - 1 - p.top) * x.w + (cols.end - 1) * s + k - 1
+                - p.left)
+                * c;
+            assert!(last + c <= x.data.len());
+        }
+        let (xp, wp, op) = (x.data.as_ptr(), self.w.as_ptr(), out.as_mut_ptr());
+        let (zero, six) = (_mm256_setzero_ps(), _mm256_set1_ps(6.0));
+        let act = |v: __m256| match self.act {
+            Act::None => v,
+            Act::Relu6 => _mm256_min_ps(_mm256_max_ps(v, zero), six),
+            Act::Relu => _mm256_max_ps(v, zero),
+        };
+        for cb in (0..c).step_by(8) {
+            let bias = _mm256_loadu_ps(self.bias.as_ptr().add(cb));
+            let mut ox = cols.start;
+            while ox < cols.end {
+                let n = PIXELS.min(cols.end - ox);
+                let mut acc = [bias; PIXELS];
+                for ky in rows.clone() {
+                    let row = (oy * s + ky - p.top) * x.w;
+                    for kx in 0..k {
+                        let wv = _mm256_loadu_ps(wp.add((ky * k + kx) * c + cb));
+                        let base = (row + ox * s + kx - p.left) * c + cb;
+                        if n == PIXELS {
+                            for (i, a) in acc.iter_mut().enumerate() {
+                                let v = _mm256_loadu_ps(xp.add(base + i * s * c));
+                                *a = _mm256_fmadd_ps(v, wv, *a);
                             }
                         } else {
-                            for i in 0..len {
-                                acc[i] = madd(xin[i], wt[i], acc[i]);
+                            for (i, a) in acc.iter_mut().enumerate().take(n) {
+                                let v = _mm256_loadu_ps(xp.add(base + i * s * c));
+                                *a = _mm256_fmadd_ps(v, wv, *a);
                             }
                         }
                     }
                 }
-                for (d, v) in px[start..start + len].iter_mut().zip(&acc) {
-                    *d = activate(*v, self.act);
+                for (i, a) in acc.iter().enumerate().take(n) {
+                    _mm256_storeu_ps(op.add((ox + i) * c + cb), act(*a));
                 }
-                start += len;
+                ox += n;
             }
         }
     }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn fma() -> bool {
+    static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *HAS.get_or_init(|| {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    })
 }
 
 /// An inverted residual block: optional 1x1 expansion, depthwise, 1x1 projection.

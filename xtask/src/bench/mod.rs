@@ -1,5 +1,7 @@
 //! `cargo xtask bench learner|extract|protocol`: figures printed, targets stated beside them.
 
+mod extract;
+
 use std::path::Path;
 use std::time::Instant;
 
@@ -112,58 +114,6 @@ fn head_bench() -> Result<()> {
         reference * 1e6 / steps as f64,
         reference / fused
     );
-    Ok(())
-}
-
-fn extract_bench(cache: &Path, root: &Path) -> Result<()> {
-    use curio_backbone::{Backbone, BackboneKind};
-    use curio_core::FeatureExtractor;
-    let index = curio_data::folder::load("eth80", root, &Default::default())?;
-    let cacheidx = curio_data::IdxCache::default();
-    let imgs: Vec<_> = (0..320)
-        .map(|i| index.load_image(i, &cacheidx))
-        .collect::<Result<_, _>>()?;
-    println!("threads: {}", candle_core::utils::get_num_threads());
-    for kind in [BackboneKind::EfficientnetLite0, BackboneKind::MobilenetV2] {
-        let w = curio_weights::fetch(kind.name(), cache, &Default::default())?;
-        let net = Backbone::load(kind, &w, kind.preprocessing(128, None))?;
-        net.extract(&imgs[..32])?;
-        let t = Instant::now();
-        for b in imgs.chunks(32) {
-            net.extract(b)?;
-        }
-        let s = t.elapsed().as_secs_f64();
-        println!(
-            "{}: {:.1} images/s at 128x128, batch 32 (target >= 150)",
-            kind.name(),
-            imgs.len() as f64 / s
-        );
-    }
-    let kind = BackboneKind::EfficientnetLite0;
-    let w = curio_weights::fetch(kind.name(), cache, &Default::default())?;
-    let net = Backbone::load(kind, &w, kind.preprocessing(128, None))?;
-    let tmp = std::env::temp_dir().join(format!("curio-bench-{}", std::process::id()));
-    let job = curio_features::Job {
-        index: &index,
-        extractor: &net,
-        weight_sha256: "bench",
-    };
-    let t = Instant::now();
-    curio_features::extract(
-        &job,
-        &tmp.join("eth80.safetensors"),
-        &curio_features::ExtractOptions {
-            progress: false,
-            ..Default::default()
-        },
-    )?;
-    println!(
-        "all of ETH-80 ({} images) with {}: {:.1} s including decoding and writing",
-        index.items.len(),
-        kind.name(),
-        t.elapsed().as_secs_f64()
-    );
-    let _ = std::fs::remove_dir_all(&tmp);
     Ok(())
 }
 
@@ -323,10 +273,16 @@ fn protocol_bench(step: &str) -> Result<()> {
 }
 
 /// Run one benchmark.
-pub fn run(what: &str, cache: &Path, root: &Path, head_step: &str) -> Result<()> {
+pub fn run(
+    what: &str,
+    cache: &Path,
+    root: &Path,
+    head_step: &str,
+    against_pytorch: bool,
+) -> Result<()> {
     match what {
         "learner" => learner_bench(),
-        "extract" => extract_bench(cache, root),
+        "extract" => extract::run(cache, root, against_pytorch),
         "protocol" => protocol_bench(head_step),
         other => bail!("unknown benchmark `{other}`; expected learner, extract or protocol"),
     }
