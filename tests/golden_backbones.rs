@@ -117,7 +117,11 @@ fn engine_matches_candle_layers(kind: BackboneKind) {
             .to_scalar::<f32>()
             .unwrap();
         println!("{} {n}x{h}x{w}: max abs diff {max:.2e}", kind.name());
-        assert!(max < 1e-4, "{} {n}x{h}x{w}: max abs diff {max}", kind.name());
+        assert!(
+            max < 1e-4,
+            "{} {n}x{h}x{w}: max abs diff {max}",
+            kind.name()
+        );
     }
 }
 

@@ -255,7 +255,7 @@ impl Depthwise {
                 lo
             };
             #[cfg(target_arch = "x86_64")]
-            if c % 8 == 0 && fma() {
+            if c.is_multiple_of(8) && fma() {
                 for ox in (0..lo).chain(hi..ow) {
                     // SAFETY (both calls): the CPU has AVX2 and FMA (checked by `fma`).
                     unsafe { self.pixel_fma(x, p, oy, ox, rows.clone(), &mut out[ox * c..][..c]) };
@@ -346,9 +346,8 @@ impl Depthwise {
         let (k, s, c) = (self.k, self.stride, self.c);
         assert!(cols.end * c <= out.len() && self.w.len() == k * k * c);
         if !rows.is_empty() && !cols.is_empty() {
-            let last = ((oy * s + rows.end - 1 - p.top) * x.w + (cols.end - 1) * s + k - 1
-                - p.left)
-                * c;
+            let last =
+                ((oy * s + rows.end - 1 - p.top) * x.w + (cols.end - 1) * s + k - 1 - p.left) * c;
             assert!(last + c <= x.data.len());
         }
         let (xp, wp, op) = (x.data.as_ptr(), self.w.as_ptr(), out.as_mut_ptr());
@@ -493,7 +492,10 @@ impl Engine {
     pub fn features(&self, x: &Tensor) -> Result<Tensor> {
         let (n, c, h, w) = x.dims4()?;
         if c != self.stem.cin {
-            candle_core::bail!("the backbone expects {} input channels, got {c}", self.stem.cin);
+            candle_core::bail!(
+                "the backbone expects {} input channels, got {c}",
+                self.stem.cin
+            );
         }
         let input: Vec<f32> = x.flatten_all()?.to_vec1()?;
         let rows: Vec<Vec<f32>> = if n == 0 {

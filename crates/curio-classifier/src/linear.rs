@@ -73,21 +73,51 @@ impl Checked for LinearHeadParams {
         Ok(LinearHead {
             params: self.clone(),
             layer: None,
+            rows: Scratch::default(),
         })
     }
 }
+
+/// Rows per forward pass when predicting.
+const PREDICT_CHUNK: usize = 4096;
 
 /// A linear softmax head over the classes seen so far, in candle.
 #[derive(Debug, Clone)]
 pub struct LinearHead {
     params: LinearHeadParams,
     layer: Option<Linear>,
+    /// The padded training rows, kept between fits (see [`Scratch`]).
+    rows: Scratch,
+}
+
+/// A buffer reused from one fit to the next, so that the growing training set is not
+/// allocated (and page-faulted) afresh every increment. A clone starts empty.
+#[derive(Default)]
+struct Scratch(Vec<f32>);
+
+impl Clone for Scratch {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
+impl std::fmt::Debug for Scratch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Scratch({} floats)", self.0.capacity())
+    }
 }
 
 impl LinearHead {
     /// The fitted layer, if any.
     pub fn layer(&self) -> Option<&Linear> {
         self.layer.as_ref()
+    }
+
+    fn layer_classes(&self) -> usize {
+        self.layer
+            .as_ref()
+            .and_then(|l| l.weight().dim(0).ok())
+            .unwrap_or(0)
     }
 
     fn init(&self, c: usize, d: usize, rng: &mut dyn RngCore) -> (Vec<f32>, Vec<f32>) {
@@ -109,7 +139,12 @@ impl LinearHead {
     /// Mini-batch SGD on softmax cross-entropy, one [`SoftmaxSgd`] step per batch. The bias
     /// rides along as a last weight column against a constant-1 input column; weight decay
     /// applies to it as in PyTorch's SGD. Each epoch shuffles the row order with `rng`.
-    fn train(&self, data: &TrainingSet, rng: &mut dyn RngCore) -> candle_core::Result<Linear> {
+    fn train(
+        &self,
+        data: &TrainingSet,
+        rng: &mut dyn RngCore,
+        x: &mut Vec<f32>,
+    ) -> candle_core::Result<Linear> {
         let (n, d) = data.x.dim();
         let c = data.n_classes;
         let (w, b) = self.init(c, d, rng);
@@ -119,7 +154,8 @@ impl LinearHead {
             wb[k * s..k * s + d].copy_from_slice(&w[k * d..(k + 1) * d]);
             wb[k * s + d] = b[k];
         }
-        let mut x = vec![0f32; n * s];
+        x.clear();
+        x.resize(n * s, 0.0);
         for (dst, src) in x.chunks_exact_mut(s).zip(data.x.rows()) {
             for (o, v) in dst.iter_mut().zip(src) {
                 *o = *v;
@@ -134,7 +170,7 @@ impl LinearHead {
             order.shuffle(rng);
             for rows in order.chunks(p.batch_size) {
                 model.step(Batch {
-                    x: &x,
+                    x,
                     rows,
                     labels: &labels,
                 });
@@ -222,7 +258,12 @@ impl Classifier for LinearHead {
             ));
         }
         let layer = match self.params.step {
-            HeadStep::Fused => self.train(data, rng),
+            HeadStep::Fused => {
+                let mut rows = std::mem::take(&mut self.rows.0);
+                let layer = self.train(data, rng, &mut rows);
+                self.rows.0 = rows;
+                layer
+            }
             HeadStep::Reference => self.train_reference(data, rng),
         };
         self.layer = Some(layer.map_err(tensor_err)?);
@@ -234,19 +275,32 @@ impl Classifier for LinearHead {
             .layer
             .as_ref()
             .ok_or_else(|| CurioError::Empty("linear head not fitted".into()))?;
-        let run = || -> candle_core::Result<Array2<f32>> {
-            let x = x.as_standard_layout();
-            let t = Tensor::from_slice(
-                x.as_slice().expect("standard layout"),
-                x.dim(),
-                &Device::Cpu,
-            )?;
-            let p = candle_nn::ops::softmax_last_dim(&layer.forward(&t)?)?;
-            let c = p.dim(1)?;
-            let v = p.flatten_all()?.to_vec1::<f32>()?;
-            Ok(Array2::from_shape_vec((x.nrows(), c), v).expect("n x c"))
-        };
-        run().map_err(tensor_err)
+        let x = x.as_standard_layout();
+        let (n, d) = x.dim();
+        let xs = x.as_slice().expect("standard layout");
+        // Rows go through candle in chunks of PREDICT_CHUNK (the last one takes the remainder,
+        // so none is smaller): a copy of the whole test set would be allocated afresh every
+        // increment. Chunks this large take the same kernels as the whole, so the bits match.
+        let mut out = Vec::with_capacity(n * self.layer_classes());
+        let mut start = 0;
+        while start < n {
+            let rows = if n - start < 2 * PREDICT_CHUNK {
+                n - start
+            } else {
+                PREDICT_CHUNK
+            };
+            let t = Tensor::from_slice(&xs[start * d..(start + rows) * d], (rows, d), &Device::Cpu)
+                .map_err(tensor_err)?;
+            let p = layer
+                .forward(&t)
+                .and_then(|z| candle_nn::ops::softmax_last_dim(&z))
+                .and_then(|p| p.flatten_all()?.to_vec1::<f32>())
+                .map_err(tensor_err)?;
+            out.extend(p);
+            start += rows;
+        }
+        let c = self.layer_classes();
+        Ok(Array2::from_shape_vec((n, c), out).expect("n x c"))
     }
 
     fn state(&self) -> ClassifierState {

@@ -224,3 +224,47 @@ fn a_fitted_head_matches_the_reference_training_and_reruns_bit_for_bit() {
     );
     assert_ne!(w, fit(2).0, "another seed, other weights");
 }
+
+/// Predictions go through candle in chunks of rows (no copy of the whole test set); they must
+/// equal, bit for bit, one forward pass over all rows, including a last chunk that takes the
+/// remainder.
+#[test]
+fn chunked_predictions_equal_one_pass_over_all_rows() {
+    let (n, d, c) = (9_000, 40, 6);
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let x = Array2::from_shape_fn((n, d), |_| rng.gen_range(-2.0f32..2.0));
+    let y: Vec<usize> = (0..n).map(|_| rng.gen_range(0..c)).collect();
+    let mut head = LinearHeadParams {
+        epochs: 1,
+        ..Default::default()
+    }
+    .check()
+    .unwrap();
+    let data = TrainingSet {
+        x: x.slice(ndarray::s![..500, ..]).to_owned(),
+        y: y[..500].to_vec(),
+        n_classes: c,
+    };
+    let memory = ClusterMemory {
+        dim: d,
+        classes: Vec::new(),
+    };
+    head.fit(&data, &memory, &mut rng).unwrap();
+    let got = head.predict_proba(x.view()).unwrap();
+    let t = Tensor::from_slice(x.as_slice().unwrap(), (n, d), &Device::Cpu).unwrap();
+    let layer = head.layer().unwrap();
+    let want: Vec<f32> =
+        candle_nn::ops::softmax_last_dim(&candle_nn::Module::forward(layer, &t).unwrap())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+    assert_eq!(got.dim(), (n, c));
+    let differ = got
+        .iter()
+        .zip(&want)
+        .filter(|(a, b)| a.to_bits() != b.to_bits())
+        .count();
+    assert_eq!(differ, 0, "{differ} of {} probabilities differ", n * c);
+}

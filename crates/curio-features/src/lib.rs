@@ -26,6 +26,11 @@ use thiserror::Error;
 /// Version of the feature file format.
 pub const FORMAT_VERSION: u32 = 1;
 
+/// Bumped when the backbones compute their features differently (in rounding), so that cached
+/// files from the old code are recomputed rather than mixed with new ones. 2: the channels-last
+/// engine (`curio_backbone::nhwc`).
+pub const CACHE_REVISION: u32 = 2;
+
 /// Errors of the pipeline; each names the file involved.
 #[derive(Debug, Error)]
 pub enum FeatureError {
@@ -165,7 +170,8 @@ pub struct Job<'a> {
 }
 
 impl Job<'_> {
-    /// A key that changes whenever the images, the backbone, its weights or preprocessing change.
+    /// A key that changes whenever the images, the backbone, its weights, its preprocessing or
+    /// the way features are computed ([`CACHE_REVISION`]) change.
     pub fn key(&self) -> String {
         let mut h = Sha256::new();
         h.update(self.extractor.name());
@@ -174,6 +180,7 @@ impl Job<'_> {
         h.update(serde_json::to_string(&self.index.items).unwrap_or_default());
         h.update(serde_json::to_string(&self.index.train).unwrap_or_default());
         h.update(FORMAT_VERSION.to_le_bytes());
+        h.update(CACHE_REVISION.to_le_bytes());
         let d = h.finalize();
         format!(
             "{}-{}-{}",

@@ -14,7 +14,7 @@ use curio_core::{
     Classifier, ClusterMemory, Clusterer, CurioError, Label, LearnerView, RehearsalGenerator,
     Result, TrainingSet,
 };
-use ndarray::{concatenate, Array2, ArrayView2, Axis};
+use ndarray::{Array2, ArrayView2};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
@@ -68,6 +68,9 @@ pub struct Learner {
     rehearsal_budget: Option<RehearsalBudget>,
     threshold: Option<f64>,
     increments: usize,
+    /// The training set's rows, kept between increments: the set grows with every increment,
+    /// and a fresh allocation of it each time costs page faults as large as the copy.
+    rows: Vec<f32>,
 }
 
 impl Learner {
@@ -86,6 +89,7 @@ impl Learner {
             rehearsal_budget: None,
             threshold: None,
             increments: 0,
+            rows: Vec::new(),
         }
     }
 
@@ -187,14 +191,26 @@ impl Learner {
         if let Some(max) = self.max_clusters {
             self.clusterer.reduce(&mut self.memory, max, rng)?;
         }
-        let views: Vec<ArrayView2<'_, f32>> = parts.iter().map(|p| p.view()).collect();
-        let x = concatenate(Axis(0), &views).map_err(|e| CurioError::Other(e.to_string()))?;
+        let mut rows = std::mem::take(&mut self.rows);
+        rows.clear();
+        rows.reserve(y.len() * dim);
+        for p in &parts {
+            match p.as_slice() {
+                Some(s) => rows.extend_from_slice(s),
+                None => rows.extend(p.iter()),
+            }
+        }
+        drop(parts);
+        let x = Array2::from_shape_vec((y.len(), dim), rows)
+            .map_err(|e| CurioError::Other(e.to_string()))?;
         let data = TrainingSet {
             x,
             y,
             n_classes: self.memory.n_classes(),
         };
-        self.classifier.fit(&data, &self.memory, rng)?;
+        let fitted = self.classifier.fit(&data, &self.memory, rng);
+        self.rows = data.x.into_raw_vec_and_offset().0;
+        fitted?;
         self.increments += 1;
         Ok(())
     }

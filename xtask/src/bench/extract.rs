@@ -38,7 +38,13 @@ fn pytorch_env(cache: &Path) -> Result<PathBuf> {
     );
     let _ = std::fs::remove_dir_all(&tmp);
     let out = Command::new(python())
-        .args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check"])
+        .args([
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--disable-pip-version-check",
+        ])
         .arg("--target")
         .arg(&tmp)
         .args(PACKAGES)
@@ -78,10 +84,7 @@ fn run_harness(env: &Path, args: &[(&str, String)]) -> Result<serde_json::Map<St
     }
     let out = cmd.output().context("cannot run the PyTorch harness")?;
     if !out.status.success() {
-        bail!(
-            "{SCRIPT} failed:\n{}",
-            last_lines(&out.stderr, 20)
-        );
+        bail!("{SCRIPT} failed:\n{}", last_lines(&out.stderr, 20));
     }
     let mut merged = serde_json::Map::new();
     for line in String::from_utf8_lossy(&out.stdout).lines() {
@@ -191,7 +194,10 @@ pub fn run(cache: &Path, root: &Path, against_pytorch: bool) -> Result<()> {
             args.push(("golden", golden.display().to_string()));
         }
         let py = run_harness(env, &args)?;
-        let (nchw, cl) = (num(&py, "nchw_seconds")?, num(&py, "channels_last_seconds")?);
+        let (nchw, cl) = (
+            num(&py, "nchw_seconds")?,
+            num(&py, "channels_last_seconds")?,
+        );
         println!(
             "  forward pass, PyTorch {}: {:.1} images/s (NCHW, its default) -> curio {:.2}x; \
              {:.1} images/s channels-last -> curio {:.2}x (target >= 1.0)",
