@@ -96,14 +96,31 @@ fn matmul(dst: &mut [f32], lhs: &[f32], rhs: &[f32], m: usize, k: usize, n: usiz
     }
 }
 
+/// The weights of a convolution in the layout its kernel reads, with its folded bias and its
+/// activation.
+#[derive(Debug, Clone)]
+struct Folded {
+    w: Vec<f32>,
+    bias: Vec<f32>,
+    act: Act,
+}
+
+impl Folded {
+    fn new(conv: &ConvBn, w: &Tensor) -> Result<Self> {
+        Ok(Self {
+            w: w.flatten_all()?.to_vec1()?,
+            bias: conv.bias().to_vec(),
+            act: conv.act(),
+        })
+    }
+}
+
 /// A 1x1 convolution: weights `cin x cout`.
 #[derive(Debug, Clone)]
 struct Pointwise {
     cin: usize,
     cout: usize,
-    w: Vec<f32>,
-    bias: Vec<f32>,
-    act: Act,
+    f: Folded,
 }
 
 impl Pointwise {
@@ -114,9 +131,7 @@ impl Pointwise {
         Ok(Self {
             cin,
             cout,
-            w: w.flatten_all()?.to_vec1()?,
-            bias: conv.bias().to_vec(),
-            act: conv.act(),
+            f: Folded::new(conv, &w)?,
         })
     }
 
@@ -124,11 +139,11 @@ impl Pointwise {
         debug_assert_eq!(x.c, self.cin);
         let p = x.h * x.w;
         let mut data = vec![0f32; p * self.cout];
-        matmul(&mut data, &x.data, &self.w, p, self.cin, self.cout);
+        matmul(&mut data, &x.data, &self.f.w, p, self.cin, self.cout);
         bias_act(
             &mut data,
-            &self.bias,
-            self.act,
+            &self.f.bias,
+            self.f.act,
             residual.map(|r| r.data.as_slice()),
         );
         Map {
@@ -149,9 +164,7 @@ struct Dense {
     k: usize,
     stride: usize,
     padding: Padding,
-    w: Vec<f32>,
-    bias: Vec<f32>,
-    act: Act,
+    f: Folded,
 }
 
 impl Dense {
@@ -165,9 +178,7 @@ impl Dense {
             k,
             stride: conv.stride(),
             padding: conv.padding(),
-            w: w.flatten_all()?.to_vec1()?,
-            bias: conv.bias().to_vec(),
-            act: conv.act(),
+            f: Folded::new(conv, &w)?,
         })
     }
 
@@ -194,8 +205,8 @@ impl Dense {
             }
         }
         let mut data = vec![0f32; oh * ow * self.cout];
-        matmul(&mut data, &cols, &self.w, oh * ow, depth, self.cout);
-        bias_act(&mut data, &self.bias, self.act, None);
+        matmul(&mut data, &cols, &self.f.w, oh * ow, depth, self.cout);
+        bias_act(&mut data, &self.f.bias, self.f.act, None);
         Map {
             h: oh,
             w: ow,
@@ -212,9 +223,7 @@ struct Depthwise {
     k: usize,
     stride: usize,
     padding: Padding,
-    w: Vec<f32>,
-    bias: Vec<f32>,
-    act: Act,
+    f: Folded,
 }
 
 impl Depthwise {
@@ -227,9 +236,7 @@ impl Depthwise {
             k,
             stride: conv.stride(),
             padding: conv.padding(),
-            w: w.flatten_all()?.to_vec1()?,
-            bias: conv.bias().to_vec(),
-            act: conv.act(),
+            f: Folded::new(conv, &w)?,
         })
     }
 
@@ -307,20 +314,20 @@ impl Depthwise {
         let x0 = ox * s;
         let kx0 = p.left.saturating_sub(x0);
         let kx1 = k.min((x.w + p.left).saturating_sub(x0));
-        out.copy_from_slice(&self.bias);
+        out.copy_from_slice(&self.f.bias);
         for ky in rows {
             let row = (oy * s + ky - p.top) * x.w;
             for kx in kx0..kx1 {
                 let at = (row + x0 + kx - p.left) * c;
                 let xin = &x.data[at..at + c];
-                let wt = &self.w[(ky * k + kx) * c..][..c];
+                let wt = &self.f.w[(ky * k + kx) * c..][..c];
                 for ((o, a), b) in out.iter_mut().zip(xin).zip(wt) {
                     *o = madd(*a, *b, *o);
                 }
             }
         }
         for v in out.iter_mut() {
-            *v = activate(*v, self.act);
+            *v = activate(*v, self.f.act);
         }
     }
 
@@ -344,21 +351,21 @@ impl Depthwise {
         use std::arch::x86_64::*;
         const PIXELS: usize = 4;
         let (k, s, c) = (self.k, self.stride, self.c);
-        assert!(cols.end * c <= out.len() && self.w.len() == k * k * c);
+        assert!(cols.end * c <= out.len() && self.f.w.len() == k * k * c);
         if !rows.is_empty() && !cols.is_empty() {
             let last =
                 ((oy * s + rows.end - 1 - p.top) * x.w + (cols.end - 1) * s + k - 1 - p.left) * c;
             assert!(last + c <= x.data.len());
         }
-        let (xp, wp, op) = (x.data.as_ptr(), self.w.as_ptr(), out.as_mut_ptr());
+        let (xp, wp, op) = (x.data.as_ptr(), self.f.w.as_ptr(), out.as_mut_ptr());
         let (zero, six) = (_mm256_setzero_ps(), _mm256_set1_ps(6.0));
-        let act = |v: __m256| match self.act {
+        let act = |v: __m256| match self.f.act {
             Act::None => v,
             Act::Relu6 => _mm256_min_ps(_mm256_max_ps(v, zero), six),
             Act::Relu => _mm256_max_ps(v, zero),
         };
         for cb in (0..c).step_by(8) {
-            let bias = _mm256_loadu_ps(self.bias.as_ptr().add(cb));
+            let bias = _mm256_loadu_ps(self.f.bias.as_ptr().add(cb));
             let mut ox = cols.start;
             while ox < cols.end {
                 let n = PIXELS.min(cols.end - ox);
