@@ -330,14 +330,19 @@ impl DevTools {
         r["result"]["value"].clone()
     }
 
-    /// Wait (at most 30 s) until `js` is true.
+    /// Wait (at most 30 s) until `js` is true; on timeout, say what the page shows.
     fn wait_for(&mut self, js: &str) {
         let start = Instant::now();
         while self.eval(js) != serde_json::Value::Bool(true) {
-            assert!(
-                start.elapsed() < Duration::from_secs(30),
-                "timed out waiting for {js}"
-            );
+            if start.elapsed() >= Duration::from_secs(30) {
+                let page = self.eval(
+                    "JSON.stringify({question: document.getElementById('question')?.textContent, \
+                     images: [...document.querySelectorAll('#images img')].map(i => \
+                     ({src: i.src.replace(/token=[^&]*/, 'token=…'), complete: i.complete, \
+                     width: i.naturalWidth}))})",
+                );
+                panic!("timed out after 30 s waiting for {js}; the page shows {page}");
+            }
             std::thread::sleep(Duration::from_millis(100));
         }
     }
