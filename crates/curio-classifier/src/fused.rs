@@ -40,7 +40,18 @@ pub struct SoftmaxSgd {
     g: Vec<f32>,
     dw: Vec<f32>,
     offsets: Vec<usize>,
+    /// A batch's rows copied together (see [`GATHER_ABOVE`]), their labels, and `0..max_batch`.
+    gathered: Vec<f32>,
+    gathered_labels: Vec<u32>,
+    identity: Vec<u32>,
 }
+
+/// Above this many bytes of rows (well past L2), a batch is first copied into one contiguous
+/// block: the step then reads memory it just wrote instead of 64 scattered rows, each starting
+/// with cache misses that its arithmetic waits on (`examples/step_bench.rs`: 38.5 → 34.2 µs per
+/// step from 20,000 rows, but 31.0 → 33.9 µs from 4,000). The copy changes where the rows are,
+/// not which rows or in which order, so the result is the same bit for bit.
+const GATHER_ABOVE: usize = 16 << 20;
 
 /// One step's input: `x` holds rows of `stride` values; `rows` picks the batch, `labels` is
 /// indexed by row number.
@@ -78,6 +89,9 @@ impl SoftmaxSgd {
             started: false,
             g: vec![0.0; max_batch * classes],
             offsets: Vec::with_capacity(max_batch),
+            gathered: Vec::with_capacity(max_batch * stride),
+            gathered_labels: Vec::with_capacity(max_batch),
+            identity: (0..max_batch as u32).collect(),
         }
     }
 
@@ -115,9 +129,37 @@ impl SoftmaxSgd {
             assert!((r + 1) * s <= batch.x.len() && r < batch.labels.len());
             assert!((batch.labels[r] as usize) < self.classes);
         }
+        if std::mem::size_of_val(batch.x) > GATHER_ABOVE {
+            let (mut x, mut labels) = (
+                std::mem::take(&mut self.gathered),
+                std::mem::take(&mut self.gathered_labels),
+            );
+            x.clear();
+            labels.clear();
+            for &r in batch.rows {
+                let r = r as usize;
+                x.extend_from_slice(&batch.x[r * s..(r + 1) * s]);
+                labels.push(batch.labels[r]);
+            }
+            let identity = std::mem::take(&mut self.identity);
+            self.dispatch(
+                Batch {
+                    x: &x,
+                    rows: &identity[..b],
+                    labels: &labels,
+                },
+                update,
+            );
+            (self.gathered, self.gathered_labels, self.identity) = (x, labels, identity);
+            return;
+        }
+        self.dispatch(batch, update);
+    }
+
+    fn dispatch(&mut self, batch: Batch<'_>, update: bool) {
         #[cfg(target_arch = "x86_64")]
         if simd::avx2() {
-            // SAFETY: the CPU has AVX2 and FMA (checked above); every row index is in range.
+            // SAFETY: the CPU has AVX2 and FMA; `run` checked every row index of the batch.
             unsafe { simd::run_avx2(self, batch, update) };
             return;
         }
@@ -191,7 +233,15 @@ fn dot_tile<V: Lanes, const R: usize, const K: usize>(
         }
         o += LANES;
     }
-    acc.map(|a| a.map(V::sum))
+    // Plain loops rather than `array::map`, which is not inlined into the SIMD function and
+    // so would run the lanes' sum outside it, as calls.
+    let mut out = [[0f32; K]; R];
+    for (o, a) in out.iter_mut().zip(&acc) {
+        for (v, l) in o.iter_mut().zip(a) {
+            *v = l.sum();
+        }
+    }
+    out
 }
 
 #[inline(always)]

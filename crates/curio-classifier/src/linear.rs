@@ -1,8 +1,8 @@
 use candle_core::{Device, Tensor};
 use candle_nn::{Linear, Module};
 use curio_core::{
-    check_positive, check_range, Checked, Classifier, ClassifierState, ClusterMemory, CurioError,
-    ParamError, Result, TrainingSet,
+    argmax_rows, check_positive, check_range, Checked, Classifier, ClassifierState, ClusterMemory,
+    CurioError, ParamError, Result, TrainingSet,
 };
 use ndarray::{Array2, ArrayView2};
 use rand::seq::SliceRandom;
@@ -10,7 +10,7 @@ use rand::{Rng, RngCore};
 use serde::{Deserialize, Serialize};
 
 use crate::fused::{self, Batch, SoftmaxSgd};
-use crate::ops::{matmul_nt, matmul_tn, softmax_grad, SgdStep};
+use crate::ops::{gemm_into, matmul_nt, matmul_tn, softmax_grad, SgdStep};
 use crate::{tensor_err, SgdMomentumConfig};
 
 /// Parameters of [`LinearHead`] (defaults: the authors' values, SPEC section 5).
@@ -111,6 +111,54 @@ impl LinearHead {
     /// The fitted layer, if any.
     pub fn layer(&self) -> Option<&Linear> {
         self.layer.as_ref()
+    }
+
+    /// `x W^T + b` (rows x classes) straight from `x`'s memory: the single matrix product that
+    /// candle's `Linear::forward` runs (the same `gemm` call, strides and threads), then its bias
+    /// addition, so the bits are the same without copying `x` into a tensor.
+    pub fn logits(&self, x: ArrayView2<'_, f32>) -> Result<Vec<f32>> {
+        let layer = self.fitted()?;
+        let x = x.as_standard_layout();
+        let (n, d) = x.dim();
+        let w: Vec<f32> = layer
+            .weight()
+            .flatten_all()
+            .and_then(|t| t.to_vec1())
+            .map_err(tensor_err)?;
+        let b: Vec<f32> = layer
+            .bias()
+            .expect("a bias")
+            .to_vec1()
+            .map_err(tensor_err)?;
+        let c = b.len();
+        if w.len() != c * d {
+            return Err(CurioError::Dimension {
+                expected: w.len() / c.max(1),
+                got: d,
+            });
+        }
+        let mut z = vec![0f32; n * c];
+        let threads = candle_core::utils::get_num_threads();
+        let parallelism = if threads > 1 {
+            gemm::Parallelism::Rayon(threads)
+        } else {
+            gemm::Parallelism::None
+        };
+        // x is n x d row-major; w (c x d, row-major) is read as its d x c transpose.
+        let xs = x.as_slice().expect("standard layout");
+        gemm_into(&mut z, (n, c, d), (xs, d, 1), (&w, 1, d), parallelism);
+        for row in z.chunks_exact_mut(c.max(1)) {
+            for (v, bias) in row.iter_mut().zip(&b) {
+                *v += bias;
+            }
+        }
+        Ok(z)
+    }
+
+    fn fitted(&self) -> Result<&Linear> {
+        self.layer
+            .as_ref()
+            .ok_or_else(|| CurioError::Empty("linear head not fitted".into()))
     }
 
     fn layer_classes(&self) -> usize {
@@ -271,10 +319,7 @@ impl Classifier for LinearHead {
     }
 
     fn predict_proba(&self, x: ArrayView2<'_, f32>) -> Result<Array2<f32>> {
-        let layer = self
-            .layer
-            .as_ref()
-            .ok_or_else(|| CurioError::Empty("linear head not fitted".into()))?;
+        let layer = self.fitted()?;
         let x = x.as_standard_layout();
         let (n, d) = x.dim();
         let xs = x.as_slice().expect("standard layout");
@@ -301,6 +346,16 @@ impl Classifier for LinearHead {
         }
         let c = self.layer_classes();
         Ok(Array2::from_shape_vec((n, c), out).expect("n x c"))
+    }
+
+    /// The argmax of the logits: the same ranking as the probabilities without computing them.
+    /// The logits are candle's, bit for bit ([`LinearHead::logits`]).
+    fn predict(&self, x: ArrayView2<'_, f32>) -> Result<Vec<usize>> {
+        let c = self.layer_classes();
+        let z = self.logits(x)?;
+        Ok(argmax_rows(
+            ArrayView2::from_shape((x.nrows(), c), &z).expect("n x c"),
+        ))
     }
 
     fn state(&self) -> ClassifierState {

@@ -17,6 +17,54 @@ fn contiguous<'a>(s: &'a CpuStorage, l: &Layout) -> Result<(&'a [f32], usize, us
     Ok((flat(s, l)?, r, c))
 }
 
+/// `dst (m x n, row-major) = A · B`, with A and B given as (data, row stride, column stride):
+/// the one `gemm` call of this crate.
+pub(crate) fn gemm_into(
+    dst: &mut [f32],
+    (m, n, k): (usize, usize, usize),
+    (a, a_rs, a_cs): (&[f32], usize, usize),
+    (b, b_rs, b_cs): (&[f32], usize, usize),
+    parallelism: gemm::Parallelism,
+) {
+    let last = |rows: usize, cols: usize, rs: usize, cs: usize| {
+        (rows.max(1) - 1) * rs + (cols.max(1) - 1) * cs + 1
+    };
+    assert!(dst.len() >= m * n, "gemm destination too small");
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        dst[..m * n].fill(0.0);
+        return;
+    }
+    assert!(a.len() >= last(m, k, a_rs, a_cs) && b.len() >= last(k, n, b_rs, b_cs));
+    // SAFETY: the asserts above keep every element the strides reach inside its slice, and
+    // `dst` is a distinct mutable slice of at least m * n elements.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            a.as_ptr(),
+            a_cs as isize,
+            a_rs as isize,
+            b.as_ptr(),
+            b_cs as isize,
+            b_rs as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        );
+    }
+}
+
 /// `op(A) · op(B)` for contiguous 2-D f32 tensors, `op` an optional transpose.
 struct SerialMatMul {
     ta: bool,
@@ -52,30 +100,13 @@ impl CustomOp2 for SerialMatMul {
             candle_core::bail!("serial matmul: inner dimensions {k} and {k2} differ");
         }
         let mut dst = vec![0f32; m * n];
-        // SAFETY: the pointers cover m*k, k*n and m*n elements with the strides given.
-        unsafe {
-            gemm::gemm(
-                m,
-                n,
-                k,
-                dst.as_mut_ptr(),
-                1,
-                n as isize,
-                false,
-                a.as_ptr(),
-                a_cs as isize,
-                a_rs as isize,
-                b.as_ptr(),
-                b_cs as isize,
-                b_rs as isize,
-                0.0,
-                1.0,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
-            );
-        }
+        gemm_into(
+            &mut dst,
+            (m, n, k),
+            (a, a_rs, a_cs),
+            (b, b_rs, b_cs),
+            gemm::Parallelism::None,
+        );
         Ok((CpuStorage::F32(dst), Shape::from((m, n))))
     }
 }

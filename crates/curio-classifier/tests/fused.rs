@@ -3,7 +3,7 @@
 use candle_core::{Device, Tensor};
 use curio_classifier::fused::{stride, Batch, SoftmaxSgd};
 use curio_classifier::ops::{matmul_nt, matmul_tn, softmax_grad, SgdStep};
-use curio_classifier::{LinearHeadParams, SgdMomentumConfig};
+use curio_classifier::{LinearHead, LinearHeadParams, SgdMomentumConfig};
 use curio_core::{Checked, Classifier, ClusterMemory, TrainingSet};
 use ndarray::Array2;
 use rand::{Rng, SeedableRng};
@@ -225,46 +225,90 @@ fn a_fitted_head_matches_the_reference_training_and_reruns_bit_for_bit() {
     assert_ne!(w, fit(2).0, "another seed, other weights");
 }
 
-/// Predictions go through candle in chunks of rows (no copy of the whole test set); they must
-/// equal, bit for bit, one forward pass over all rows, including a last chunk that takes the
-/// remainder.
-#[test]
-fn chunked_predictions_equal_one_pass_over_all_rows() {
-    let (n, d, c) = (9_000, 40, 6);
-    let mut rng = ChaCha8Rng::seed_from_u64(11);
+/// A head fitted for one epoch on the first rows of `n` random `d`-d rows of `c` classes,
+/// and all the rows.
+fn head_on_random_rows(n: usize, d: usize, c: usize, seed: u64) -> (LinearHead, Array2<f32>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let x = Array2::from_shape_fn((n, d), |_| rng.gen_range(-2.0f32..2.0));
-    let y: Vec<usize> = (0..n).map(|_| rng.gen_range(0..c)).collect();
-    let mut head = LinearHeadParams {
-        epochs: 1,
-        ..Default::default()
-    }
-    .check()
-    .unwrap();
+    let m = n.min(500);
     let data = TrainingSet {
-        x: x.slice(ndarray::s![..500, ..]).to_owned(),
-        y: y[..500].to_vec(),
+        x: x.slice(ndarray::s![..m, ..]).to_owned(),
+        y: (0..m).map(|_| rng.gen_range(0..c)).collect(),
         n_classes: c,
     };
     let memory = ClusterMemory {
         dim: d,
         classes: Vec::new(),
     };
+    let mut head = LinearHeadParams {
+        epochs: 1,
+        ..Default::default()
+    }
+    .check()
+    .unwrap();
     head.fit(&data, &memory, &mut rng).unwrap();
+    (head, x)
+}
+
+/// The positions at which two runs of floats differ in their bits.
+fn bits_differ(a: &[f32], b: &[f32]) -> usize {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .filter(|(x, y)| x.to_bits() != y.to_bits())
+        .count()
+}
+
+/// Predictions go through candle in chunks of rows (no copy of the whole test set); they must
+/// equal, bit for bit, one forward pass over all rows, including a last chunk that takes the
+/// remainder.
+#[test]
+fn chunked_predictions_equal_one_pass_over_all_rows() {
+    let (n, d, c) = (9_000, 40, 6);
+    let (head, x) = head_on_random_rows(n, d, c, 11);
     let got = head.predict_proba(x.view()).unwrap();
+    assert_eq!(got.dim(), (n, c));
     let t = Tensor::from_slice(x.as_slice().unwrap(), (n, d), &Device::Cpu).unwrap();
-    let layer = head.layer().unwrap();
-    let want: Vec<f32> =
-        candle_nn::ops::softmax_last_dim(&candle_nn::Module::forward(layer, &t).unwrap())
+    let logits = candle_nn::Module::forward(head.layer().unwrap(), &t).unwrap();
+    let want: Vec<f32> = candle_nn::ops::softmax_last_dim(&logits)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let differ = bits_differ(got.as_slice().unwrap(), &want);
+    assert_eq!(differ, 0, "{differ} of {} probabilities differ", n * c);
+}
+
+/// The head's logits come straight from the caller's memory (no tensor copy): the same bits as
+/// candle's `Linear::forward`, and `predict` ranks as the probabilities do.
+#[test]
+fn logits_equal_candle_and_predictions_follow_the_probabilities() {
+    for (n, d, c, seed) in [
+        (9_000, 40, 6, 12),
+        (3, 512, 10, 13),
+        (1, 7, 2, 14),
+        (5_000, 513, 3, 15),
+    ] {
+        let (head, x) = head_on_random_rows(n, d, c, seed);
+        let got = head.logits(x.view()).unwrap();
+        let t = Tensor::from_slice(x.as_slice().unwrap(), (n, d), &Device::Cpu).unwrap();
+        let want: Vec<f32> = candle_nn::Module::forward(head.layer().unwrap(), &t)
             .unwrap()
             .flatten_all()
             .unwrap()
             .to_vec1()
             .unwrap();
-    assert_eq!(got.dim(), (n, c));
-    let differ = got
-        .iter()
-        .zip(&want)
-        .filter(|(a, b)| a.to_bits() != b.to_bits())
-        .count();
-    assert_eq!(differ, 0, "{differ} of {} probabilities differ", n * c);
+        let differ = bits_differ(&got, &want);
+        assert_eq!(
+            differ, 0,
+            "{n}x{d}x{c}: {differ} logits differ from candle's"
+        );
+        let p = head.predict_proba(x.view()).unwrap();
+        assert_eq!(
+            head.predict(x.view()).unwrap(),
+            curio_core::argmax_rows(p.view()),
+            "{n}x{d}x{c}"
+        );
+    }
 }

@@ -115,6 +115,22 @@ pub struct ClassifierState {
     pub tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)>,
 }
 
+/// The column of the first largest value of each row.
+pub fn argmax_rows(x: ArrayView2<'_, f32>) -> Vec<usize> {
+    x.rows()
+        .into_iter()
+        .map(|r| {
+            let mut best = 0;
+            for (j, &v) in r.iter().enumerate() {
+                if v > r[best] {
+                    best = j;
+                }
+            }
+            best
+        })
+        .collect()
+}
+
 /// Role 4: maps feature vectors to class probabilities; rebuilt every increment.
 pub trait Classifier: Send + Sync + Debug {
     /// A stable name, e.g. `linear`.
@@ -128,6 +144,11 @@ pub trait Classifier: Send + Sync + Debug {
     ) -> Result<()>;
     /// Class probabilities, one row per input row, one column per class of the last `fit`.
     fn predict_proba(&self, x: ArrayView2<'_, f32>) -> Result<Array2<f32>>;
+    /// The most probable class (its column) of each row: the first of the largest
+    /// probabilities. Override it where the argmax is cheaper than the probabilities.
+    fn predict(&self, x: ArrayView2<'_, f32>) -> Result<Vec<usize>> {
+        Ok(argmax_rows(self.predict_proba(x)?.view()))
+    }
     /// The fitted parameters.
     fn state(&self) -> ClassifierState;
     /// Restore parameters saved by [`Classifier::state`].

@@ -222,19 +222,12 @@ impl Learner {
 
     /// The most probable class of each row.
     pub fn predict(&self, x: ArrayView2<'_, f32>) -> Result<Vec<Label>> {
-        let p = self.predict_proba(x)?;
         let labels = self.memory.labels();
-        Ok(p.rows()
+        Ok(self
+            .classifier
+            .predict(x)?
             .into_iter()
-            .map(|r| {
-                let mut best = 0;
-                for (j, &v) in r.iter().enumerate() {
-                    if v > r[best] {
-                        best = j;
-                    }
-                }
-                labels[best]
-            })
+            .map(|j| labels[j])
             .collect())
     }
 
