@@ -1,20 +1,22 @@
-//! `curio ask --web`: the robot's question in a local web page. One thread serves the page,
-//! the question, the images of the data set and the answers (tiny_http); every answer is learned
-//! and the state file written before the next question exists.
+//! `curio ask --web`: the robot's question in a local web page. Connections are served
+//! concurrently ([`http`]), and one thread answers every request in order: the page, the
+//! question, the images of the data set and the answers; every answer is learned and the state
+//! file written before the next question exists.
 //!
 //! Safety: only the images of the prepared data set are served, by (instance, image) index and
 //! only when the file, with symlinks resolved, lies under the data set root; request bodies are
 //! capped; every API call needs the random token printed in the page's URL; the page builds its
 //! content with `textContent`, so class names are never parsed as HTML.
 
-use std::io::Read;
+mod http;
+
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use serde_json::json;
-use tiny_http::{Header, Method, Request, Response, Server};
 
 use crate::session::{Refused, Session};
+use http::{Call, Method, Server};
 
 /// The page, with its script and style, shipped in the binary.
 const PAGE: &str = include_str!("web/page.html");
@@ -37,22 +39,15 @@ fn token() -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-fn respond(req: Request, code: u16, content_type: &str, body: Vec<u8>) {
-    let header = Header::from_bytes("Content-Type", content_type).expect("a valid header");
-    let nosniff = Header::from_bytes("X-Content-Type-Options", "nosniff").expect("a valid header");
-    let _ = req.respond(
-        Response::from_data(body)
-            .with_status_code(code)
-            .with_header(header)
-            .with_header(nosniff),
-    );
+fn respond(req: Call, code: u16, content_type: &str, body: Vec<u8>) {
+    req.respond(code, content_type, body);
 }
 
-fn json_reply(req: Request, code: u16, v: serde_json::Value) {
+fn json_reply(req: Call, code: u16, v: serde_json::Value) {
     respond(req, code, "application/json", v.to_string().into_bytes());
 }
 
-fn not_found(req: Request) {
+fn not_found(req: Call) {
     respond(req, 404, "text/plain", b"not found".to_vec());
 }
 
@@ -79,12 +74,8 @@ pub fn serve(
 ) -> Result<()> {
     let root = std::fs::canonicalize(&opts.root)
         .with_context(|| format!("{}: the data set root", opts.root.display()))?;
-    let server = Server::http((opts.bind.as_str(), opts.port))
-        .map_err(|e| anyhow::anyhow!("cannot listen on {}:{}: {e}", opts.bind, opts.port))?;
-    let addr = server
-        .server_addr()
-        .to_ip()
-        .context("the server has no IP address")?;
+    let server = Server::bind(&opts.bind, opts.port, MAX_BODY)?;
+    let addr = server.addr();
     let token = token();
     use std::io::Write;
     let mut out = std::io::stdout();
@@ -92,12 +83,12 @@ pub fn serve(
     // Later lines are best effort: the server keeps serving if its output goes away.
     let _ = writeln!(out, "state file: {}", session.path().display());
     let _ = out.flush();
-    for req in server.incoming_requests() {
-        let url = req.url().to_string();
+    for req in server.calls() {
+        let url = req.url.clone();
         let path = url.split('?').next().unwrap_or("").to_string();
         let authorised = query_token(&url) == Some(token.as_str());
-        match (req.method(), path.as_str()) {
-            (Method::Get, "/") => respond(
+        match (req.method.clone(), path.as_str()) {
+            (Method::GET, "/") => respond(
                 req,
                 200,
                 "text/html; charset=utf-8",
@@ -109,12 +100,12 @@ pub fn serve(
                 "text/plain",
                 b"a valid token is required".to_vec(),
             ),
-            (Method::Get, "/api/question") => match state_json(session) {
+            (Method::GET, "/api/question") => match state_json(session) {
                 Ok(v) => json_reply(req, 200, v),
                 Err(e) => json_reply(req, 500, json!({ "error": e.to_string() })),
             },
-            (Method::Post, "/api/answer") => answer(session, req),
-            (Method::Get, p) if p.starts_with("/image/") => {
+            (Method::POST, "/api/answer") => answer(session, req),
+            (Method::GET, p) if p.starts_with("/image/") => {
                 let parts: Vec<&str> = p["/image/".len()..].split('/').collect();
                 let file = match parts.as_slice() {
                     [i, k] => match (i.parse::<usize>(), k.parse::<usize>()) {
@@ -163,16 +154,11 @@ fn state_json(session: &mut Session<'_>) -> Result<serde_json::Value> {
     }))
 }
 
-fn answer(session: &mut Session<'_>, mut req: Request) {
-    // Bodies are capped: read one byte more than allowed to tell.
-    let mut body = Vec::new();
-    let read = req
-        .as_reader()
-        .take(MAX_BODY as u64 + 1)
-        .read_to_end(&mut body);
-    if read.is_err() || body.len() > MAX_BODY {
+fn answer(session: &mut Session<'_>, req: Call) {
+    // Bodies over the cap arrive as `None`.
+    let Some(body) = req.body.clone() else {
         return respond(req, 413, "text/plain", b"request body too large".to_vec());
-    }
+    };
     let Ok(v) = serde_json::from_slice::<serde_json::Value>(&body) else {
         return json_reply(req, 400, json!({ "error": "the body is not JSON" }));
     };

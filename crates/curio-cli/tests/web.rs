@@ -504,3 +504,74 @@ fn browser_answers_three_questions_by_typing_and_clicking() {
         "two instances of 10 views as `mug<b>`"
     );
 }
+
+/// A browser opens several keep-alive connections at once and keeps them open. Every one of
+/// them must be served while the others stay open: 24 connections, each sending one request
+/// before any response is read, all answered within 20 s. (tiny_http's thread pool, used
+/// before, could leave connections of such a burst unserved until another one closed.)
+#[test]
+fn a_burst_of_open_connections_is_served_at_once() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let Some(eth) = shared("data/eth80-128") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let (cfg, feats) = setup(dir.path(), &eth);
+    let state = dir.path().join("state.json");
+    let (mut server, url) = start(&cfg, &feats, &state);
+    let host = url
+        .trim_start_matches("http://")
+        .split('/')
+        .next()
+        .unwrap()
+        .to_string();
+    let token = token_of(&url);
+    let mut conns: Vec<TcpStream> = (0..24)
+        .map(|_| TcpStream::connect(&host).unwrap())
+        .collect();
+    for s in &mut conns {
+        write!(
+            s,
+            "GET /api/question?token={token} HTTP/1.1\r\nHost: {host}\r\n\r\n"
+        )
+        .unwrap();
+    }
+    let start = Instant::now();
+    let mut served = 0;
+    for s in &mut conns {
+        // One 20 s deadline for all of them.
+        let left = Duration::from_secs(20).saturating_sub(start.elapsed());
+        s.set_read_timeout(Some(left.max(Duration::from_millis(1))))
+            .unwrap();
+        let mut reader = BufReader::new(&*s);
+        let mut status = String::new();
+        if reader.read_line(&mut status).is_err() {
+            continue;
+        }
+        // Headers, then exactly Content-Length bytes: the connection stays open.
+        let mut length = 0;
+        loop {
+            let mut line = String::new();
+            if reader.read_line(&mut line).is_err() || line.trim().is_empty() {
+                break;
+            }
+            if let Some(v) = line.to_ascii_lowercase().strip_prefix("content-length:") {
+                length = v.trim().parse().unwrap();
+            }
+        }
+        let mut body = vec![0u8; length];
+        if reader.read_exact(&mut body).is_err() {
+            continue;
+        }
+        if status.starts_with("HTTP/1.1 200") && body.starts_with(b"{\"") {
+            served += 1;
+        }
+    }
+    let waited = start.elapsed();
+    let _ = server.kill();
+    let _ = server.wait();
+    assert_eq!(
+        served, 24,
+        "{served} of 24 open connections answered in {waited:?}"
+    );
+}

@@ -1,0 +1,138 @@
+//! The HTTP side of `curio ask --web`: hyper serves every connection concurrently on a
+//! background thread and hands each request, body read and capped, to the one thread that owns
+//! the session, which answers them in order. (tiny_http, used before, could leave a burst of
+//! browser connections waiting on its thread pool until another connection closed: one image of
+//! a question then never loaded.)
+
+use std::convert::Infallible;
+use std::net::SocketAddr;
+use std::sync::mpsc;
+
+use anyhow::{Context, Result};
+use http_body_util::{BodyExt, Full, Limited};
+use hyper::body::{Bytes, Incoming};
+use hyper::server::conn::http1;
+use hyper::service::service_fn;
+pub use hyper::Method;
+use hyper::{Request, Response};
+use hyper_util::rt::TokioIo;
+use tokio::sync::oneshot;
+
+/// One request for the session thread, with the way back to its connection.
+pub struct Call {
+    /// The request method.
+    pub method: Method,
+    /// Path and query, as sent.
+    pub url: String,
+    /// The body, or `None` when it was larger than the cap or could not be read.
+    pub body: Option<Vec<u8>>,
+    reply: oneshot::Sender<Reply>,
+}
+
+struct Reply {
+    code: u16,
+    content_type: String,
+    body: Vec<u8>,
+}
+
+impl Call {
+    /// Answer the request (a connection that went away is not an error).
+    pub fn respond(self, code: u16, content_type: &str, body: Vec<u8>) {
+        let _ = self.reply.send(Reply {
+            code,
+            content_type: content_type.to_string(),
+            body,
+        });
+    }
+}
+
+/// A listening server: requests arrive through [`Server::calls`].
+pub struct Server {
+    addr: SocketAddr,
+    calls: mpsc::Receiver<Call>,
+}
+
+impl Server {
+    /// Listen on `host:port` (port 0: any free port), bodies capped at `max_body` bytes.
+    pub fn bind(host: &str, port: u16, max_body: usize) -> Result<Self> {
+        let listener = std::net::TcpListener::bind((host, port))
+            .with_context(|| format!("cannot listen on {host}:{port}"))?;
+        listener.set_nonblocking(true)?;
+        let addr = listener.local_addr()?;
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_io()
+            .build()
+            .context("cannot start the HTTP runtime")?;
+        let (tx, calls) = mpsc::channel();
+        std::thread::spawn(move || runtime.block_on(accept(listener, tx, max_body)));
+        Ok(Self { addr, calls })
+    }
+
+    /// Where it listens.
+    pub fn addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    /// The requests, in the order they were read.
+    pub fn calls(&self) -> mpsc::Iter<'_, Call> {
+        self.calls.iter()
+    }
+}
+
+async fn accept(listener: std::net::TcpListener, tx: mpsc::Sender<Call>, max_body: usize) {
+    let Ok(listener) = tokio::net::TcpListener::from_std(listener) else {
+        return;
+    };
+    loop {
+        let Ok((stream, _)) = listener.accept().await else {
+            continue;
+        };
+        let tx = tx.clone();
+        tokio::task::spawn(async move {
+            let service = service_fn(move |req| handle(req, tx.clone(), max_body));
+            let _ = http1::Builder::new()
+                .serve_connection(TokioIo::new(stream), service)
+                .await;
+        });
+    }
+}
+
+async fn handle(
+    req: Request<Incoming>,
+    tx: mpsc::Sender<Call>,
+    max_body: usize,
+) -> Result<Response<Full<Bytes>>, Infallible> {
+    let (parts, body) = req.into_parts();
+    let body = Limited::new(body, max_body)
+        .collect()
+        .await
+        .ok()
+        .map(|b| b.to_bytes().to_vec());
+    let url = parts
+        .uri
+        .path_and_query()
+        .map_or_else(|| parts.uri.path().to_string(), |p| p.as_str().to_string());
+    let (reply, answer) = oneshot::channel();
+    let call = Call {
+        method: parts.method,
+        url,
+        body,
+        reply,
+    };
+    let reply = match tx.send(call) {
+        Ok(()) => answer.await.ok(),
+        Err(_) => None,
+    }
+    .unwrap_or_else(|| Reply {
+        code: 503,
+        content_type: "text/plain".into(),
+        body: b"the server is stopping".to_vec(),
+    });
+    let response = Response::builder()
+        .status(reply.code)
+        .header("Content-Type", reply.content_type)
+        .header("X-Content-Type-Options", "nosniff")
+        .body(Full::new(Bytes::from(reply.body)))
+        .unwrap_or_else(|_| Response::new(Full::new(Bytes::from_static(b"bad response"))));
+    Ok(response)
+}
