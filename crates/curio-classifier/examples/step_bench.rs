@@ -1,6 +1,6 @@
 //! Times one fused head step against the number of rows it samples from (developer aid):
 //! `cargo run --release -p curio-classifier --example step_bench`.
-use curio_classifier::fused::{stride, Batch, SoftmaxSgd};
+use curio_classifier::fused::{stride, Aligned, Batch, SoftmaxSgd};
 use curio_classifier::SgdMomentumConfig;
 use rand::{seq::SliceRandom, Rng, SeedableRng};
 
@@ -13,17 +13,16 @@ fn main() {
         None => vec![128, 1_000, 4_000, 20_000, 120_000],
     };
     for n in sizes {
-        let x: Vec<f32> = (0..n * s)
-            .map(|i| {
-                if i % s < d {
-                    rng.gen_range(-1.0..1.0)
-                } else if i % s == d {
-                    1.0
-                } else {
-                    0.0
-                }
-            })
-            .collect();
+        let mut x = Aligned::zeros(n * s);
+        for (i, v) in x.iter_mut().enumerate() {
+            *v = if i % s < d {
+                rng.gen_range(-1.0..1.0)
+            } else if i % s == d {
+                1.0
+            } else {
+                0.0
+            };
+        }
         let labels: Vec<u32> = (0..n).map(|_| rng.gen_range(0..c as u32)).collect();
         let cfg = SgdMomentumConfig {
             lr: 0.01,

@@ -2,15 +2,16 @@
 //! softmax, the cross-entropy gradient and PyTorch's SGD update with momentum and weight decay.
 //!
 //! Rows are the features with a constant 1 appended (the bias column) and zero padding up to a
-//! multiple of [`LANES`]; the padded weights get zero gradient and stay zero. The hot loops work
-//! on [`LANES`]-wide blocks with a fixed summation order, compiled twice: with AVX2 and FMA when
-//! the CPU has them (chosen once per process), and portable otherwise. So one machine always
-//! gives the same bits; the result differs from a plain serial sum only by rounding.
+//! multiple of [`LANES`]; the padded weights get zero gradient and stay zero. Rows and weights
+//! start on cache lines ([`Aligned`]). The hot loops work on blocks with a fixed summation
+//! order, compiled three times ([`Simd`]): 16 lanes of AVX-512, 8 of AVX2 with FMA, 8 portable
+//! ones; the widest the CPU has is chosen once per process. So one machine always gives the same
+//! bits; the kernels differ from each other, and from a plain serial sum, only by rounding.
 
 use crate::SgdMomentumConfig;
 
-/// Width of the blocks the kernels work on; a row's stride is a multiple of it.
-pub const LANES: usize = 8;
+/// A row's stride is a multiple of this: the widest block the kernels work on.
+pub const LANES: usize = 16;
 /// Rows whose logits are computed together.
 const ROW_TILE: usize = 2;
 /// Classes whose logits are computed together.
@@ -19,6 +20,76 @@ const CLASS_TILE: usize = 4;
 /// per this many rows), and classes per accumulation pass.
 const ACC_ROWS: usize = 4;
 const ACC_CLASSES: usize = 2;
+
+/// Which kernels a [`SoftmaxSgd`] runs: by default the widest this CPU has. Each gives the same
+/// bits on every run; they differ from each other by rounding.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Simd {
+    /// 8 portable lanes, separate multiply and add.
+    Portable,
+    /// 8 lanes of AVX2 with fused multiply-add.
+    Avx2,
+    /// 16 lanes of AVX-512.
+    Avx512,
+}
+
+impl Simd {
+    /// The widest kernels this CPU runs (checked once per process).
+    pub fn best() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            simd::best()
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            Simd::Portable
+        }
+    }
+}
+
+/// 16 floats on a 64-byte boundary: one cache line.
+#[derive(Clone, Copy, Debug, Default)]
+#[repr(C, align(64))]
+struct Line([f32; 16]);
+
+/// f32s that start on a cache-line boundary, so that 16-lane loads never straddle two lines.
+#[derive(Clone, Debug, Default)]
+pub struct Aligned {
+    lines: Vec<Line>,
+    len: usize,
+}
+
+impl Aligned {
+    /// `len` zeros.
+    pub fn zeros(len: usize) -> Self {
+        Self {
+            lines: vec![Line::default(); len.div_ceil(16)],
+            len,
+        }
+    }
+
+    /// Resize to `len` values, all zero.
+    pub fn reset(&mut self, len: usize) {
+        self.lines.clear();
+        self.lines.resize(len.div_ceil(16), Line::default());
+        self.len = len;
+    }
+}
+
+impl std::ops::Deref for Aligned {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        // SAFETY: `Line` is 16 f32s with no padding; `len` <= 16 * lines.len().
+        unsafe { std::slice::from_raw_parts(self.lines.as_ptr().cast::<f32>(), self.len) }
+    }
+}
+
+impl std::ops::DerefMut for Aligned {
+    fn deref_mut(&mut self) -> &mut [f32] {
+        // SAFETY: as for `deref`, and the borrow is unique.
+        unsafe { std::slice::from_raw_parts_mut(self.lines.as_mut_ptr().cast::<f32>(), self.len) }
+    }
+}
 
 /// The stride of a row of `dim` features plus the bias column.
 pub fn stride(dim: usize) -> usize {
@@ -34,24 +105,14 @@ pub struct SoftmaxSgd {
     lr: f32,
     momentum: f32,
     weight_decay: f32,
-    w: Vec<f32>,
-    buf: Vec<f32>,
+    w: Aligned,
+    buf: Aligned,
     started: bool,
     g: Vec<f32>,
-    dw: Vec<f32>,
+    dw: Aligned,
     offsets: Vec<usize>,
-    /// A batch's rows copied together (see [`GATHER_ABOVE`]), their labels, and `0..max_batch`.
-    gathered: Vec<f32>,
-    gathered_labels: Vec<u32>,
-    identity: Vec<u32>,
+    simd: Simd,
 }
-
-/// Above this many bytes of rows (well past L2), a batch is first copied into one contiguous
-/// block: the step then reads memory it just wrote instead of 64 scattered rows, each starting
-/// with cache misses that its arithmetic waits on (`examples/step_bench.rs`: 38.5 → 34.2 µs per
-/// step from 20,000 rows, but 31.0 → 33.9 µs from 4,000). The copy changes where the rows are,
-/// not which rows or in which order, so the result is the same bit for bit.
-const GATHER_ABOVE: usize = 16 << 20;
 
 /// One step's input: `x` holds rows of `stride` values; `rows` picks the batch, `labels` is
 /// indexed by row number.
@@ -83,16 +144,29 @@ impl SoftmaxSgd {
             lr: cfg.lr as f32,
             momentum: cfg.momentum as f32,
             weight_decay: cfg.weight_decay as f32,
-            buf: vec![0.0; w.len()],
-            dw: vec![0.0; w.len()],
-            w,
+            buf: Aligned::zeros(w.len()),
+            dw: Aligned::zeros(w.len()),
+            w: {
+                let mut a = Aligned::zeros(w.len());
+                a.copy_from_slice(&w);
+                a
+            },
             started: false,
             g: vec![0.0; max_batch * classes],
             offsets: Vec::with_capacity(max_batch),
-            gathered: Vec::with_capacity(max_batch * stride),
-            gathered_labels: Vec::with_capacity(max_batch),
-            identity: (0..max_batch as u32).collect(),
+            simd: Simd::best(),
         }
+    }
+
+    /// Run `simd` kernels instead of the widest (never wider than the CPU has: then the widest).
+    pub fn with_simd(mut self, simd: Simd) -> Self {
+        self.simd = simd.min(Simd::best());
+        self
+    }
+
+    /// The kernels it runs.
+    pub fn simd(&self) -> Simd {
+        self.simd
     }
 
     /// The weights, `classes` rows of `stride` values.
@@ -129,46 +203,32 @@ impl SoftmaxSgd {
             assert!((r + 1) * s <= batch.x.len() && r < batch.labels.len());
             assert!((batch.labels[r] as usize) < self.classes);
         }
-        if std::mem::size_of_val(batch.x) > GATHER_ABOVE {
-            let (mut x, mut labels) = (
-                std::mem::take(&mut self.gathered),
-                std::mem::take(&mut self.gathered_labels),
-            );
-            x.clear();
-            labels.clear();
-            for &r in batch.rows {
-                let r = r as usize;
-                x.extend_from_slice(&batch.x[r * s..(r + 1) * s]);
-                labels.push(batch.labels[r]);
-            }
-            let identity = std::mem::take(&mut self.identity);
-            self.dispatch(
-                Batch {
-                    x: &x,
-                    rows: &identity[..b],
-                    labels: &labels,
-                },
-                update,
-            );
-            (self.gathered, self.gathered_labels, self.identity) = (x, labels, identity);
-            return;
-        }
         self.dispatch(batch, update);
     }
 
     fn dispatch(&mut self, batch: Batch<'_>, update: bool) {
+        // `self.simd` is never wider than `Simd::best()`, which checked the CPU.
         #[cfg(target_arch = "x86_64")]
-        if simd::avx2() {
-            // SAFETY: the CPU has AVX2 and FMA; `run` checked every row index of the batch.
-            unsafe { simd::run_avx2(self, batch, update) };
-            return;
+        match self.simd {
+            Simd::Avx512 => {
+                // SAFETY: the CPU has AVX-512F; `run` checked every row index of the batch.
+                unsafe { simd::run_avx512(self, batch, update) };
+                return;
+            }
+            Simd::Avx2 => {
+                // SAFETY: the CPU has AVX2 and FMA; `run` checked every row index of the batch.
+                unsafe { simd::run_avx2(self, batch, update) };
+                return;
+            }
+            Simd::Portable => {}
         }
         body::<Portable>(self, batch, update);
     }
 }
 
-/// The block operations the kernels are written in: [`LANES`] f32 lanes.
+/// The block operations the kernels are written in: `N` f32 lanes (`N` divides [`LANES`]).
 trait Lanes: Copy {
+    const N: usize;
     fn zero() -> Self;
     fn splat(v: f32) -> Self;
     /// Reads `LANES` values from `x[o..]`.
@@ -180,22 +240,26 @@ trait Lanes: Copy {
     fn sum(self) -> f32;
 }
 
+/// Lanes of the portable blocks.
+const PORTABLE: usize = 8;
+
 /// The portable blocks: plain arrays, a separate multiply and add.
 #[derive(Clone, Copy)]
-struct Portable([f32; LANES]);
+struct Portable([f32; PORTABLE]);
 
 impl Lanes for Portable {
+    const N: usize = PORTABLE;
     #[inline(always)]
     fn zero() -> Self {
-        Portable([0.0; LANES])
+        Portable([0.0; PORTABLE])
     }
     #[inline(always)]
     fn splat(v: f32) -> Self {
-        Portable([v; LANES])
+        Portable([v; PORTABLE])
     }
     #[inline(always)]
     fn load(x: &[f32], o: usize) -> Self {
-        Portable(x[o..o + LANES].try_into().expect("a block"))
+        Portable(x[o..o + PORTABLE].try_into().expect("a block"))
     }
     #[inline(always)]
     fn madd(a: Self, b: Self, c: Self) -> Self {
@@ -203,7 +267,7 @@ impl Lanes for Portable {
     }
     #[inline(always)]
     fn store(self, x: &mut [f32], o: usize) {
-        x[o..o + LANES].copy_from_slice(&self.0);
+        x[o..o + PORTABLE].copy_from_slice(&self.0);
     }
     #[inline(always)]
     fn sum(self) -> f32 {
@@ -231,7 +295,7 @@ fn dot_tile<V: Lanes, const R: usize, const K: usize>(
                 acc[r][k] = V::madd(xv[r], wv, acc[r][k]);
             }
         }
-        o += LANES;
+        o += V::N;
     }
     // Plain loops rather than `array::map`, which is not inlined into the SIMD function and
     // so would run the lanes' sum outside it, as calls.
@@ -313,8 +377,32 @@ fn accumulate<V: Lanes, const R: usize, const K: usize>(
             }
             d.store(dw, at);
         }
-        o += LANES;
+        o += V::N;
     }
+}
+
+/// `e^x` for `x <= 0` (softmax arguments), to within 2 ulp: `x = n ln 2 + r` with `|r| <= ln 2 / 2`,
+/// a degree-6 polynomial for `e^r` (Cephes' `expf` coefficients), and `2^n` built from its
+/// exponent bits. Only plain multiplies and adds, so every kernel vectorises it alike; below
+/// -87 (where `e^x` < 2^-125) it returns `e^-87`, which no softmax sum notices.
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // Adding and taking away 1.5 * 2^23 rounds to the nearest integer.
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.max(-87.0);
+    let n = (x * LOG2E + ROUND) - ROUND;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let mut p = 1.987_569_1e-4;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 0.166_666_65;
+    p = p * r + 0.5;
+    let e = p * (r * r) + r + 1.0;
+    e * f32::from_bits(((n as i32 + 127) as u32) << 23)
 }
 
 /// Logits, softmax gradient and the gradient's accumulation for rows `i0..i0 + R`.
@@ -336,15 +424,19 @@ fn rows<V: Lanes, const R: usize>(
             logits_rows::<V, 1>(m, batch.x, offsets, i0 + p, &mut g);
         }
     }
-    // (softmax(z) - onehot(y)) / b, row by row.
+    // (softmax(z) - onehot(y)) / b: each row less its largest logit, then one `exp` pass over
+    // the R rows (which the compiler vectorises), then the rows' sums.
     for i in i0..i0 + R {
         let z = &mut g[i * c..(i + 1) * c];
         let top = z.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0f32;
-        for v in z.iter_mut() {
-            *v = (*v - top).exp();
-            sum += *v;
-        }
+        z.iter_mut().for_each(|v| *v -= top);
+    }
+    g[i0 * c..(i0 + R) * c]
+        .iter_mut()
+        .for_each(|v| *v = exp(*v));
+    for i in i0..i0 + R {
+        let z = &mut g[i * c..(i + 1) * c];
+        let sum: f32 = z.iter().sum();
         let y = batch.labels[batch.rows[i] as usize] as usize;
         for (k, v) in z.iter_mut().enumerate() {
             *v = (*v / sum - if k == y { 1.0 } else { 0.0 }) / b as f32;
@@ -401,22 +493,37 @@ fn body<V: Lanes>(m: &mut SoftmaxSgd, batch: Batch<'_>, update: bool) {
             b
         };
         V::madd(dir, vlr, w).store(&mut m.w, o);
-        o += LANES;
+        o += V::N;
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 mod simd {
-    use super::{body, Batch, Lanes, SoftmaxSgd, LANES};
+    use super::{body, Batch, Lanes, Simd, SoftmaxSgd};
     use std::arch::x86_64::*;
     use std::sync::OnceLock;
 
-    pub fn avx2() -> bool {
-        static HAS: OnceLock<bool> = OnceLock::new();
-        *HAS.get_or_init(|| {
-            std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
+    pub fn best() -> Simd {
+        static BEST: OnceLock<Simd> = OnceLock::new();
+        *BEST.get_or_init(|| {
+            let avx2 = std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma");
+            if avx2 && std::arch::is_x86_feature_detected!("avx512f") {
+                Simd::Avx512
+            } else if avx2 {
+                Simd::Avx2
+            } else {
+                Simd::Portable
+            }
         })
+    }
+
+    /// The 8-lane sum in the portable order: halves, then pairs, then the last two.
+    #[inline(always)]
+    unsafe fn sum8(v: __m256) -> f32 {
+        let h = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+        let q = _mm_add_ps(h, _mm_movehl_ps(h, h));
+        _mm_cvtss_f32(_mm_add_ss(q, _mm_shuffle_ps::<1>(q, q)))
     }
 
     /// Eight lanes in one AVX register, fused multiply-add. Only built inside [`run_avx2`].
@@ -424,6 +531,7 @@ mod simd {
     struct Avx(__m256);
 
     impl Lanes for Avx {
+        const N: usize = 8;
         #[inline(always)]
         fn zero() -> Self {
             // SAFETY (all methods): only called from `run_avx2`, which requires AVX2 and FMA.
@@ -436,7 +544,7 @@ mod simd {
         #[inline(always)]
         fn load(x: &[f32], o: usize) -> Self {
             // `run` checked every row's offset; the column offsets stay below the stride.
-            debug_assert!(o + LANES <= x.len());
+            debug_assert!(o + Self::N <= x.len());
             Avx(unsafe { _mm256_loadu_ps(x.as_ptr().add(o)) })
         }
         #[inline(always)]
@@ -445,25 +553,81 @@ mod simd {
         }
         #[inline(always)]
         fn sum(self) -> f32 {
-            // The same order as the portable sum: halves, then pairs, then the last two.
+            unsafe { sum8(self.0) }
+        }
+        #[inline(always)]
+        fn store(self, x: &mut [f32], o: usize) {
+            debug_assert!(o + Self::N <= x.len());
+            unsafe { _mm256_storeu_ps(x.as_mut_ptr().add(o), self.0) }
+        }
+    }
+
+    /// Sixteen lanes in one AVX-512 register. Only built inside [`run_avx512`].
+    #[derive(Clone, Copy)]
+    struct Avx512(__m512);
+
+    impl Lanes for Avx512 {
+        const N: usize = 16;
+        #[inline(always)]
+        fn zero() -> Self {
+            // SAFETY (all methods): only called from `run_avx512`, which requires AVX-512F.
+            Avx512(unsafe { _mm512_setzero_ps() })
+        }
+        #[inline(always)]
+        fn splat(v: f32) -> Self {
+            Avx512(unsafe { _mm512_set1_ps(v) })
+        }
+        #[inline(always)]
+        fn load(x: &[f32], o: usize) -> Self {
+            debug_assert!(o + Self::N <= x.len());
+            Avx512(unsafe { _mm512_loadu_ps(x.as_ptr().add(o)) })
+        }
+        #[inline(always)]
+        fn madd(a: Self, b: Self, c: Self) -> Self {
+            Avx512(unsafe { _mm512_fmadd_ps(a.0, b.0, c.0) })
+        }
+        #[inline(always)]
+        fn sum(self) -> f32 {
+            // Lanes i and i + 8 first, then the 8-lane order.
             unsafe {
-                let h = _mm_add_ps(
-                    _mm256_castps256_ps128(self.0),
-                    _mm256_extractf128_ps::<1>(self.0),
-                );
-                let q = _mm_add_ps(h, _mm_movehl_ps(h, h));
-                _mm_cvtss_f32(_mm_add_ss(q, _mm_shuffle_ps::<1>(q, q)))
+                let lo = _mm512_castps512_ps256(self.0);
+                let hi = _mm256_castpd_ps(_mm512_extractf64x4_pd::<1>(_mm512_castps_pd(self.0)));
+                sum8(_mm256_add_ps(lo, hi))
             }
         }
         #[inline(always)]
         fn store(self, x: &mut [f32], o: usize) {
-            debug_assert!(o + LANES <= x.len());
-            unsafe { _mm256_storeu_ps(x.as_mut_ptr().add(o), self.0) }
+            debug_assert!(o + Self::N <= x.len());
+            unsafe { _mm512_storeu_ps(x.as_mut_ptr().add(o), self.0) }
         }
     }
 
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn run_avx2(m: &mut SoftmaxSgd, batch: Batch<'_>, update: bool) {
         body::<Avx>(m, batch, update)
+    }
+
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    pub unsafe fn run_avx512(m: &mut SoftmaxSgd, batch: Batch<'_>, update: bool) {
+        body::<Avx512>(m, batch, update)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::exp;
+
+    #[test]
+    fn exp_is_within_2_ulp_of_the_library_exp() {
+        let mut worst = 0f64;
+        for i in 0..=200_000 {
+            let x = -87.0 * i as f32 / 200_000.0;
+            let (got, want) = (exp(x) as f64, (x as f64).exp());
+            let ulp = (want as f32).to_bits() as i64 - (got as f32).to_bits() as i64;
+            worst = worst.max(ulp.abs() as f64);
+        }
+        assert!(worst <= 2.0, "exp is off by {worst} ulp");
+        assert_eq!(exp(0.0), 1.0);
+        assert_eq!(exp(-200.0), exp(-87.0));
     }
 }

@@ -9,7 +9,7 @@ use rand::seq::SliceRandom;
 use rand::{Rng, RngCore};
 use serde::{Deserialize, Serialize};
 
-use crate::fused::{self, Batch, SoftmaxSgd};
+use crate::fused::{self, Aligned, Batch, SoftmaxSgd};
 use crate::ops::{gemm_into, matmul_nt, matmul_tn, softmax_grad, SgdStep};
 use crate::{tensor_err, SgdMomentumConfig};
 
@@ -93,7 +93,7 @@ pub struct LinearHead {
 /// A buffer reused from one fit to the next, so that the growing training set is not
 /// allocated (and page-faulted) afresh every increment. A clone starts empty.
 #[derive(Default)]
-struct Scratch(Vec<f32>);
+struct Scratch(Aligned);
 
 impl Clone for Scratch {
     fn clone(&self) -> Self {
@@ -103,7 +103,7 @@ impl Clone for Scratch {
 
 impl std::fmt::Debug for Scratch {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "Scratch({} floats)", self.0.capacity())
+        write!(f, "Scratch({} floats)", self.0.len())
     }
 }
 
@@ -191,7 +191,7 @@ impl LinearHead {
         &self,
         data: &TrainingSet,
         rng: &mut dyn RngCore,
-        x: &mut Vec<f32>,
+        x: &mut Aligned,
     ) -> candle_core::Result<Linear> {
         let (n, d) = data.x.dim();
         let c = data.n_classes;
@@ -202,8 +202,7 @@ impl LinearHead {
             wb[k * s..k * s + d].copy_from_slice(&w[k * d..(k + 1) * d]);
             wb[k * s + d] = b[k];
         }
-        x.clear();
-        x.resize(n * s, 0.0);
+        x.reset(n * s);
         for (dst, src) in x.chunks_exact_mut(s).zip(data.x.rows()) {
             for (o, v) in dst.iter_mut().zip(src) {
                 *o = *v;

@@ -1,7 +1,7 @@
 //! The fused training step against the step as first written (candle ops), on random problems.
 
 use candle_core::{Device, Tensor};
-use curio_classifier::fused::{stride, Batch, SoftmaxSgd};
+use curio_classifier::fused::{stride, Batch, Simd, SoftmaxSgd};
 use curio_classifier::ops::{matmul_nt, matmul_tn, softmax_grad, SgdStep};
 use curio_classifier::{LinearHead, LinearHeadParams, SgdMomentumConfig};
 use curio_core::{Checked, Classifier, ClusterMemory, TrainingSet};
@@ -99,6 +99,14 @@ const SHAPES: [(usize, usize, usize, usize); 5] = [
     (5, 64, 50, 5),
 ];
 
+/// Every kernel this CPU runs, the portable one included.
+fn kernels() -> Vec<Simd> {
+    [Simd::Portable, Simd::Avx2, Simd::Avx512]
+        .into_iter()
+        .filter(|&k| k <= Simd::best())
+        .collect()
+}
+
 #[test]
 fn gradients_match_the_reference_within_1e5() {
     let dev = Device::Cpu;
@@ -110,24 +118,30 @@ fn gradients_match_the_reference_within_1e5() {
         let rows = &rows[..batch.min(n)];
         let w = Tensor::from_slice(&p.w, (c, d + 1), &dev).unwrap();
         let (want, _) = reference_gradient(&p, &w, rows);
-        let mut m = SoftmaxSgd::new(
-            pad(&p.w, c, d),
-            c,
-            stride(d),
-            batch,
-            SgdMomentumConfig::default(),
-        );
-        let got = m.gradient(Batch {
-            x: &p.padded,
-            rows,
-            labels: &p.labels,
-        });
-        let s = stride(d);
-        for k in 0..c {
-            assert!(got[k * s + d + 1..(k + 1) * s].iter().all(|&v| v == 0.0));
+        for simd in kernels() {
+            let mut m = SoftmaxSgd::new(
+                pad(&p.w, c, d),
+                c,
+                stride(d),
+                batch,
+                SgdMomentumConfig::default(),
+            )
+            .with_simd(simd);
+            let got = m.gradient(Batch {
+                x: &p.padded,
+                rows,
+                labels: &p.labels,
+            });
+            let s = stride(d);
+            for k in 0..c {
+                assert!(got[k * s + d + 1..(k + 1) * s].iter().all(|&v| v == 0.0));
+            }
+            let diff = max_diff(&unpad(got, c, d), &flat(&want));
+            assert!(
+                diff < 1e-5,
+                "{simd:?}, shape {n}x{d}x{c}: gradient differs by {diff}"
+            );
         }
-        let diff = max_diff(&unpad(got, c, d), &flat(&want));
-        assert!(diff < 1e-5, "shape {n}x{d}x{c}: gradient differs by {diff}");
         // One class: softmax is 1 everywhere and the gradient 0, as it should be.
         let nontrivial = flat(&want).iter().any(|v| v.abs() > 1e-3);
         assert_eq!(nontrivial, c > 1, "shape {n}x{d}x{c}");
@@ -146,32 +160,35 @@ fn updates_with_momentum_and_decay_match_the_reference_within_1e5() {
                 weight_decay: 0.01,
             },
         ] {
-            let p = problem(n, d, c, 10 + seed as u64);
-            let mut w = Tensor::from_slice(&p.w, (c, d + 1), &dev).unwrap();
-            let reference = SgdStep::new(cfg);
-            let mut m = SoftmaxSgd::new(pad(&p.w, c, d), c, stride(d), batch, cfg);
-            let order: Vec<u32> = (0..n as u32).rev().collect();
-            // Three passes, so the momentum buffer is used after its first step.
-            for _ in 0..3 {
-                for rows in order.chunks(batch) {
-                    let (g, _) = reference_gradient(&p, &w, rows);
-                    w = reference.apply(&w, &g).unwrap();
-                    m.step(Batch {
-                        x: &p.padded,
-                        rows,
-                        labels: &p.labels,
-                    });
-                    let diff = max_diff(&unpad(m.weights(), c, d), &flat(&w));
-                    assert!(
-                        diff < 1e-5,
-                        "shape {n}x{d}x{c}, {cfg:?}: weights differ by {diff}"
-                    );
+            for simd in kernels() {
+                let p = problem(n, d, c, 10 + seed as u64);
+                let mut w = Tensor::from_slice(&p.w, (c, d + 1), &dev).unwrap();
+                let reference = SgdStep::new(cfg);
+                let mut m =
+                    SoftmaxSgd::new(pad(&p.w, c, d), c, stride(d), batch, cfg).with_simd(simd);
+                let order: Vec<u32> = (0..n as u32).rev().collect();
+                // Three passes, so the momentum buffer is used after its first step.
+                for _ in 0..3 {
+                    for rows in order.chunks(batch) {
+                        let (g, _) = reference_gradient(&p, &w, rows);
+                        w = reference.apply(&w, &g).unwrap();
+                        m.step(Batch {
+                            x: &p.padded,
+                            rows,
+                            labels: &p.labels,
+                        });
+                        let diff = max_diff(&unpad(m.weights(), c, d), &flat(&w));
+                        assert!(
+                            diff < 1e-5,
+                            "{simd:?}, shape {n}x{d}x{c}, {cfg:?}: weights differ by {diff}"
+                        );
+                    }
                 }
+                assert!(
+                    c == 1 || max_diff(&flat(&w), &p.w) > 1e-3,
+                    "the weights moved"
+                );
             }
-            assert!(
-                c == 1 || max_diff(&flat(&w), &p.w) > 1e-3,
-                "the weights moved"
-            );
         }
     }
 }
