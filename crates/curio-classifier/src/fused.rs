@@ -454,6 +454,23 @@ fn rows<V: Lanes, const R: usize>(
     }
 }
 
+/// Cache lines of each of the next group's rows prefetched (8 measured best: 16 and the whole row
+/// were slower, `examples/step_bench.rs`).
+const PREFETCH_LINES: usize = 8;
+
+#[inline(always)]
+fn prefetch(x: &[f32], o: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if o < x.len() {
+        // SAFETY: a prefetch only hints the cache; the address is inside `x`.
+        unsafe {
+            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                x.as_ptr().add(o).cast(),
+            )
+        }
+    }
+}
+
 #[inline(always)]
 fn body<V: Lanes>(m: &mut SoftmaxSgd, batch: Batch<'_>, update: bool) {
     let (b, s) = (batch.rows.len(), m.stride);
@@ -463,6 +480,12 @@ fn body<V: Lanes>(m: &mut SoftmaxSgd, batch: Batch<'_>, update: bool) {
     m.dw.fill(0.0);
     let mut i0 = 0;
     while i0 + ACC_ROWS <= b {
+        // The first lines of the next group's rows, so that their misses overlap this group.
+        for &o in offsets.iter().skip(i0 + ACC_ROWS).take(ACC_ROWS) {
+            for l in 0..PREFETCH_LINES {
+                prefetch(batch.x, o + l * 16);
+            }
+        }
         rows::<V, ACC_ROWS>(m, &batch, &offsets, i0);
         i0 += ACC_ROWS;
     }
