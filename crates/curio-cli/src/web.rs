@@ -39,16 +39,12 @@ fn token() -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-fn respond(req: Call, code: u16, content_type: &str, body: Vec<u8>) {
-    req.respond(code, content_type, body);
-}
-
 fn json_reply(req: Call, code: u16, v: serde_json::Value) {
-    respond(req, code, "application/json", v.to_string().into_bytes());
+    req.respond(code, "application/json", v.to_string().into_bytes());
 }
 
 fn not_found(req: Call) {
-    respond(req, 404, "text/plain", b"not found".to_vec());
+    req.respond(404, "text/plain", b"not found".to_vec());
 }
 
 /// `?token=...` of a URL.
@@ -88,18 +84,12 @@ pub fn serve(
         let path = url.split('?').next().unwrap_or("").to_string();
         let authorised = query_token(&url) == Some(token.as_str());
         match (req.method.clone(), path.as_str()) {
-            (Method::GET, "/") => respond(
-                req,
-                200,
-                "text/html; charset=utf-8",
-                PAGE.as_bytes().to_vec(),
-            ),
-            _ if !authorised => respond(
-                req,
-                403,
-                "text/plain",
-                b"a valid token is required".to_vec(),
-            ),
+            (Method::GET, "/") => {
+                req.respond(200, "text/html; charset=utf-8", PAGE.as_bytes().to_vec())
+            }
+            _ if !authorised => {
+                req.respond(403, "text/plain", b"a valid token is required".to_vec())
+            }
             (Method::GET, "/api/question") => match state_json(session) {
                 Ok(v) => json_reply(req, 200, v),
                 Err(e) => json_reply(req, 500, json!({ "error": e.to_string() })),
@@ -120,7 +110,7 @@ pub fn serve(
                             Some("png") | Some("PNG") => "image/png",
                             _ => "image/jpeg",
                         };
-                        respond(req, 200, kind, bytes)
+                        req.respond(200, kind, bytes)
                     }
                     None => not_found(req),
                 }
@@ -154,10 +144,10 @@ fn state_json(session: &mut Session<'_>) -> Result<serde_json::Value> {
     }))
 }
 
-fn answer(session: &mut Session<'_>, req: Call) {
+fn answer(session: &mut Session<'_>, mut req: Call) {
     // Bodies over the cap arrive as `None`.
-    let Some(body) = req.body.clone() else {
-        return respond(req, 413, "text/plain", b"request body too large".to_vec());
+    let Some(body) = req.body.take() else {
+        return req.respond(413, "text/plain", b"request body too large".to_vec());
     };
     let Ok(v) = serde_json::from_slice::<serde_json::Value>(&body) else {
         return json_reply(req, 400, json!({ "error": "the body is not JSON" }));

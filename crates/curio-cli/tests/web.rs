@@ -126,14 +126,18 @@ fn start(cfg: &Path, feats: &Path, state: &Path) -> (Child, String) {
     (child, url)
 }
 
-/// One HTTP/1.1 request with `Connection: close`: (status, body).
-fn http(url: &str, method: &str, path: &str, body: &[u8]) -> (u16, String) {
-    let host = url
-        .trim_start_matches("http://")
+/// `host:port` of a URL.
+fn host_of(url: &str) -> String {
+    url.trim_start_matches("http://")
         .split('/')
         .next()
         .unwrap()
-        .to_string();
+        .to_string()
+}
+
+/// One HTTP/1.1 request with `Connection: close`: (status, body).
+fn http(url: &str, method: &str, path: &str, body: &[u8]) -> (u16, String) {
+    let host = host_of(url);
     let mut s = TcpStream::connect(&host).unwrap();
     s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
     write!(
@@ -519,12 +523,7 @@ fn a_burst_of_open_connections_is_served_at_once() {
     let (cfg, feats) = setup(dir.path(), &eth);
     let state = dir.path().join("state.json");
     let (mut server, url) = start(&cfg, &feats, &state);
-    let host = url
-        .trim_start_matches("http://")
-        .split('/')
-        .next()
-        .unwrap()
-        .to_string();
+    let host = host_of(&url);
     let token = token_of(&url);
     let mut conns: Vec<TcpStream> = (0..24)
         .map(|_| TcpStream::connect(&host).unwrap())
