@@ -15,8 +15,9 @@ pub fn run(
     mut answers: Box<dyn BufRead>,
     rounds: Option<usize>,
     seed: u64,
+    registry: &curio_registry::Registry,
 ) -> Result<()> {
-    let mut session = Session::open(cfg, prep, state_path, seed)?;
+    let mut session = Session::open(cfg, prep, state_path, seed, registry)?;
     let mut out = std::io::stdout().lock();
     let mut done = 0usize;
     while rounds.is_none_or(|r| done < r) {

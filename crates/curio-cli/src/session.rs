@@ -95,8 +95,8 @@ impl<'a> Session<'a> {
         prep: &'a curio_eval::Prepared,
         state_path: &Path,
         seed: u64,
+        registry: &Registry,
     ) -> Result<Self> {
-        let registry = Registry::with_builtins();
         let config_learner = serde_json::to_value(&cfg.learner)?;
         let features = features_id(prep);
         let state = if state_path.exists() {
@@ -130,7 +130,7 @@ impl<'a> Session<'a> {
                 .insert("asked".into(), serde_json::Value::Array(Vec::new()));
             s
         };
-        let learner = state.restore(&registry, state_path)?;
+        let learner = state.restore(registry, state_path)?;
         let seed = extra_u64(&state, "seed").context("state file lacks extra.seed")?;
         let round = extra_u64(&state, "round").unwrap_or(0);
         let asked: Vec<String> = state

@@ -158,6 +158,26 @@ impl EvalConfig {
             .collect()
     }
 
+    /// The `(role, kind)` pairs the config names, each once: the learner's three components,
+    /// the backbone, and every strategy with the strategies nested in it. Roles are spelt as in
+    /// [`Registry::kinds`].
+    pub fn kinds_used(&self) -> Vec<(&'static str, String)> {
+        let mut out: Vec<(&'static str, String)> = vec![
+            ("clusterer", self.learner.clusterer.kind.clone()),
+            ("rehearsal generator", self.learner.rehearsal.kind.clone()),
+            ("classifier", self.learner.classifier.kind.clone()),
+            ("backbone", self.backbone.kind.clone()),
+        ];
+        for s in &self.strategies {
+            for k in s.component.kinds_within() {
+                out.push(("query strategy", k));
+            }
+        }
+        let mut seen = std::collections::BTreeSet::new();
+        out.retain(|p| seen.insert(p.clone()));
+        out
+    }
+
     /// Parse TOML text; `origin` names the file in errors.
     pub fn parse(text: &str, origin: &Path) -> Result<Self, EvalError> {
         let cfg: EvalConfig = toml::from_str(text).map_err(|e| EvalError::Config {

@@ -47,6 +47,28 @@ impl Component {
         self
     }
 
+    /// This section's kind followed by the kinds of the sections nested in its parameters
+    /// (tables with a string `kind`, such as a composite strategy's `inner`), depth first.
+    pub fn kinds_within(&self) -> Vec<String> {
+        fn walk(v: &toml::Value, out: &mut Vec<String>) {
+            match v {
+                toml::Value::Table(t) => {
+                    if let Some(toml::Value::String(k)) = t.get("kind") {
+                        out.push(k.clone());
+                    }
+                    t.iter()
+                        .filter(|(key, _)| key.as_str() != "kind")
+                        .for_each(|(_, v)| walk(v, out));
+                }
+                toml::Value::Array(a) => a.iter().for_each(|v| walk(v, out)),
+                _ => {}
+            }
+        }
+        let mut out = vec![self.kind.clone()];
+        self.params.values().for_each(|v| walk(v, &mut out));
+        out
+    }
+
     /// A short label: the kind plus its parameters, e.g. `curiosity(probability=distance)`.
     pub fn label(&self) -> String {
         if self.params.is_empty() {
@@ -386,6 +408,45 @@ impl Registry {
     /// Register a classifier kind.
     pub fn register_classifier(&mut self, kind: &str, ctor: Ctor<dyn Classifier>) {
         self.classifiers.ctors.insert(kind.into(), ctor);
+    }
+
+    /// Every registered kind, by role, in the order `clusterer`, `rehearsal generator`,
+    /// `classifier`, `query strategy`, `backbone`; kinds sorted.
+    pub fn kinds(&self) -> Vec<(&'static str, Vec<String>)> {
+        let mut queries: Vec<String> = self
+            .queries
+            .ctors
+            .keys()
+            .chain(self.composites.keys())
+            .cloned()
+            .collect();
+        queries.sort();
+        vec![
+            (
+                self.clusterers.role,
+                self.clusterers.ctors.keys().cloned().collect(),
+            ),
+            (
+                self.rehearsal.role,
+                self.rehearsal.ctors.keys().cloned().collect(),
+            ),
+            (
+                self.classifiers.role,
+                self.classifiers.ctors.keys().cloned().collect(),
+            ),
+            (self.queries.role, queries),
+            (
+                self.backbones.role,
+                self.backbones.ctors.keys().cloned().collect(),
+            ),
+        ]
+    }
+
+    /// Whether `kind` is registered for `role` (a role name as in [`Registry::kinds`]).
+    pub fn has(&self, role: &str, kind: &str) -> bool {
+        self.kinds()
+            .iter()
+            .any(|(r, ks)| *r == role && ks.iter().any(|k| k == kind))
     }
 
     /// Build a clusterer.

@@ -14,7 +14,7 @@ mod plan;
 mod script;
 mod task;
 
-pub use plan::{Plan, PlanCell, PlannedRun, Resources};
+pub use plan::{NeededKind, Plan, PlanCell, PlannedRun, Resources};
 pub use task::{extract, merge, run_task, MergeReport, MissingRun, TaskReport};
 
 use std::path::PathBuf;

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::SlurmError;
 
 /// Bumped when the plan's layout changes; an older plan is refused with a hint to plan again.
-const PLAN_VERSION: u32 = 1;
+const PLAN_VERSION: u32 = 2;
 
 /// Measured on this project's 2-core machine (docs/scale-out.md): an ETH-80 task of 4 runs x 50
 /// increments takes 1.2-1.7 s and peaks at about 100 MiB. The defaults leave room for CORe50
@@ -131,6 +131,15 @@ pub struct PlannedRun {
     pub seed: u64,
 }
 
+/// A component kind a plan needs: its role (as in `Registry::kinds`) and kind.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+pub struct NeededKind {
+    /// The role, e.g. `query strategy`.
+    pub role: String,
+    /// The kind, e.g. `margin`.
+    pub kind: String,
+}
+
 /// Everything the jobs need, stored as `plan.json` in the plan's folder.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Plan {
@@ -140,8 +149,10 @@ pub struct Plan {
     pub name: String,
     /// The folder shared by every node: plan, scripts, logs, runs and results.
     pub dir: PathBuf,
-    /// The `curio` binary the jobs run.
+    /// The binary the jobs run: the one that wrote the plan, unless told otherwise.
     pub curio: PathBuf,
+    /// The component kinds the plan's configs name, which every job's binary must know.
+    pub kinds: Vec<NeededKind>,
     /// The cache the features (and weights) are kept in.
     pub cache: PathBuf,
     /// The swept keys, for a sweep.
@@ -243,8 +254,22 @@ impl Plan {
                 }
             }
         }
+        let mut kinds = std::collections::BTreeSet::new();
+        for cell in &cells {
+            for (role, kind) in cell.config.kinds_used() {
+                // Only registered kinds: a config may name a backbone that is no component
+                // (its features come from a file).
+                if registry.has(role, &kind) {
+                    kinds.insert(NeededKind {
+                        role: role.into(),
+                        kind,
+                    });
+                }
+            }
+        }
         let mut plan = Plan {
             version: PLAN_VERSION,
+            kinds: kinds.into_iter().collect(),
             name: cells[0].config.name.clone(),
             dir: absolute(dir)?,
             curio: absolute(curio)?,
@@ -322,6 +347,34 @@ impl Plan {
         let json = serde_json::to_string_pretty(self).expect("a plan serialises");
         curio_eval::write_atomic(&Plan::path(&self.dir), json.as_bytes())?;
         crate::script::write_scripts(self)
+    }
+
+    /// Read the plan in `dir` and check that `registry` (this binary's) knows every kind the
+    /// plan needs, before any work: a job run by another binary fails at once, naming the kind
+    /// and the binary that wrote the plan.
+    pub fn load_for(dir: &Path, registry: &Registry) -> Result<Plan, SlurmError> {
+        let plan = Plan::load(dir)?;
+        if let Some(k) = plan.kinds.iter().find(|k| !registry.has(&k.role, &k.kind)) {
+            let known = registry
+                .kinds()
+                .into_iter()
+                .find(|(r, _)| *r == k.role)
+                .map(|(_, ks)| ks.join(", "))
+                .unwrap_or_default();
+            return Err(SlurmError::Plan {
+                path: Plan::path(dir),
+                message: format!(
+                    "the plan needs the {} kind `{}`, which this binary ({}) does not know (it knows: {known}); run the plan's jobs with the binary that wrote it, {}",
+                    k.role,
+                    k.kind,
+                    std::env::current_exe()
+                        .map(|p| p.display().to_string())
+                        .unwrap_or_else(|_| "?".into()),
+                    plan.curio.display()
+                ),
+            });
+        }
+        Ok(plan)
     }
 
     /// Read the plan in `dir`.

@@ -37,7 +37,7 @@ impl Preparer {
 /// The feature job: extract every cell's features into the cache, once per data set and
 /// backbone (cells sharing them reuse the file). Returns the feature files.
 pub fn extract(dir: &Path, registry: &Registry) -> Result<Vec<PathBuf>, SlurmError> {
-    let plan = Plan::load(dir)?;
+    let plan = Plan::load_for(dir, registry)?;
     let mut preparer = Preparer::default();
     let mut files = Vec::new();
     for c in 0..plan.cells.len() {
@@ -80,7 +80,7 @@ pub struct TaskReport {
 /// its cell's `runs/` folder.
 pub fn run_task(dir: &Path, task: usize, registry: &Registry) -> Result<TaskReport, SlurmError> {
     let t = Instant::now();
-    let plan = Plan::load(dir)?;
+    let plan = Plan::load_for(dir, registry)?;
     if task >= plan.tasks() {
         return Err(SlurmError::Option(format!(
             "task {task}: the plan in {} has {} array tasks (0 to {})",
@@ -199,7 +199,7 @@ fn sweep_temporaries(runs: &Path) -> usize {
 /// and figures (and for a sweep sweep.md and sweep.csv) as a local run would. Otherwise
 /// [`SlurmError::Missing`] lists the missing runs with their tasks' logs.
 pub fn merge(dir: &Path, registry: &Registry) -> Result<Vec<curio_eval::Results>, SlurmError> {
-    let plan = Plan::load(dir)?;
+    let plan = Plan::load_for(dir, registry)?;
     let mut preparer = Preparer::default();
     let mut missing = Vec::new();
     for c in 0..plan.cells.len() {

@@ -1,4 +1,4 @@
-//! `cargo xtask figure-mnist`: the paper's MNIST illustration of pseudo-rehearsal.
+//! `curio figure-mnist` (and `cargo xtask figure-mnist`): the paper's MNIST illustration of pseudo-rehearsal.
 
 use std::path::{Path, PathBuf};
 

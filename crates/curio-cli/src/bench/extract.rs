@@ -1,6 +1,6 @@
 //! `cargo xtask bench extract [--against-pytorch]`: the backbones' forward-pass rate on 320
 //! ETH-80 images and the whole `curio extract` job on all of ETH-80, optionally beside PyTorch
-//! on the same images, threads, batch and size (`xtask/pytorch/extract_bench.py`).
+//! on the same images, threads, batch and size (`crates/curio-cli/harness/extract_bench.py`, built into the binary).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -15,7 +15,8 @@ const SIZE: usize = 128;
 const BATCH: usize = 32;
 const FORWARD_IMAGES: usize = 320;
 const REPEATS: usize = 3;
-const SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/pytorch/extract_bench.py");
+/// The PyTorch harness, written next to the PyTorch install before each use.
+const SCRIPT: &str = include_str!("../../harness/extract_bench.py");
 /// What the harness imports; `torch` brings its CUDA wheels (the only Linux ones on PyPI).
 const PACKAGES: [&str; 5] = ["torch", "torchvision", "numpy", "pillow", "safetensors"];
 
@@ -77,14 +78,20 @@ fn write_f32(path: &Path, values: &[f32]) -> Result<()> {
 
 /// The harness's JSON lines, merged into one object.
 fn run_harness(env: &Path, args: &[(&str, String)]) -> Result<serde_json::Map<String, Value>> {
+    let script = env.with_file_name("extract_bench.py");
+    std::fs::write(&script, SCRIPT).with_context(|| script.display().to_string())?;
     let mut cmd = Command::new(python());
-    cmd.arg(SCRIPT).env("PYTHONPATH", env);
+    cmd.arg(&script).env("PYTHONPATH", env);
     for (k, v) in args {
         cmd.arg(format!("--{k}")).arg(v);
     }
     let out = cmd.output().context("cannot run the PyTorch harness")?;
     if !out.status.success() {
-        bail!("{SCRIPT} failed:\n{}", last_lines(&out.stderr, 20));
+        bail!(
+            "{} failed:\n{}",
+            script.display(),
+            last_lines(&out.stderr, 20)
+        );
     }
     let mut merged = serde_json::Map::new();
     for line in String::from_utf8_lossy(&out.stdout).lines() {

@@ -1,4 +1,4 @@
-//! `cargo xtask bench learner|extract|protocol`: figures printed, targets stated beside them.
+//! `curio bench` (and `cargo xtask bench`) learner|extract|protocol`: figures printed, targets stated beside them.
 
 mod extract;
 
@@ -117,7 +117,7 @@ fn head_bench() -> Result<()> {
     Ok(())
 }
 
-fn protocol_bench(step: &str) -> Result<()> {
+fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()> {
     // CORe50's size: 400 training instances of 300 frames, 45,000 test vectors, 512-d, 10 classes.
     let (dim, per, classes) = (512usize, 300usize, 10usize);
     let mut rng = seeded_rng(7, 0);
@@ -161,7 +161,6 @@ fn protocol_bench(step: &str) -> Result<()> {
         max_clusters: None,
         rehearsal_budget: None,
     };
-    let registry = crate::registry();
     let strategies = [
         Component::kind("curiosity"),
         Component::kind("softmax"),
@@ -195,7 +194,7 @@ fn protocol_bench(step: &str) -> Result<()> {
     };
     let out = std::env::temp_dir().join(format!("curio-bench-protocol-{}", std::process::id()));
     let t = Instant::now();
-    curio_eval::evaluate(&cfg, &prep, &out, &registry, &Default::default())?;
+    curio_eval::evaluate(&cfg, &prep, &out, registry, &Default::default())?;
     println!(
         "full protocol, 3 strategies x 5 seeds x 50 increments: {:.1} s (target < 60 s)",
         t.elapsed().as_secs_f64()
@@ -279,11 +278,12 @@ pub fn run(
     root: &Path,
     head_step: &str,
     against_pytorch: bool,
+    registry: &curio_registry::Registry,
 ) -> Result<()> {
     match what {
         "learner" => learner_bench(),
         "extract" => extract::run(cache, root, against_pytorch),
-        "protocol" => protocol_bench(head_step),
+        "protocol" => protocol_bench(head_step, registry),
         other => bail!("unknown benchmark `{other}`; expected learner, extract or protocol"),
     }
 }
