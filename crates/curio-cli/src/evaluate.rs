@@ -40,6 +40,7 @@ impl FeatureArgs {
             progress: true,
             skip_unreadable: self.skip_unreadable,
             features: self.features.clone(),
+            stop: Some(stop_flag()),
         }
     }
 }

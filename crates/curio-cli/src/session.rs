@@ -14,8 +14,8 @@ use curio_registry::{LearnerState, Registry};
 pub const POOL_STREAM: u64 = 100_000;
 /// See [`POOL_STREAM`].
 pub const ASK_STREAM: u64 = 200_000;
-/// See [`POOL_STREAM`].
-pub const LEARN_STREAM: u64 = 300_000;
+/// See [`POOL_STREAM`]; shared with the Python `Learner`.
+pub use curio_registry::LEARN_STREAM;
 
 /// A question: which instance, shown how, and what the learner thinks it is.
 #[derive(Debug, Clone, PartialEq)]

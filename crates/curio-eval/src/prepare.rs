@@ -165,6 +165,8 @@ pub struct PrepareOptions {
     /// Use this feature file (from `curio extract`) instead of the cache, after checking that it
     /// was made for this config: backbone, weights, preprocessing, data set, split, instances.
     pub features: Option<PathBuf>,
+    /// Stop the extraction between chunks once this is set (see `ExtractOptions::stop`).
+    pub stop: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
 }
 
 /// Load the data set, obtain the backbone's weights and the (cached) features.
@@ -214,6 +216,7 @@ pub fn prepare_with(
         batch_size: ex.batch_size,
         progress: opts.progress,
         skip_unreadable: opts.skip_unreadable,
+        stop: opts.stop.clone(),
         ..Default::default()
     };
     let (file, path) = curio_features::cached(&ex.job(), cache, &xo)?;

@@ -55,7 +55,7 @@ pub enum FeatureError {
     /// The extractor failed.
     #[error("feature extraction failed: {0}")]
     Extractor(#[from] curio_core::CurioError),
-    /// Extraction was stopped by the test hook after some chunks.
+    /// Extraction was stopped (a stop flag, or the test hook) after some chunks.
     #[error("extraction stopped after {0} chunks (resume by running again)")]
     Stopped(usize),
 }
@@ -145,6 +145,9 @@ pub struct ExtractOptions {
     pub progress: bool,
     /// Test hook: stop with [`FeatureError::Stopped`] after this many newly computed chunks.
     pub stop_after_chunks: Option<usize>,
+    /// Stop with [`FeatureError::Stopped`] after the chunk under way once this is set (Ctrl-C);
+    /// the chunks written are kept and the next extraction resumes from them.
+    pub stop: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
 }
 
 impl Default for ExtractOptions {
@@ -155,6 +158,7 @@ impl Default for ExtractOptions {
             skip_unreadable: false,
             progress: true,
             stop_after_chunks: None,
+            stop: None,
         }
     }
 }
@@ -351,7 +355,13 @@ pub fn extract(
             bar.inc((kept.len() - good.len()) as u64);
             write_chunk(&chunk_path(c), &Chunk { kept, features }, dim)?;
             computed += 1;
-            if opts.stop_after_chunks.is_some_and(|k| computed >= k) && computed < todo.len() {
+            let stopped = opts
+                .stop
+                .as_ref()
+                .is_some_and(|s| s.load(std::sync::atomic::Ordering::SeqCst));
+            if (stopped || opts.stop_after_chunks.is_some_and(|k| computed >= k))
+                && computed < todo.len()
+            {
                 return Err(FeatureError::Stopped(computed));
             }
         }

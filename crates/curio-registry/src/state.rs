@@ -19,6 +19,10 @@ use crate::{LearnerConfig, Registry, RegistryError};
 pub const STATE_FORMAT: &str = "curio-learner";
 /// The version this build writes and reads.
 pub const STATE_VERSION: u32 = 1;
+/// The RNG stream of the learning draws of a learner kept in a state file: its `N`th answer
+/// (round `N`, from 0) is learned with `seeded_rng(extra.seed, LEARN_STREAM + N)`, by `curio
+/// ask` and by the Python `Learner` alike.
+pub const LEARN_STREAM: u64 = 300_000;
 
 /// Errors reading or writing a state file; each names the file.
 #[derive(Debug, thiserror::Error)]

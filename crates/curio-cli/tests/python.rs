@@ -1,0 +1,88 @@
+//! The Python package, as a Python user installs it: a virtual environment with numpy and
+//! pytest from PyPI, `pip install ./crates/curio-py` (maturin builds the extension into the
+//! workspace's target folder), then the pytest suite `crates/curio-py/tests` on ETH-80, with this
+//! build's `curio` binary for the comparisons with the command line.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+use curio_testkit::system::shared;
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn run(cmd: &mut Command, what: &str) {
+    let out = cmd
+        .output()
+        .unwrap_or_else(|e| panic!("{what}: cannot start: {e}"));
+    assert!(
+        out.status.success(),
+        "{what} failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    println!("{}", String::from_utf8_lossy(&out.stdout));
+}
+
+#[test]
+fn the_python_package_installs_and_passes_its_tests() {
+    let Some(eth) = shared("data/eth80-128") else {
+        return;
+    };
+    let venv = repo().join("target/py-venv");
+    let python = venv.join("bin/python");
+    if !python.is_file() {
+        run(
+            Command::new("python3").args(["-m", "venv"]).arg(&venv),
+            "python3 -m venv",
+        );
+    }
+    run(
+        Command::new(&python).args([
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--disable-pip-version-check",
+            "numpy",
+            "pytest",
+        ]),
+        "pip install numpy pytest",
+    );
+    run(
+        Command::new(&python)
+            .args([
+                "-m",
+                "pip",
+                "install",
+                "--quiet",
+                "--disable-pip-version-check",
+                "--force-reinstall",
+                "--no-deps",
+            ])
+            .arg(repo().join("crates/curio-py"))
+            .env("CARGO_TARGET_DIR", repo().join("target")),
+        "pip install ./crates/curio-py",
+    );
+    // The weights from the tests' cache, in a cache of this test's own.
+    let cache = repo().join("target/curio-py-test-cache");
+    let w = curio_weights::fetch(
+        "mobilenet-v2",
+        &repo().join("target/curio-test-cache"),
+        &Default::default(),
+    )
+    .unwrap();
+    let into = curio_weights::weights_path(&cache, "mobilenet-v2");
+    std::fs::create_dir_all(into.parent().unwrap()).unwrap();
+    std::fs::copy(&w, &into).unwrap();
+    run(
+        Command::new(&python)
+            .args(["-m", "pytest", "-q", "-p", "no:cacheprovider"])
+            .arg(repo().join("crates/curio-py/tests"))
+            .env("CURIO_ETH80", &eth)
+            .env("CURIO_CACHE", &cache)
+            .env("CURIO_BIN", env!("CARGO_BIN_EXE_curio")),
+        "pytest crates/curio-py/tests",
+    );
+}

@@ -1,0 +1,98 @@
+"""Curio: curiosity-driven continual learning of objects (CBCL-PR), from Python."""
+
+import os
+from typing import Any, Dict, List, Mapping, Optional, Protocol, Sequence, Union
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+Config = Union[str, "os.PathLike[str]", Mapping[str, Any]]
+"""A config file path, TOML text, or a dict of the same tables."""
+
+ArrayLike = npt.ArrayLike
+
+class Learner:
+    """A continual learner (CBCL-PR): Agg-Var clusters per class, pseudo-rehearsal from their
+    statistics, a linear head rebuilt at every increment. Its `[learner]` section comes from
+    `config` (the default learner when None); `seed` seeds the learning draws as `curio ask`
+    does."""
+
+    def __init__(self, config: Optional[Config] = None, *, seed: int = 0) -> None: ...
+    def learn(self, x: ArrayLike, label: Union[str, int]) -> None:
+        """Learn one instance: `x` is (views, dim); a new label is a new class. float64,
+        integer and strided arrays are converted to a float32 copy; NaN, infinity or a wrong
+        width raise ValueError."""
+    def predict_proba(self, x: ArrayLike) -> npt.NDArray[np.float32]:
+        """(rows, classes) probabilities, columns in the order of `classes`."""
+    def predict(self, x: ArrayLike) -> npt.NDArray[np.int64]:
+        """For each row, the column of `classes` with the highest probability."""
+    @property
+    def classes(self) -> List[str]:
+        """Class names in column order."""
+    @property
+    def dim(self) -> int:
+        """Feature width (0 before anything is learned)."""
+    @property
+    def increments(self) -> int:
+        """Instances learned so far."""
+    @property
+    def threshold(self) -> Optional[float]:
+        """The clustering threshold D in force."""
+    def memory(self) -> Dict[str, npt.NDArray[Any]]:
+        """`means`, `variances` (clusters, dim) float64; `counts`, `classes` (clusters,) int64."""
+    def save(self, path: Union[str, "os.PathLike[str]"]) -> None:
+        """Write the state file `curio ask --state` reads (atomically)."""
+    @staticmethod
+    def load(path: Union[str, "os.PathLike[str]"]) -> "Learner":
+        """A learner from a state file of `save` or `curio ask`."""
+
+class Strategy:
+    """A registered query strategy (see `strategy`)."""
+
+    @property
+    def name(self) -> str: ...
+    def scores(self, learner: Learner, candidates: Sequence[ArrayLike]) -> Optional[List[float]]:
+        """One score per candidate (higher is asked first), or None: no information."""
+    def select(self, learner: Learner, candidates: Sequence[ArrayLike], k: int, seed: int) -> List[int]:
+        """The positions of the k chosen candidates, best first."""
+
+class PythonStrategy(Protocol):
+    """What `evaluate(strategies=...)` accepts: `scores`, and optionally `select`."""
+
+    def scores(self, learner: Learner, candidates: List[npt.NDArray[np.float32]]) -> Optional[Sequence[float]]: ...
+
+def strategy(kind: str, **params: Any) -> Strategy:
+    """The registered query strategy `kind` with its parameters (ValueError names a bad one)."""
+
+def kinds() -> Dict[str, List[str]]:
+    """Every registered kind, by role."""
+
+def extract(
+    config: Config,
+    root: Optional[Union[str, "os.PathLike[str]"]] = None,
+    *,
+    cache_dir: Optional[Union[str, "os.PathLike[str]"]] = None,
+    skip_unreadable: bool = False,
+    progress: bool = True,
+) -> Dict[str, Any]:
+    """A data set's features through the config's backbone, via `curio eval`'s cache:
+    `features`, `labels`, `instance` (-1: test image), `train`, `test`, `classes`,
+    `instances`, `sources`, `backbone`, `path`."""
+
+def load_features(path: Union[str, "os.PathLike[str]"]) -> Dict[str, Any]:
+    """The arrays of a `curio extract` feature file (the dict of `extract`)."""
+
+def evaluate(
+    config: Config,
+    *,
+    out: Union[str, "os.PathLike[str]"],
+    root: Optional[Union[str, "os.PathLike[str]"]] = None,
+    features: Optional[Union[str, "os.PathLike[str]"]] = None,
+    strategies: Optional[Mapping[str, PythonStrategy]] = None,
+    cache_dir: Optional[Union[str, "os.PathLike[str]"]] = None,
+    skip_unreadable: bool = False,
+    progress: bool = True,
+) -> Dict[str, Any]:
+    """`curio eval` from Python, with Python strategies in the protocol; returns results.json."""

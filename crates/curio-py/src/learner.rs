@@ -1,0 +1,370 @@
+//! `curio.Learner`: a CBCL-PR learner taught from NumPy features, saved in `curio ask`'s state
+//! format; also the read-only view of the evaluation's learner that Python strategies are given.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use curio_core::{seeded_rng, LearnerView};
+use curio_registry::{LearnerConfig, LearnerState, LEARN_STREAM};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods};
+use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use crate::{config_text, matrix, py_err, registry};
+
+/// A learner Python owns.
+struct Owned {
+    learner: curio_learner::Learner,
+    config: LearnerConfig,
+    names: Vec<String>,
+    seed: u64,
+    round: u64,
+    extra: serde_json::Map<String, serde_json::Value>,
+}
+
+/// The evaluation's learner, lent to a Python strategy for one call.
+pub(crate) struct Lent {
+    view: *const (dyn LearnerView + 'static),
+    alive: Arc<AtomicBool>,
+}
+
+// SAFETY: `view` is dereferenced only while `alive` is set, which the lender clears before the
+// borrowed learner can change or be dropped (see `Learner::lend`); what the evaluation lends is
+// a `curio_learner::Learner`, whose components are all Send + Sync.
+unsafe impl Send for Lent {}
+unsafe impl Sync for Lent {}
+
+enum Inner {
+    Owned(Box<Owned>),
+    Lent(Lent),
+}
+
+/// A continual learner (CBCL-PR): Agg-Var clusters per class, pseudo-rehearsal from their
+/// statistics, and a linear head rebuilt at every increment.
+///
+/// `Learner(config=None, *, seed=0)`: `config` is a config file path, TOML text or a dict; its
+/// `[learner]` section is used (or the whole of it, when it is a learner section itself); none
+/// gives the default learner (Agg-Var D = 17.5, Gaussian rehearsal, linear head). `seed` seeds
+/// the learning draws: the n-th call of `learn` uses the stream `curio ask` uses for its n-th
+/// answer, so equal seeds and answers give equal learners.
+#[pyclass(module = "curio")]
+pub struct Learner {
+    inner: Inner,
+}
+
+impl Learner {
+    /// Lend `view` to Python for the duration of `f`; afterwards the Python object refuses use.
+    pub(crate) fn lend<R>(
+        py: Python<'_>,
+        view: &dyn LearnerView,
+        f: impl FnOnce(Bound<'_, Learner>) -> PyResult<R>,
+    ) -> PyResult<R> {
+        let alive = Arc::new(AtomicBool::new(true));
+        // SAFETY: only the lifetime is erased; `alive` is cleared before `view` goes out of use.
+        let view: *const (dyn LearnerView + 'static) = unsafe { std::mem::transmute(view) };
+        let obj = Bound::new(
+            py,
+            Learner {
+                inner: Inner::Lent(Lent {
+                    view,
+                    alive: alive.clone(),
+                }),
+            },
+        )?;
+        let out = f(obj);
+        alive.store(false, Ordering::SeqCst);
+        out
+    }
+
+    /// The learner as strategies see it.
+    pub(crate) fn view(&self) -> PyResult<&dyn LearnerView> {
+        match &self.inner {
+            Inner::Owned(o) => Ok(&o.learner),
+            Inner::Lent(l) if l.alive.load(Ordering::SeqCst) => {
+                // SAFETY: alive (see `lend`).
+                Ok(unsafe { &*l.view })
+            }
+            Inner::Lent(_) => Err(PyRuntimeError::new_err(
+                "this learner was lent to a strategy for one call and is no longer valid",
+            )),
+        }
+    }
+
+    fn owned(&mut self, what: &str) -> PyResult<&mut Owned> {
+        match &mut self.inner {
+            Inner::Owned(o) => Ok(o),
+            Inner::Lent(_) => Err(PyRuntimeError::new_err(format!(
+                "{what}: this is the evaluation's learner, lent to a strategy read-only"
+            ))),
+        }
+    }
+
+    /// Class names in column order of `predict_proba`.
+    fn column_names(&self) -> PyResult<Vec<String>> {
+        let names = match &self.inner {
+            Inner::Owned(o) => Some(&o.names),
+            Inner::Lent(_) => None,
+        };
+        Ok(self
+            .view()?
+            .memory()
+            .classes
+            .iter()
+            .map(|c| {
+                names
+                    .and_then(|n| n.get(c.label).cloned())
+                    .unwrap_or_else(|| c.label.to_string())
+            })
+            .collect())
+    }
+
+    fn rows(&self, x: &Bound<'_, PyAny>) -> PyResult<ndarray::Array2<f32>> {
+        let dim = self.view()?.memory().dim;
+        matrix(x, "x", (dim > 0).then_some(dim))
+    }
+}
+
+/// The `[learner]` section of a config (or the config itself when it is one).
+fn learner_config(config: Option<&Bound<'_, PyAny>>) -> PyResult<LearnerConfig> {
+    let Some(config) = config else {
+        return Ok(LearnerConfig::default());
+    };
+    let (text, origin) = config_text(config)?;
+    let mut table: toml::Table = toml::from_str(&text)
+        .map_err(|e| PyValueError::new_err(format!("{}: {e}", origin.display())))?;
+    let section = match table.remove("learner") {
+        Some(toml::Value::Table(t)) => t,
+        Some(_) => {
+            return Err(PyValueError::new_err(format!(
+                "{}: `learner` must be a table",
+                origin.display()
+            )))
+        }
+        None => table,
+    };
+    toml::Value::Table(section)
+        .try_into()
+        .map_err(|e: toml::de::Error| {
+            PyValueError::new_err(format!("{}: [learner]: {}", origin.display(), e.message()))
+        })
+}
+
+#[pymethods]
+impl Learner {
+    #[new]
+    #[pyo3(signature = (config=None, *, seed=0))]
+    fn new(config: Option<&Bound<'_, PyAny>>, seed: u64) -> PyResult<Self> {
+        let config = learner_config(config)?;
+        let learner = registry()
+            .learner(&config)
+            .map_err(|e| PyValueError::new_err(format!("[learner]: {e}")))?;
+        Ok(Self {
+            inner: Inner::Owned(Box::new(Owned {
+                learner,
+                config,
+                names: Vec::new(),
+                seed,
+                round: 0,
+                extra: Default::default(),
+            })),
+        })
+    }
+
+    /// learn(x, label): learn one instance, `x` a (views, dim) float32 array of its images'
+    /// features, `label` a class name (str) or an int (the class named by its decimal digits).
+    /// A new name is a new class. float64, integer and strided arrays are converted to a float32
+    /// copy; NaN, infinity or a width other than the learner's raise ValueError. The GIL is
+    /// released while learning.
+    fn learn(
+        &mut self,
+        py: Python<'_>,
+        x: &Bound<'_, PyAny>,
+        label: &Bound<'_, PyAny>,
+    ) -> PyResult<()> {
+        let rows = self.rows(x)?;
+        let name: String = if let Ok(s) = label.extract::<String>() {
+            s
+        } else if let Ok(i) = label.extract::<i64>() {
+            i.to_string()
+        } else {
+            return Err(PyTypeError::new_err(format!(
+                "label: expected a class name (str) or an int, got {}",
+                label.get_type().name()?
+            )));
+        };
+        let o = self.owned("learn")?;
+        let (index, new) = match o.names.iter().position(|n| *n == name) {
+            Some(i) => (i, false),
+            None => (o.names.len(), true),
+        };
+        let mut rng = seeded_rng(o.seed, LEARN_STREAM + o.round);
+        let learner = &mut o.learner;
+        py.allow_threads(|| learner.learn(rows.view(), index, &mut rng))
+            .map_err(py_err)?;
+        if new {
+            o.names.push(name);
+        }
+        o.round += 1;
+        Ok(())
+    }
+
+    /// predict_proba(x) -> (rows, classes) float32 array: the head's class probabilities, columns
+    /// in the order of `classes`.
+    fn predict_proba<'py>(
+        &self,
+        py: Python<'py>,
+        x: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let rows = self.rows(x)?;
+        let view = self.view()?;
+        if view.memory().classes.is_empty() {
+            return Err(PyValueError::new_err(
+                "predict_proba: nothing has been learned yet",
+            ));
+        }
+        let p = match &self.inner {
+            Inner::Owned(o) => {
+                let l = &o.learner;
+                py.allow_threads(|| l.predict_proba(rows.view()))
+            }
+            Inner::Lent(_) => view.predict_proba(rows.view()),
+        }
+        .map_err(py_err)?;
+        Ok(p.into_pyarray(py))
+    }
+
+    /// predict(x) -> (rows,) int64 array: for each row the column of `classes` with the highest
+    /// probability (`[learner.classes[i] for i in learner.predict(x)]` gives the names).
+    fn predict<'py>(
+        &self,
+        py: Python<'py>,
+        x: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyArray1<i64>>> {
+        let p = self.predict_proba(py, x)?;
+        let p = p.readonly();
+        let p = p.as_array();
+        let best: Vec<i64> = p
+            .rows()
+            .into_iter()
+            .map(|r| {
+                let mut b = 0;
+                for (i, v) in r.iter().enumerate() {
+                    if *v > r[b] {
+                        b = i;
+                    }
+                }
+                b as i64
+            })
+            .collect();
+        Ok(best.into_pyarray(py))
+    }
+
+    /// The class names, in column order of `predict_proba` (the evaluation's learner, lent to
+    /// a strategy, has numbered classes: "0", "1", …).
+    #[getter]
+    fn classes(&self) -> PyResult<Vec<String>> {
+        self.column_names()
+    }
+
+    /// The feature width (0 before anything is learned).
+    #[getter]
+    fn dim(&self) -> PyResult<usize> {
+        Ok(self.view()?.memory().dim)
+    }
+
+    /// Instances learned so far.
+    #[getter]
+    fn increments(&self) -> PyResult<usize> {
+        match &self.inner {
+            Inner::Owned(o) => Ok(o.learner.increments()),
+            Inner::Lent(_) => Err(PyRuntimeError::new_err(
+                "increments: not known for a lent learner",
+            )),
+        }
+    }
+
+    /// The clustering threshold D in force, if any.
+    #[getter]
+    fn threshold(&self) -> PyResult<Option<f64>> {
+        Ok(self.view()?.threshold())
+    }
+
+    /// memory() -> dict of NumPy arrays, one row per cluster: `means` (clusters, dim) float64,
+    /// `variances` (clusters, dim) float64 (unbiased; 0 for one-point clusters), `counts`
+    /// (clusters,) int64 and `classes` (clusters,) int64, the column (index into `classes`) of
+    /// each cluster's class.
+    fn memory<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let mem = self.view()?.memory();
+        let dim = mem.dim;
+        let (mut means, mut vars, mut counts, mut classes) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for (ci, c) in mem.classes.iter().enumerate() {
+            for k in &c.clusters {
+                means.extend_from_slice(&k.mean);
+                vars.extend(k.variance().unwrap_or_else(|| vec![0.0; dim]));
+                counts.push(k.count as i64);
+                classes.push(ci as i64);
+            }
+        }
+        let n = counts.len();
+        let shape = |v: Vec<f64>| {
+            ndarray::Array2::from_shape_vec((n, dim), v)
+                .map_err(|e| PyRuntimeError::new_err(e.to_string()))
+        };
+        let d = PyDict::new(py);
+        d.set_item("means", shape(means)?.into_pyarray(py))?;
+        d.set_item("variances", shape(vars)?.into_pyarray(py))?;
+        d.set_item("counts", counts.into_pyarray(py))?;
+        d.set_item("classes", classes.into_pyarray(py))?;
+        Ok(d)
+    }
+
+    /// save(path): write the learner atomically as a state file, the format of `curio ask
+    /// --state` (which can continue from it, and vice versa).
+    fn save(&mut self, path: PathBuf) -> PyResult<()> {
+        let o = self.owned("save")?;
+        let mut state = LearnerState::capture(&o.learner, &o.config, o.names.clone());
+        state.extra = o.extra.clone();
+        state.extra.insert("seed".into(), o.seed.into());
+        state.extra.insert("round".into(), o.round.into());
+        state.extra.insert(
+            "config_learner".into(),
+            serde_json::to_value(&o.config).map_err(|e| PyRuntimeError::new_err(e.to_string()))?,
+        );
+        state.save(&path).map_err(py_err)
+    }
+
+    /// Learner.load(path) -> Learner: a learner from a state file written by `save` or by
+    /// `curio ask`; it predicts exactly as the saved one did.
+    #[staticmethod]
+    fn load(path: PathBuf) -> PyResult<Self> {
+        crate::exists_or_not_found(&path, "state file")?;
+        let state = LearnerState::load(&path).map_err(py_err)?;
+        let learner = state.restore(&registry(), &path).map_err(py_err)?;
+        let get = |k: &str| state.extra.get(k).and_then(|v| v.as_u64());
+        Ok(Self {
+            inner: Inner::Owned(Box::new(Owned {
+                seed: get("seed").unwrap_or(0),
+                round: get("round").unwrap_or(state.increments as u64),
+                names: state.class_names.clone(),
+                config: state.learner.clone(),
+                extra: state.extra.clone(),
+                learner,
+            })),
+        })
+    }
+
+    fn __repr__(&self) -> String {
+        match &self.inner {
+            Inner::Owned(o) => format!(
+                "Learner({}, {} classes, {} increments)",
+                o.learner.describe(),
+                o.names.len(),
+                o.learner.increments()
+            ),
+            Inner::Lent(_) => "Learner(lent by the evaluation)".into(),
+        }
+    }
+}

@@ -1,0 +1,248 @@
+//! `curio.extract`, `curio.load_features` and `curio.evaluate`: the CLI's feature cache and
+//! evaluation, with Python strategies inside the protocol. Long work runs on a worker thread
+//! with the GIL released; the calling thread checks for Ctrl-C and, on KeyboardInterrupt, lets
+//! the runs under way finish (as `curio eval` does) before raising it.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use curio_eval::{EvalConfig, EvalError, StrategyConfig};
+use curio_registry::Component;
+use numpy::IntoPyArray;
+use pyo3::exceptions::{PyRuntimeError, PyTypeError};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use crate::strategy::PyStrategy;
+use crate::{config_text, path_of, py_err, registry};
+
+/// Run `work` on a thread with the GIL released, setting `stop` on Ctrl-C; returns its result
+/// and the KeyboardInterrupt, if there was one.
+fn interruptible<T: Send>(
+    py: Python<'_>,
+    stop: &Arc<AtomicBool>,
+    work: impl FnOnce() -> T + Send,
+) -> (T, Option<PyErr>) {
+    py.allow_threads(|| {
+        std::thread::scope(|s| {
+            let h = s.spawn(work);
+            let mut interrupt = None;
+            while !h.is_finished() {
+                std::thread::sleep(Duration::from_millis(50));
+                if interrupt.is_none() {
+                    if let Err(e) = Python::with_gil(|py| py.check_signals()) {
+                        stop.store(true, Ordering::SeqCst);
+                        eprintln!("\nstopping: finishing the work under way");
+                        interrupt = Some(e);
+                    }
+                }
+            }
+            let out = h.join().unwrap_or_else(|p| std::panic::resume_unwind(p));
+            (out, interrupt)
+        })
+    })
+}
+
+fn parse_config(
+    config: &Bound<'_, PyAny>,
+    root: Option<&Bound<'_, PyAny>>,
+) -> PyResult<EvalConfig> {
+    let (text, origin) = config_text(config)?;
+    let mut cfg = EvalConfig::parse(&text, &origin).map_err(py_err)?;
+    if let Some(r) = root {
+        cfg.dataset.set_root(path_of(r)?);
+    }
+    Ok(cfg)
+}
+
+fn cache(cache_dir: Option<PathBuf>) -> PathBuf {
+    curio_weights::cache_dir(cache_dir.as_deref())
+}
+
+/// The arrays of a feature file, as a dict.
+fn feature_dict<'py>(
+    py: Python<'py>,
+    f: curio_features::FeatureFile,
+    path: &Path,
+) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    let train: Vec<bool> = f.instance.iter().map(|&i| i >= 0).collect();
+    let test: Vec<bool> = train.iter().map(|t| !t).collect();
+    d.set_item("features", f.features.into_pyarray(py))?;
+    d.set_item(
+        "labels",
+        f.labels
+            .iter()
+            .map(|&l| l as i64)
+            .collect::<Vec<_>>()
+            .into_pyarray(py),
+    )?;
+    d.set_item("instance", f.instance.into_pyarray(py))?;
+    d.set_item("train", train.into_pyarray(py))?;
+    d.set_item("test", test.into_pyarray(py))?;
+    d.set_item("classes", f.meta.classes.clone())?;
+    d.set_item("instances", f.meta.instances.clone())?;
+    d.set_item("sources", f.meta.sources.clone())?;
+    d.set_item("backbone", f.meta.backbone.clone())?;
+    d.set_item("path", path.to_path_buf())?;
+    Ok(d)
+}
+
+/// load_features(path) -> dict: a feature file written by `curio extract` (or the cache):
+/// `features` (rows, dim) float32, `labels` (rows,) int64 (index into `classes`), `instance`
+/// (rows,) int64 (the training instance of each row, -1 for a test image), boolean masks
+/// `train` and `test`, and the names `classes`, `instances`, `sources`.
+#[pyfunction]
+pub fn load_features<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyDict>> {
+    crate::exists_or_not_found(&path, "feature file")?;
+    let f = py
+        .allow_threads(|| curio_features::load(&path))
+        .map_err(py_err)?;
+    feature_dict(py, f, &path)
+}
+
+/// extract(config, root=None, *, cache_dir=None, skip_unreadable=False, progress=True) -> dict:
+/// the features of a config's data set through its backbone, from (or into) the same cache
+/// as `curio eval`; the dict of `load_features`. Ctrl-C stops after the chunk under way (the
+/// written chunks are kept: the next call resumes).
+#[pyfunction]
+#[pyo3(signature = (config, root=None, *, cache_dir=None, skip_unreadable=false, progress=true))]
+pub fn extract<'py>(
+    py: Python<'py>,
+    config: &Bound<'py, PyAny>,
+    root: Option<&Bound<'py, PyAny>>,
+    cache_dir: Option<PathBuf>,
+    skip_unreadable: bool,
+    progress: bool,
+) -> PyResult<Bound<'py, PyDict>> {
+    let cfg = parse_config(config, root)?;
+    let (cache, registry) = (cache(cache_dir), registry());
+    let stop = Arc::new(AtomicBool::new(false));
+    let opts = curio_eval::PrepareOptions {
+        progress,
+        skip_unreadable,
+        features: None,
+        stop: Some(stop.clone()),
+    };
+    let (prep, interrupt) = interruptible(py, &stop, || {
+        curio_eval::prepare_with(&cfg, &cache, &registry, &opts)
+    });
+    if let Some(e) = interrupt {
+        return Err(e);
+    }
+    let prep = prep.map_err(py_err)?;
+    let Some((path, _)) = prep.features else {
+        return Err(PyRuntimeError::new_err(
+            "the data set's features have no file",
+        ));
+    };
+    load_features(py, path)
+}
+
+/// evaluate(config, *, out, root=None, features=None, strategies=None, cache_dir=None,
+/// skip_unreadable=False, progress=True) -> dict: the evaluation `curio eval` runs (the same run
+/// files, results.json, report.md and figures in `out`, resumed from finished runs), returning
+/// results.json as a dict.
+///
+/// `strategies` maps names to Python objects with a `scores(learner, candidates)` method (and
+/// optionally `select(learner, candidates, k, seed)`); they run after the config's strategies,
+/// inside the protocol, see only the learner (read-only) and the candidates' features, and are
+/// reported and compared seed by seed like any other. An exception in one stops the evaluation
+/// and is raised with its traceback; finished runs stay on disk. Python strategies' code is not
+/// part of a run's fingerprint: after changing one, use a fresh `out`.
+#[pyfunction]
+#[pyo3(signature = (config, *, out, root=None, features=None, strategies=None, cache_dir=None, skip_unreadable=false, progress=true))]
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate<'py>(
+    py: Python<'py>,
+    config: &Bound<'py, PyAny>,
+    out: PathBuf,
+    root: Option<&Bound<'py, PyAny>>,
+    features: Option<PathBuf>,
+    strategies: Option<&Bound<'py, PyDict>>,
+    cache_dir: Option<PathBuf>,
+    skip_unreadable: bool,
+    progress: bool,
+) -> PyResult<PyObject> {
+    let mut cfg = parse_config(config, root)?;
+    let mut registry = registry();
+    let mut python = Vec::new();
+    if let Some(s) = strategies {
+        for (name, obj) in s.iter() {
+            let name: String = name.extract().map_err(|_| {
+                PyTypeError::new_err("strategies: keys must be strings (the names)")
+            })?;
+            let strat = PyStrategy::new(&name, &obj)?;
+            let kind = format!("python:{name}");
+            let shared = strat.clone();
+            registry.register_query(
+                &kind,
+                Box::new(move |_c: &Component| {
+                    Ok(Box::new(shared.clone()) as Box<dyn curio_core::QueryStrategy>)
+                }),
+            );
+            cfg.strategies.push(StrategyConfig {
+                name: Some(name),
+                component: Component::kind(&kind),
+            });
+            python.push(strat);
+        }
+    }
+    let names: Vec<String> = cfg.strategies.iter().map(|s| s.display()).collect();
+    if let Some(dup) = names
+        .iter()
+        .enumerate()
+        .find(|(i, n)| names[..*i].contains(n))
+    {
+        return Err(pyo3::exceptions::PyValueError::new_err(format!(
+            "strategies: the name {:?} is used twice",
+            dup.1
+        )));
+    }
+    if let Some(f) = &features {
+        crate::exists_or_not_found(f, "feature file")?;
+    }
+    cfg.check_components(&registry).map_err(py_err)?;
+    let cache = cache(cache_dir);
+    let stop = Arc::new(AtomicBool::new(false));
+    let prepare = curio_eval::PrepareOptions {
+        progress,
+        skip_unreadable,
+        features,
+        stop: Some(stop.clone()),
+    };
+    let (outcome, interrupt) =
+        interruptible(py, &stop, || -> Result<curio_eval::Results, EvalError> {
+            let prep = curio_eval::prepare_with(&cfg, &cache, &registry, &prepare)?;
+            if stop.load(Ordering::SeqCst) {
+                return Err(EvalError::Interrupted {
+                    finished: 0,
+                    total: 0,
+                });
+            }
+            let opts = curio_eval::EvalOptions {
+                verbose: progress,
+                stop: Some(stop.clone()),
+                ..Default::default()
+            };
+            curio_eval::evaluate(&cfg, &prep, &out, &registry, &opts)
+        });
+    for s in &python {
+        if let Some(e) = s.0.failure.lock().unwrap_or_else(|p| p.into_inner()).take() {
+            return Err(e);
+        }
+    }
+    if let Some(e) = interrupt {
+        if let Err(err) = &outcome {
+            eprintln!("{err}");
+        }
+        return Err(e);
+    }
+    outcome.map_err(py_err)?;
+    let text = std::fs::read_to_string(out.join("results.json")).map_err(|e| {
+        PyRuntimeError::new_err(format!("{}: {e}", out.join("results.json").display()))
+    })?;
+    Ok(py.import("json")?.call_method1("loads", (text,))?.unbind())
+}

@@ -1,0 +1,279 @@
+//! `curio.strategy(...)`: any registered query strategy from Python; and [`PyStrategy`], a
+//! Python object with a `scores` method (and optionally `select`) run as a query strategy.
+
+use std::sync::{Arc, Mutex};
+
+use curio_core::{
+    random_selection, top_k, Candidate, CurioError, LearnerView, QueryStrategy, Selection,
+};
+use curio_registry::Component;
+use numpy::{IntoPyArray, PyArray2};
+use pyo3::exceptions::{PyTypeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList};
+use rand::RngCore;
+
+use crate::learner::Learner;
+use crate::{config_text, matrix, py_err, registry};
+
+/// The candidates as owned float32 matrices (all of one width).
+fn candidate_rows(
+    candidates: &Bound<'_, PyAny>,
+    dim: usize,
+) -> PyResult<Vec<ndarray::Array2<f32>>> {
+    let list = candidates
+        .downcast::<PyList>()
+        .map_err(|_| PyTypeError::new_err("candidates: expected a list of (views, dim) arrays"))?;
+    list.iter()
+        .enumerate()
+        .map(|(i, c)| matrix(&c, &format!("candidates[{i}]"), (dim > 0).then_some(dim)))
+        .collect()
+}
+
+/// A query strategy: `curio.strategy(kind, **params)` builds any registered kind, e.g.
+/// `curio.strategy("margin")`, `curio.strategy("curiosity", probability="distance")`,
+/// `curio.strategy("hybrid", inner={"kind": "margin"})`.
+#[pyclass(module = "curio", frozen)]
+pub struct Strategy {
+    inner: Box<dyn QueryStrategy>,
+}
+
+/// strategy(kind, **params) -> Strategy: the registered query strategy `kind` with its
+/// parameters; an unknown kind or parameter raises ValueError naming it.
+#[pyfunction]
+#[pyo3(signature = (kind, **params))]
+pub fn strategy(kind: &str, params: Option<&Bound<'_, PyDict>>) -> PyResult<Strategy> {
+    let mut c = Component::kind(kind);
+    if let Some(p) = params {
+        let (text, _) = config_text(p.as_any())?;
+        c.params = toml::from_str(&text).map_err(|e| PyValueError::new_err(e.to_string()))?;
+    }
+    let inner = registry().query(&c).map_err(py_err)?;
+    Ok(Strategy { inner })
+}
+
+/// kinds() -> dict: every registered kind, by role.
+#[pyfunction]
+pub fn kinds() -> std::collections::BTreeMap<String, Vec<String>> {
+    registry()
+        .kinds()
+        .into_iter()
+        .map(|(r, k)| (r.to_string(), k))
+        .collect()
+}
+
+#[pymethods]
+impl Strategy {
+    /// The strategy's name, e.g. `margin`.
+    #[getter]
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+
+    /// scores(learner, candidates) -> list of floats (higher is asked first), or None when the
+    /// learner carries no information for this strategy. `candidates` is a list of float32
+    /// arrays of shape (views, dim).
+    fn scores(
+        &self,
+        py: Python<'_>,
+        learner: PyRef<'_, Learner>,
+        candidates: &Bound<'_, PyAny>,
+    ) -> PyResult<Option<Vec<f64>>> {
+        let view = learner.view()?;
+        let rows = candidate_rows(candidates, view.memory().dim)?;
+        let cands: Vec<Candidate<'_>> = rows
+            .iter()
+            .enumerate()
+            .map(|(i, r)| Candidate::new(i, r.view()))
+            .collect();
+        let _ = py; // strategies score a few candidates: the GIL is kept
+        self.inner.scores(view, &cands).map_err(py_err)
+    }
+
+    /// select(learner, candidates, k, seed) -> list of the chosen candidates' positions, best
+    /// first (at random, seeded, when the strategy has no information).
+    fn select(
+        &self,
+        py: Python<'_>,
+        learner: PyRef<'_, Learner>,
+        candidates: &Bound<'_, PyAny>,
+        k: usize,
+        seed: u64,
+    ) -> PyResult<Vec<usize>> {
+        let view = learner.view()?;
+        let rows = candidate_rows(candidates, view.memory().dim)?;
+        let cands: Vec<Candidate<'_>> = rows
+            .iter()
+            .enumerate()
+            .map(|(i, r)| Candidate::new(i, r.view()))
+            .collect();
+        let _ = py;
+        let mut rng = curio_core::seeded_rng(seed, 3);
+        let sel = self
+            .inner
+            .select(view, &cands, k, &mut rng)
+            .map_err(py_err)?;
+        Ok(sel.chosen)
+    }
+
+    fn __repr__(&self) -> String {
+        format!("Strategy({})", self.inner.name())
+    }
+}
+
+/// What a Python strategy shares with the evaluation that runs it.
+pub(crate) struct PyStrategyInner {
+    name: String,
+    obj: Py<PyAny>,
+    has_select: bool,
+    /// The first exception a call raised, re-raised (with its traceback) when the evaluation
+    /// stops.
+    pub(crate) failure: Mutex<Option<PyErr>>,
+}
+
+/// A Python object with `scores(learner, candidates)` (and optionally `select(learner,
+/// candidates, k, seed)`) as a query strategy. It is shown what a label-free built-in strategy
+/// is shown: the learner (read-only) and the candidates' features, no labels and no ids.
+#[derive(Clone)]
+pub(crate) struct PyStrategy(pub(crate) Arc<PyStrategyInner>);
+
+impl std::fmt::Debug for PyStrategy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "PyStrategy({})", self.0.name)
+    }
+}
+
+impl PyStrategy {
+    pub(crate) fn new(name: &str, obj: &Bound<'_, PyAny>) -> PyResult<Self> {
+        let callable = |m: &str| obj.getattr(m).map(|a| a.is_callable()).unwrap_or(false);
+        if !callable("scores") {
+            return Err(PyTypeError::new_err(format!(
+                "strategies[{name:?}]: expected an object with a scores(learner, candidates) method"
+            )));
+        }
+        Ok(Self(Arc::new(PyStrategyInner {
+            name: name.to_string(),
+            has_select: callable("select"),
+            obj: obj.clone().unbind(),
+            failure: Mutex::new(None),
+        })))
+    }
+
+    /// Call `method` with the lent learner and the candidates (copied into NumPy arrays).
+    fn call<R>(
+        &self,
+        learner: &dyn LearnerView,
+        candidates: &[Candidate<'_>],
+        method: &str,
+        extra: impl FnOnce(Python<'_>) -> Vec<PyObject>,
+        read: impl FnOnce(&Bound<'_, PyAny>) -> PyResult<R>,
+    ) -> curio_core::Result<R> {
+        Python::with_gil(|py| {
+            let arrays: Vec<Bound<'_, PyArray2<f32>>> = candidates
+                .iter()
+                .map(|c| c.features.to_owned().into_pyarray(py))
+                .collect();
+            let list = PyList::new(py, arrays)?;
+            let rest = extra(py);
+            Learner::lend(py, learner, |l| {
+                let mut args: Vec<PyObject> = vec![l.into_any().unbind(), list.into_any().unbind()];
+                args.extend(rest);
+                let args = pyo3::types::PyTuple::new(py, args)?;
+                let out = self.0.obj.bind(py).call_method1(method, args)?;
+                read(&out)
+            })
+        })
+        .map_err(|e: PyErr| {
+            let text = e.to_string();
+            let mut slot = self.0.failure.lock().unwrap_or_else(|p| p.into_inner());
+            slot.get_or_insert(e);
+            CurioError::Other(format!("Python strategy `{}`: {text}", self.0.name))
+        })
+    }
+}
+
+impl QueryStrategy for PyStrategy {
+    fn name(&self) -> &str {
+        &self.0.name
+    }
+
+    fn scores(
+        &self,
+        learner: &dyn LearnerView,
+        candidates: &[Candidate<'_>],
+    ) -> curio_core::Result<Option<Vec<f64>>> {
+        let n = candidates.len();
+        let name = self.0.name.clone();
+        self.call(
+            learner,
+            candidates,
+            "scores",
+            |_| Vec::new(),
+            |out| {
+                if out.is_none() {
+                    return Ok(None);
+                }
+                let scores: Vec<f64> = out.extract().map_err(|_| {
+                    PyTypeError::new_err(format!(
+                        "{name}.scores returned {}, expected a list of floats or None",
+                        out.get_type()
+                            .name()
+                            .map(|s| s.to_string())
+                            .unwrap_or_default()
+                    ))
+                })?;
+                if scores.len() != n {
+                    return Err(PyValueError::new_err(format!(
+                        "{name}.scores returned {} scores for {n} candidates",
+                        scores.len()
+                    )));
+                }
+                Ok(Some(scores))
+            },
+        )
+    }
+
+    fn select(
+        &self,
+        learner: &dyn LearnerView,
+        candidates: &[Candidate<'_>],
+        k: usize,
+        rng: &mut dyn RngCore,
+    ) -> curio_core::Result<Selection> {
+        let k = k.min(candidates.len());
+        if !self.0.has_select {
+            return Ok(match self.scores(learner, candidates)? {
+                Some(scores) => Selection {
+                    chosen: top_k(&scores, k),
+                    scores: Some(scores),
+                    ..Default::default()
+                },
+                None => random_selection(candidates.len(), k, rng),
+            });
+        }
+        let seed = rng.next_u64();
+        let (n, name) = (candidates.len(), self.0.name.clone());
+        let chosen = self.call(
+            learner,
+            candidates,
+            "select",
+            |py| vec![k.into_pyobject(py).unwrap().into_any().unbind(), seed.into_pyobject(py).unwrap().into_any().unbind()],
+            |out| {
+                let chosen: Vec<usize> = out.extract().map_err(|_| {
+                    PyTypeError::new_err(format!("{name}.select must return a list of candidate positions"))
+                })?;
+                let mut seen = std::collections::BTreeSet::new();
+                if chosen.len() != k || chosen.iter().any(|&i| i >= n || !seen.insert(i)) {
+                    return Err(PyValueError::new_err(format!(
+                        "{name}.select returned {chosen:?}: expected {k} distinct positions below {n}"
+                    )));
+                }
+                Ok(chosen)
+            },
+        )?;
+        Ok(Selection {
+            chosen,
+            ..Default::default()
+        })
+    }
+}

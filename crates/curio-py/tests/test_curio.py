@@ -1,0 +1,209 @@
+"""The Python package on real data (ETH-80, MobileNetV2 features at 64 x 64), run by
+crates/curio-cli/tests/python.rs, which sets CURIO_ETH80 (the data), CURIO_CACHE (a cache with
+the weights) and CURIO_BIN (the `curio` binary)."""
+
+import json
+import os
+import subprocess
+
+import numpy as np
+import pytest
+
+import curio
+
+ETH80 = os.environ["CURIO_ETH80"]
+CACHE = os.environ["CURIO_CACHE"]
+CURIO = os.environ["CURIO_BIN"]
+
+CONFIG = f"""
+name = "python-test"
+[dataset]
+kind = "eth80"
+root = "{ETH80}"
+split = {{ test_every = 4, instances_per_object = 3 }}
+[backbone]
+kind = "mobilenet-v2"
+input_size = 64
+resize_shorter = 64
+[learner]
+clusterer = {{ kind = "agg-var", threshold = 10.0 }}
+rehearsal = {{ kind = "gaussian" }}
+classifier = {{ kind = "linear" }}
+[protocol]
+candidates = 5
+ask = 1
+increments = 8
+seeds = [0, 1]
+[[strategies]]
+kind = "margin"
+"""
+
+
+class PythonMargin:
+    """Margin, asked through the public API."""
+
+    def __init__(self):
+        self.margin = curio.strategy("margin")
+
+    def scores(self, learner, candidates):
+        return self.margin.scores(learner, candidates)
+
+
+def records(results, strategy):
+    return [
+        (r["seed"], r["increments"])
+        for r in results["runs"]
+        if r["strategy"] == strategy
+    ]
+
+
+def test_a_python_margin_equals_the_builtin_and_evaluate_equals_curio_eval(tmp_path):
+    config = tmp_path / "eval.toml"
+    config.write_text(CONFIG)
+    res = curio.evaluate(
+        str(config),
+        out=tmp_path / "py",
+        cache_dir=CACHE,
+        strategies={"py-margin": PythonMargin()},
+        progress=False,
+    )
+    built_in, ours = records(res, "margin"), records(res, "py-margin")
+    assert len(built_in) == 2
+    assert built_in == ours  # every increment of every run, bit for bit
+    assert "py-margin" in (tmp_path / "py" / "report.md").read_text()
+    subprocess.run(
+        [CURIO, "--cache-dir", CACHE, "eval", "--config", str(config), "--out", str(tmp_path / "cli")],
+        check=True,
+        capture_output=True,
+    )
+    cli = json.loads((tmp_path / "cli" / "results.json").read_text())
+    assert records(cli, "margin") == built_in
+    assert [s["aia_mean"] for s in cli["summaries"]] == [s["aia_mean"] for s in res["summaries"][:1]]
+
+
+def test_features_from_extract_and_from_a_curio_extract_file_agree(tmp_path):
+    config = tmp_path / "eval.toml"
+    config.write_text(CONFIG)
+    f = curio.extract(str(config), cache_dir=CACHE, progress=False)
+    assert f["features"].dtype == np.float32 and f["features"].shape[0] == len(f["labels"])
+    assert f["train"].sum() > 0 and f["test"].sum() > 0
+    out = tmp_path / "eth80.safetensors"
+    subprocess.run(
+        [CURIO, "--cache-dir", CACHE, "extract", "--config", str(config), "--out", str(out)],
+        check=True,
+        capture_output=True,
+    )
+    g = curio.load_features(out)
+    assert np.array_equal(f["features"], g["features"])
+    assert np.array_equal(f["instance"], g["instance"]) and f["classes"] == g["classes"]
+
+
+def test_a_learner_taught_from_python_predicts_as_one_loaded_from_curio_ask(tmp_path):
+    config = tmp_path / "ask.toml"
+    config.write_text(CONFIG)
+    answers = ["cup", "horse", "cup", "pear"]
+    (tmp_path / "answers.txt").write_text("\n".join(answers) + "\n")
+    state = tmp_path / "state.json"
+    subprocess.run(
+        [CURIO, "--cache-dir", CACHE, "ask", "--config", str(config), "--state", str(state),
+         "--answers", str(tmp_path / "answers.txt"), "--rounds", "4"],
+        check=True,
+        capture_output=True,
+    )
+    asked = json.loads(state.read_text())["extra"]["asked"]
+    f = curio.extract(str(config), cache_dir=CACHE, progress=False)
+    ours = curio.Learner(str(config), seed=0)
+    for name, answer in zip(asked, answers):
+        i = f["instances"].index(name)
+        ours.learn(f["features"][f["instance"] == i], answer)
+    loaded = curio.Learner.load(state)
+    test = f["features"][f["test"]]
+    assert loaded.classes == ours.classes == ["cup", "horse", "pear"]
+    assert np.array_equal(loaded.predict_proba(test), ours.predict_proba(test))
+    # Saved from Python, loaded again: the same predictions.
+    ours.save(tmp_path / "ours.json")
+    again = curio.Learner.load(tmp_path / "ours.json")
+    assert np.array_equal(again.predict(test), ours.predict(test))
+    mem = again.memory()
+    assert mem["means"].shape == mem["variances"].shape == (len(mem["counts"]), test.shape[1])
+    assert set(mem["classes"].tolist()) == {0, 1, 2}
+
+
+def test_bad_inputs_are_python_exceptions(tmp_path):
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(4, 6)).astype(np.float32)
+    a, b = curio.Learner(seed=1), curio.Learner(seed=1)
+    a.learn(x, "one")
+    b.learn(x.astype(np.float64), "one")  # float64: converted to float32
+    assert np.array_equal(a.predict_proba(x), b.predict_proba(x))
+    wide = np.asfortranarray(np.hstack([x, x]))[:, ::2]  # strided: converted (copied)
+    assert np.array_equal(a.predict_proba(wide), a.predict_proba(np.ascontiguousarray(wide)))
+    with pytest.raises(ValueError, match="7 columns"):
+        a.learn(np.zeros((2, 7), np.float32), "two")
+    nan = x.copy()
+    nan[1, 2] = np.nan
+    with pytest.raises(ValueError, match="row 1, column 2"):
+        a.learn(nan, "two")
+    with pytest.raises(ValueError, match="2-D"):
+        a.learn(np.zeros(6, np.float32), "two")
+    with pytest.raises(ValueError, match="not a real number"):
+        a.learn(np.array([["a"] * 6]), "two")
+    with pytest.raises(ValueError, match="marginn"):
+        curio.strategy("marginn")
+    with pytest.raises(ValueError, match="tua"):
+        curio.strategy("curiosity", tua=1.0)
+    with pytest.raises(ValueError, match="threshhold"):
+        curio.Learner({"learner": {"clusterer": {"kind": "agg-var", "threshhold": 1.0},
+                                   "rehearsal": {"kind": "gaussian"}, "classifier": {"kind": "linear"}}})
+    with pytest.raises(FileNotFoundError):
+        curio.Learner.load(tmp_path / "absent.json")
+    with pytest.raises(FileNotFoundError):
+        curio.Learner(str(tmp_path / "absent.toml"))
+    with pytest.raises(TypeError):
+        a.learn(x, 1.5)
+
+
+class WrongCount:
+    def scores(self, learner, candidates):
+        return [0.0] * (len(candidates) + 1)
+
+
+class Raises:
+    def __init__(self):
+        self.calls = 0
+
+    def scores(self, learner, candidates):
+        self.calls += 1
+        if self.calls > 3:
+            raise KeyError("my strategy broke")
+        return [float(c.shape[0]) for c in candidates]
+
+
+def test_broken_python_strategies_stop_the_evaluation_with_their_error(tmp_path):
+    config = tmp_path / "eval.toml"
+    config.write_text(CONFIG)
+    with pytest.raises(ValueError, match="returned 6 scores for 5 candidates"):
+        curio.evaluate(str(config), out=tmp_path / "wrong", cache_dir=CACHE,
+                       strategies={"wrong": WrongCount()}, progress=False)
+    with pytest.raises(KeyError, match="my strategy broke") as e:
+        curio.evaluate(str(config), out=tmp_path / "raises", cache_dir=CACHE,
+                       strategies={"raises": Raises()}, progress=False)
+    assert any(t.name == "scores" for t in e.traceback)
+    # The built-in margin's finished runs were kept.
+    assert len(list((tmp_path / "raises" / "runs").glob("margin*"))) >= 1
+    with pytest.raises(TypeError, match="scores"):
+        curio.evaluate(str(config), out=tmp_path / "none", cache_dir=CACHE,
+                       strategies={"nothing": object()}, progress=False)
+
+
+def test_every_public_name_has_a_docstring_and_a_type_stub():
+    import pathlib
+
+    stub = pathlib.Path(curio.__file__).with_name("__init__.pyi").read_text()
+    assert (pathlib.Path(curio.__file__).with_name("py.typed")).exists()
+    for name in ["Learner", "Strategy", "strategy", "kinds", "extract", "load_features", "evaluate"]:
+        assert getattr(curio, name).__doc__, name
+        assert f" {name}" in stub, name
+    for method in ["learn", "predict_proba", "predict", "memory", "save", "load"]:
+        assert getattr(curio.Learner, method).__doc__, method
+        assert f"def {method}" in stub, method
