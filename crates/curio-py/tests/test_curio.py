@@ -207,3 +207,43 @@ def test_every_public_name_has_a_docstring_and_a_type_stub():
     for method in ["learn", "predict_proba", "predict", "memory", "save", "load"]:
         assert getattr(curio.Learner, method).__doc__, method
         assert f"def {method}" in stub, method
+
+
+def test_ctrl_c_stops_evaluate_and_keeps_the_finished_runs(tmp_path):
+    import signal
+    import sys
+    import time
+
+    config = tmp_path / "eval.toml"
+    config.write_text(CONFIG.replace("seeds = [0, 1]", "seeds = [0, 1, 2, 3, 4, 5]"))
+    script = tmp_path / "run.py"
+    script.write_text(
+        "import sys, time, curio\n"
+        "class Slow:\n"
+        "    def scores(self, learner, candidates):\n"
+        "        time.sleep(0.2)\n"
+        "        return [0.0] * len(candidates)\n"
+        "try:\n"
+        "    curio.evaluate(sys.argv[1], out=sys.argv[2], cache_dir=sys.argv[3],\n"
+        "                   strategies={'slow': Slow()}, progress=False)\n"
+        "except KeyboardInterrupt:\n"
+        "    print('interrupted')\n"
+        "    sys.exit(130)\n"
+    )
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, str(script), str(config), str(out), CACHE],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    runs = out / "runs"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (runs.is_dir() and any(runs.glob("*.json"))):
+        assert p.poll() is None, p.communicate()
+        time.sleep(0.05)
+    p.send_signal(signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 130 and "interrupted" in stdout, stderr
+    finished = [f for f in runs.glob("*.json")]
+    assert 0 < len(finished) < 12, finished
+    # The same call resumes from them.
+    res = curio.evaluate(str(config), out=out, cache_dir=CACHE, progress=False,
+                         strategies={"slow": curio.strategy("random")})
+    assert len(res["runs"]) == 12
