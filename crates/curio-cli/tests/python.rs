@@ -3,14 +3,12 @@
 //! workspace's target folder), then the pytest suite `crates/curio-py/tests` on ETH-80, with this
 //! build's `curio` binary for the comparisons with the command line.
 
-use std::path::PathBuf;
 use std::process::Command;
 
 use curio_testkit::system::shared;
 
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
+mod common;
+use common::{cache_with_weights, repo};
 
 fn run(cmd: &mut Command, what: &str) {
     let out = cmd
@@ -67,15 +65,7 @@ fn the_python_package_installs_and_passes_its_tests() {
     );
     // The weights from the tests' cache, in a cache of this test's own.
     let cache = repo().join("target/curio-py-test-cache");
-    let w = curio_weights::fetch(
-        "mobilenet-v2",
-        &repo().join("target/curio-test-cache"),
-        &Default::default(),
-    )
-    .unwrap();
-    let into = curio_weights::weights_path(&cache, "mobilenet-v2");
-    std::fs::create_dir_all(into.parent().unwrap()).unwrap();
-    std::fs::copy(&w, &into).unwrap();
+    cache_with_weights(&cache, "mobilenet-v2");
     run(
         Command::new(&python)
             .args(["-m", "pytest", "-q", "-p", "no:cacheprovider"])
