@@ -42,11 +42,13 @@ fn main_job(cache: &std::path::Path, out: PathBuf, registry: &curio_cli::Registr
     eprintln!("setup: Fashion-MNIST at {}", data.display());
     let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     let eval = curio_cli::Command::Eval {
-        config: repo.join("configs/default.toml"),
         out,
-        root: Some(data),
-        features: Default::default(),
-        slurm: Default::default(),
+        inputs: curio_cli::cli::EvalInputs {
+            config: repo.join("configs/default.toml"),
+            root: Some(data),
+            features: Default::default(),
+            slurm: Default::default(),
+        },
     };
     curio_cli::run(eval, cache, registry)
 }

@@ -27,39 +27,22 @@ pub enum Command {
     /// Run an evaluation: every strategy of the config for every seed, then results.json,
     /// report.md and the figures (resumes from finished runs).
     Eval {
-        /// The config file.
-        #[arg(long)]
-        config: PathBuf,
         /// Output directory.
         #[arg(long)]
         out: PathBuf,
-        /// Override the data set location.
-        #[arg(long)]
-        root: Option<PathBuf>,
-        /// How the features are obtained.
+        /// The config and how it runs.
         #[command(flatten)]
-        features: FeatureArgs,
-        /// Plan for Slurm instead of running.
-        #[command(flatten)]
-        slurm: SlurmArgs,
+        inputs: EvalInputs,
     },
-    /// Run every cell of a parameter sweep and write one combined table.
+    /// Run every cell of a parameter sweep (a config with a `[sweep]` table) and write one
+    /// combined table.
     Sweep {
-        /// An evaluation config with a `[sweep]` table.
-        #[arg(long)]
-        config: PathBuf,
         /// Output directory.
         #[arg(long, default_value = "runs/sweep")]
         out: PathBuf,
-        /// Override the data set location.
-        #[arg(long)]
-        root: Option<PathBuf>,
-        /// How the features are obtained.
+        /// The config and how it runs.
         #[command(flatten)]
-        features: FeatureArgs,
-        /// Plan for Slurm instead of running.
-        #[command(flatten)]
-        slurm: SlurmArgs,
+        inputs: EvalInputs,
     },
     /// Merge a Slurm plan's runs (as its merge job does): results, report, figures, sweep table.
     Merge {
@@ -224,6 +207,23 @@ pub enum SlurmCmd {
         /// The plan's folder.
         dir: PathBuf,
     },
+}
+
+/// What `eval` and `sweep` read, and how they run.
+#[derive(clap::Args, Debug, Clone)]
+pub struct EvalInputs {
+    /// The config file.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Override the data set location.
+    #[arg(long)]
+    pub root: Option<PathBuf>,
+    /// How the features are obtained.
+    #[command(flatten)]
+    pub features: FeatureArgs,
+    /// Plan for Slurm instead of running.
+    #[command(flatten)]
+    pub slurm: SlurmArgs,
 }
 
 /// How `eval` and `sweep` obtain their features.

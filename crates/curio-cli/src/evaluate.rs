@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use curio_eval::sweep::Sweep;
 use curio_registry::Registry;
 
-use crate::cli::{FeatureArgs, SlurmArgs};
+use crate::cli::{EvalInputs, FeatureArgs, SlurmArgs};
 
 /// A flag set by Ctrl-C or SIGTERM (the handler is installed once): evaluations stop starting
 /// runs, finish the ones under way and report how many are done.
@@ -96,20 +96,14 @@ impl SlurmArgs {
     }
 }
 
-/// `eval`: run the evaluation of `config` into `out`, or plan it for Slurm.
-#[allow(clippy::too_many_arguments)]
-pub fn eval(
-    cache: &Path,
-    config: &Path,
-    out: &Path,
-    root: Option<PathBuf>,
-    features: &FeatureArgs,
-    slurm: &SlurmArgs,
-    registry: &Registry,
-) -> Result<()> {
-    let mut cfg = curio_eval::EvalConfig::load(config)?;
-    if let Some(r) = root {
-        cfg.dataset.set_root(r);
+/// `eval`: run the evaluation of the config into `out`, or plan it for Slurm.
+pub fn eval(cache: &Path, inputs: &EvalInputs, out: &Path, registry: &Registry) -> Result<()> {
+    let EvalInputs {
+        features, slurm, ..
+    } = inputs;
+    let mut cfg = curio_eval::EvalConfig::load(&inputs.config)?;
+    if let Some(r) = &inputs.root {
+        cfg.dataset.set_root(r.clone());
     }
     if let Some(dir) = &slurm.slurm {
         return slurm.plan(features, |bin, resources| {
@@ -156,17 +150,11 @@ pub fn eval(
 /// `sweep`: every cell of the config's `[sweep]` (see [`curio_eval::sweep`]) is a full
 /// evaluation under `OUT/cells/`, resumable run by run, and one combined table is written; or
 /// the whole sweep is planned for Slurm.
-#[allow(clippy::too_many_arguments)]
-pub fn sweep(
-    cache: &Path,
-    config: &Path,
-    out: &Path,
-    root: Option<PathBuf>,
-    features: &FeatureArgs,
-    slurm: &SlurmArgs,
-    registry: &Registry,
-) -> Result<()> {
-    let sweep = Sweep::load(config, root)?;
+pub fn sweep(cache: &Path, inputs: &EvalInputs, out: &Path, registry: &Registry) -> Result<()> {
+    let EvalInputs {
+        features, slurm, ..
+    } = inputs;
+    let sweep = Sweep::load(&inputs.config, inputs.root.clone())?;
     if let Some(dir) = &slurm.slurm {
         return slurm.plan(features, |bin, resources| {
             curio_slurm::Plan::for_sweep(&sweep, dir, bin, cache, resources, registry)

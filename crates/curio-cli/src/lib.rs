@@ -87,20 +87,8 @@ pub fn exit_code(outcome: anyhow::Result<()>) -> ExitCode {
 pub fn run(cmd: Command, cache: &Path, registry: &Registry) -> anyhow::Result<()> {
     use cli::SlurmCmd;
     match cmd {
-        Command::Eval {
-            config,
-            out,
-            root,
-            features,
-            slurm,
-        } => evaluate::eval(cache, &config, &out, root, &features, &slurm, registry),
-        Command::Sweep {
-            config,
-            out,
-            root,
-            features,
-            slurm,
-        } => evaluate::sweep(cache, &config, &out, root, &features, &slurm, registry),
+        Command::Eval { out, inputs } => evaluate::eval(cache, &inputs, &out, registry),
+        Command::Sweep { out, inputs } => evaluate::sweep(cache, &inputs, &out, registry),
         Command::Merge { dir } => evaluate::merge(&dir, registry),
         Command::Compare { first, second } => evaluate::compare(&first, &second),
         Command::List => {

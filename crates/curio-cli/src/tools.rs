@@ -108,15 +108,18 @@ pub struct AskArgs {
 }
 
 /// `ask`: in the terminal or a web page, with the learner and first strategy of the config,
-/// both built through `registry` before any feature is prepared.
+/// both built through `registry` before any feature is prepared or read.
 pub fn ask(cache: &Path, a: AskArgs, registry: &Registry) -> Result<()> {
     let mut cfg = curio_eval::EvalConfig::load(&a.config)?;
     if let Some(r) = a.root {
         cfg.dataset.set_root(r);
     }
-    cfg.check_components(registry)?;
     let prep = match a.features {
-        Some(f) => curio_eval::Prepared::from_features(&curio_features::load(&f)?, Some(f)),
+        Some(f) => {
+            // `prepare` checks the components itself; a feature file is read only after them.
+            cfg.check_components(registry)?;
+            curio_eval::Prepared::from_features(&curio_features::load(&f)?, Some(f))
+        }
         None => curio_eval::prepare(&cfg, cache, registry, true)?,
     };
     if let Some(mut opts) = a.web {

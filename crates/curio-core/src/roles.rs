@@ -241,15 +241,31 @@ pub trait QueryStrategy: Send + Sync + Debug {
         k: usize,
         rng: &mut dyn RngCore,
     ) -> Result<Selection> {
-        let k = k.min(candidates.len());
-        match self.scores(learner, candidates)? {
-            Some(scores) => Ok(Selection {
-                chosen: top_k(&scores, k),
-                scores: Some(scores),
-                ..Default::default()
-            }),
-            None => Ok(random_selection(candidates.len(), k, rng)),
-        }
+        Ok(select_by_scores(
+            self.scores(learner, candidates)?,
+            candidates.len(),
+            k,
+            rng,
+        ))
+    }
+}
+
+/// The default choice of [`QueryStrategy::select`] from a strategy's scores of `n` candidates:
+/// the `k` highest (ties to the earlier candidate), or `k` at random when there are none.
+pub fn select_by_scores(
+    scores: Option<Vec<f64>>,
+    n: usize,
+    k: usize,
+    rng: &mut dyn RngCore,
+) -> Selection {
+    let k = k.min(n);
+    match scores {
+        Some(scores) => Selection {
+            chosen: top_k(&scores, k),
+            scores: Some(scores),
+            ..Default::default()
+        },
+        None => random_selection(n, k, rng),
     }
 }
 

@@ -159,23 +159,35 @@ impl EvalConfig {
     }
 
     /// The `(role, kind)` pairs the config names, each once: the learner's three components,
-    /// the backbone, and every strategy with the strategies nested in it. Roles are spelt as in
-    /// [`Registry::kinds`].
+    /// the backbone, and every strategy with the strategies nested in it. Roles are the
+    /// [`curio_registry::role`] constants.
     pub fn kinds_used(&self) -> Vec<(&'static str, String)> {
+        use curio_registry::role;
         let mut out: Vec<(&'static str, String)> = vec![
-            ("clusterer", self.learner.clusterer.kind.clone()),
-            ("rehearsal generator", self.learner.rehearsal.kind.clone()),
-            ("classifier", self.learner.classifier.kind.clone()),
-            ("backbone", self.backbone.kind.clone()),
+            (role::CLUSTERER, self.learner.clusterer.kind.clone()),
+            (role::REHEARSAL, self.learner.rehearsal.kind.clone()),
+            (role::CLASSIFIER, self.learner.classifier.kind.clone()),
+            (role::BACKBONE, self.backbone.kind.clone()),
         ];
         for s in &self.strategies {
             for k in s.component.kinds_within() {
-                out.push(("query strategy", k));
+                out.push((role::QUERY, k));
             }
         }
         let mut seen = std::collections::BTreeSet::new();
         out.retain(|p| seen.insert(p.clone()));
         out
+    }
+
+    /// Refuse two strategies with the same display name (their runs would share files).
+    pub fn check_names(&self) -> Result<(), String> {
+        let mut names: Vec<String> = self.strategies.iter().map(|s| s.display()).collect();
+        names.sort();
+        names.dedup();
+        if names.len() != self.strategies.len() {
+            return Err("two strategies have the same name; give them distinct `name`s".into());
+        }
+        Ok(())
     }
 
     /// Parse TOML text; `origin` names the file in errors.
@@ -251,14 +263,11 @@ impl EvalConfig {
         if self.strategies.is_empty() {
             return bad("no [[strategies]] given".into());
         }
-        let mut names: Vec<String> = self.strategies.iter().map(|s| s.display()).collect();
-        names.sort();
-        names.dedup();
-        if names.len() != self.strategies.len() {
-            return bad("two strategies have the same name; give them distinct `name`s".into());
+        if let Err(m) = self.check_names() {
+            return bad(m);
         }
         if let Some(b) = &self.baseline {
-            if !names.contains(b) {
+            if !self.strategies.iter().any(|s| &s.display() == b) {
                 return bad(format!(
                     "baseline = {b:?} names no strategy; the strategies are {}",
                     self.strategies

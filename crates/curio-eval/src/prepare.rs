@@ -195,6 +195,19 @@ pub fn prepare_with(
     opts: &PrepareOptions,
 ) -> Result<Prepared, EvalError> {
     cfg.check_components(registry)?;
+    let (file, path) = features_file(cfg, cache, registry, opts)?;
+    Ok(Prepared::from_features(&file, Some(path)))
+}
+
+/// The config's feature file and its path: `opts.features` after checking that it was made
+/// for this config, else the cache's (extracting what is missing). The learner and strategies
+/// are not built here ([`prepare_with`] builds them first).
+pub fn features_file(
+    cfg: &EvalConfig,
+    cache: &Path,
+    registry: &Registry,
+    opts: &PrepareOptions,
+) -> Result<(curio_features::FeatureFile, PathBuf), EvalError> {
     if let Some(f) = &opts.features {
         if !f.is_file() {
             return Err(EvalError::Other(format!(
@@ -210,7 +223,7 @@ pub fn prepare_with(
     if let Some(path) = &opts.features {
         let file = curio_features::load(path)?;
         ex.check(&file.meta, path)?;
-        return Ok(Prepared::from_features(&file, Some(path.clone())));
+        return Ok((file, path.clone()));
     }
     let xo = curio_features::ExtractOptions {
         batch_size: ex.batch_size,
@@ -219,8 +232,7 @@ pub fn prepare_with(
         stop: opts.stop.clone(),
         ..Default::default()
     };
-    let (file, path) = curio_features::cached(&ex.job(), cache, &xo)?;
-    Ok(Prepared::from_features(&file, Some(path)))
+    Ok(curio_features::cached(&ex.job(), cache, &xo)?)
 }
 
 /// The prepared features if they are in the cache already, without extracting anything

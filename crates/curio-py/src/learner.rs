@@ -243,20 +243,9 @@ impl Learner {
         x: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray1<i64>>> {
         let p = self.predict_proba(py, x)?;
-        let p = p.readonly();
-        let p = p.as_array();
-        let best: Vec<i64> = p
-            .rows()
+        let best: Vec<i64> = curio_core::argmax_rows(p.readonly().as_array())
             .into_iter()
-            .map(|r| {
-                let mut b = 0;
-                for (i, v) in r.iter().enumerate() {
-                    if *v > r[b] {
-                        b = i;
-                    }
-                }
-                b as i64
-            })
+            .map(|i| i as i64)
             .collect();
         Ok(best.into_pyarray(py))
     }

@@ -90,23 +90,27 @@ impl From<curio_core::CurioError> for Failure {
     }
 }
 
+/// `NotFound` when a missing file caused `e`, else `otherwise` of its message.
+fn not_found_or(
+    e: &(dyn std::error::Error + 'static),
+    otherwise: fn(String) -> Failure,
+) -> Failure {
+    if is_not_found(e) {
+        Failure::NotFound(e.to_string())
+    } else {
+        otherwise(e.to_string())
+    }
+}
+
 impl From<curio_registry::StateError> for Failure {
     fn from(e: curio_registry::StateError) -> Self {
-        if is_not_found(&e) {
-            Failure::NotFound(e.to_string())
-        } else {
-            Failure::Value(e.to_string())
-        }
+        not_found_or(&e, Failure::Value)
     }
 }
 
 impl From<curio_features::FeatureError> for Failure {
     fn from(e: curio_features::FeatureError) -> Self {
-        if is_not_found(&e) {
-            Failure::NotFound(e.to_string())
-        } else {
-            Failure::Runtime(e.to_string())
-        }
+        not_found_or(&e, Failure::Runtime)
     }
 }
 
@@ -215,11 +219,6 @@ pub(crate) fn matrix(
         )));
     }
     Ok(a)
-}
-
-/// A path argument.
-pub(crate) fn path_of(p: &Bound<'_, PyAny>) -> PyResult<PathBuf> {
-    p.extract::<PathBuf>()
 }
 
 pub(crate) fn exists_or_not_found(p: &Path, what: &str) -> PyResult<()> {

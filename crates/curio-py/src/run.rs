@@ -16,7 +16,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use crate::strategy::PyStrategy;
-use crate::{config_text, path_of, py_err, registry};
+use crate::{config_text, py_err, registry};
 
 /// Run `work` on a thread with the GIL released, setting `stop` on Ctrl-C; returns its result
 /// and the KeyboardInterrupt, if there was one.
@@ -52,7 +52,7 @@ fn parse_config(
     let (text, origin) = config_text(config)?;
     let mut cfg = EvalConfig::parse(&text, &origin).map_err(py_err)?;
     if let Some(r) = root {
-        cfg.dataset.set_root(path_of(r)?);
+        cfg.dataset.set_root(r.extract::<PathBuf>()?);
     }
     Ok(cfg)
 }
@@ -126,19 +126,14 @@ pub fn extract<'py>(
         features: None,
         stop: Some(stop.clone()),
     };
-    let (prep, interrupt) = interruptible(py, &stop, || {
-        curio_eval::prepare_with(&cfg, &cache, &registry, &opts)
+    let (file, interrupt) = interruptible(py, &stop, || {
+        curio_eval::features_file(&cfg, &cache, &registry, &opts)
     });
     if let Some(e) = interrupt {
         return Err(e);
     }
-    let prep = prep.map_err(py_err)?;
-    let Some((path, _)) = prep.features else {
-        return Err(PyRuntimeError::new_err(
-            "the data set's features have no file",
-        ));
-    };
-    load_features(py, path)
+    let (file, path) = file.map_err(py_err)?;
+    feature_dict(py, file, &path)
 }
 
 /// evaluate(config, *, out, root=None, features=None, strategies=None, cache_dir=None,
@@ -190,21 +185,11 @@ pub fn evaluate<'py>(
             python.push(strat);
         }
     }
-    let names: Vec<String> = cfg.strategies.iter().map(|s| s.display()).collect();
-    if let Some(dup) = names
-        .iter()
-        .enumerate()
-        .find(|(i, n)| names[..*i].contains(n))
-    {
-        return Err(pyo3::exceptions::PyValueError::new_err(format!(
-            "strategies: the name {:?} is used twice",
-            dup.1
-        )));
-    }
+    cfg.check_names()
+        .map_err(|m| pyo3::exceptions::PyValueError::new_err(format!("strategies: {m}")))?;
     if let Some(f) = &features {
         crate::exists_or_not_found(f, "feature file")?;
     }
-    cfg.check_components(&registry).map_err(py_err)?;
     let cache = cache(cache_dir);
     let stop = Arc::new(AtomicBool::new(false));
     let prepare = curio_eval::PrepareOptions {
@@ -215,13 +200,8 @@ pub fn evaluate<'py>(
     };
     let (outcome, interrupt) =
         interruptible(py, &stop, || -> Result<curio_eval::Results, EvalError> {
+            // Interrupted during the extraction, `evaluate` starts no run and says so.
             let prep = curio_eval::prepare_with(&cfg, &cache, &registry, &prepare)?;
-            if stop.load(Ordering::SeqCst) {
-                return Err(EvalError::Interrupted {
-                    finished: 0,
-                    total: 0,
-                });
-            }
             let opts = curio_eval::EvalOptions {
                 verbose: progress,
                 stop: Some(stop.clone()),

@@ -3,9 +3,7 @@
 
 use std::sync::{Arc, Mutex};
 
-use curio_core::{
-    random_selection, top_k, Candidate, CurioError, LearnerView, QueryStrategy, Selection,
-};
+use curio_core::{select_by_scores, Candidate, CurioError, LearnerView, QueryStrategy, Selection};
 use curio_registry::Component;
 use numpy::{IntoPyArray, PyArray2};
 use pyo3::exceptions::{PyTypeError, PyValueError};
@@ -28,6 +26,23 @@ fn candidate_rows(
         .enumerate()
         .map(|(i, c)| matrix(&c, &format!("candidates[{i}]"), (dim > 0).then_some(dim)))
         .collect()
+}
+
+/// `f` with the learner as strategies see it and `candidates` as Curio's candidates (ids are
+/// their positions).
+fn with_candidates<R>(
+    learner: &Learner,
+    candidates: &Bound<'_, PyAny>,
+    f: impl FnOnce(&dyn LearnerView, &[Candidate<'_>]) -> curio_core::Result<R>,
+) -> PyResult<R> {
+    let view = learner.view()?;
+    let rows = candidate_rows(candidates, view.memory().dim)?;
+    let cands: Vec<Candidate<'_>> = rows
+        .iter()
+        .enumerate()
+        .map(|(i, r)| Candidate::new(i, r.view()))
+        .collect();
+    f(view, &cands).map_err(py_err)
 }
 
 /// A query strategy: `curio.strategy(kind, **params)` builds any registered kind, e.g.
@@ -75,45 +90,29 @@ impl Strategy {
     /// arrays of shape (views, dim).
     fn scores(
         &self,
-        py: Python<'_>,
         learner: PyRef<'_, Learner>,
         candidates: &Bound<'_, PyAny>,
     ) -> PyResult<Option<Vec<f64>>> {
-        let view = learner.view()?;
-        let rows = candidate_rows(candidates, view.memory().dim)?;
-        let cands: Vec<Candidate<'_>> = rows
-            .iter()
-            .enumerate()
-            .map(|(i, r)| Candidate::new(i, r.view()))
-            .collect();
-        let _ = py; // strategies score a few candidates: the GIL is kept
-        self.inner.scores(view, &cands).map_err(py_err)
+        // Strategies score a few candidates: the GIL is kept (a lent learner is not Sync).
+        with_candidates(&learner, candidates, |view, cands| {
+            self.inner.scores(view, cands)
+        })
     }
 
     /// select(learner, candidates, k, seed) -> list of the chosen candidates' positions, best
     /// first (at random, seeded, when the strategy has no information).
     fn select(
         &self,
-        py: Python<'_>,
         learner: PyRef<'_, Learner>,
         candidates: &Bound<'_, PyAny>,
         k: usize,
         seed: u64,
     ) -> PyResult<Vec<usize>> {
-        let view = learner.view()?;
-        let rows = candidate_rows(candidates, view.memory().dim)?;
-        let cands: Vec<Candidate<'_>> = rows
-            .iter()
-            .enumerate()
-            .map(|(i, r)| Candidate::new(i, r.view()))
-            .collect();
-        let _ = py;
         let mut rng = curio_core::seeded_rng(seed, 3);
-        let sel = self
-            .inner
-            .select(view, &cands, k, &mut rng)
-            .map_err(py_err)?;
-        Ok(sel.chosen)
+        with_candidates(&learner, candidates, |view, cands| {
+            self.inner.select(view, cands, k, &mut rng)
+        })
+        .map(|s| s.chosen)
     }
 
     fn __repr__(&self) -> String {
@@ -242,14 +241,8 @@ impl QueryStrategy for PyStrategy {
     ) -> curio_core::Result<Selection> {
         let k = k.min(candidates.len());
         if !self.0.has_select {
-            return Ok(match self.scores(learner, candidates)? {
-                Some(scores) => Selection {
-                    chosen: top_k(&scores, k),
-                    scores: Some(scores),
-                    ..Default::default()
-                },
-                None => random_selection(candidates.len(), k, rng),
-            });
+            let scores = self.scores(learner, candidates)?;
+            return Ok(select_by_scores(scores, candidates.len(), k, rng));
         }
         let seed = rng.next_u64();
         let (n, name) = (candidates.len(), self.0.name.clone());

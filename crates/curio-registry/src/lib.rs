@@ -22,6 +22,20 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+/// The roles' names, as errors, [`Registry::kinds`] and Slurm plans spell them.
+pub mod role {
+    /// Clusterers.
+    pub const CLUSTERER: &str = "clusterer";
+    /// Rehearsal generators.
+    pub const REHEARSAL: &str = "rehearsal generator";
+    /// Classifiers.
+    pub const CLASSIFIER: &str = "classifier";
+    /// Query strategies (composite ones included).
+    pub const QUERY: &str = "query strategy";
+    /// Backbones (feature extractors).
+    pub const BACKBONE: &str = "backbone";
+}
+
 /// A component section: its kind and its parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Component {
@@ -213,7 +227,7 @@ impl Default for BackboneParams {
 }
 
 fn build_backbone(c: &Component) -> Result<Box<dyn FeatureExtractor>, RegistryError> {
-    let role = "backbone";
+    let role = role::BACKBONE;
     let fail = |m: String| RegistryError::Build {
         role,
         kind: c.kind.clone(),
@@ -376,12 +390,12 @@ impl Registry {
     /// A registry with nothing registered.
     pub fn empty() -> Self {
         Self {
-            clusterers: Table::new("clusterer"),
-            rehearsal: Table::new("rehearsal generator"),
-            classifiers: Table::new("classifier"),
-            queries: Table::new("query strategy"),
+            clusterers: Table::new(role::CLUSTERER),
+            rehearsal: Table::new(role::REHEARSAL),
+            classifiers: Table::new(role::CLASSIFIER),
+            queries: Table::new(role::QUERY),
             composites: BTreeMap::new(),
-            backbones: Table::new("backbone"),
+            backbones: Table::new(role::BACKBONE),
         }
     }
 
@@ -410,43 +424,52 @@ impl Registry {
         self.classifiers.ctors.insert(kind.into(), ctor);
     }
 
-    /// Every registered kind, by role, in the order `clusterer`, `rehearsal generator`,
-    /// `classifier`, `query strategy`, `backbone`; kinds sorted.
+    /// Every registered kind, by role, in the order of the [`role`] constants; kinds sorted.
     pub fn kinds(&self) -> Vec<(&'static str, Vec<String>)> {
-        let mut queries: Vec<String> = self
-            .queries
-            .ctors
-            .keys()
-            .chain(self.composites.keys())
-            .cloned()
-            .collect();
-        queries.sort();
-        vec![
-            (
-                self.clusterers.role,
-                self.clusterers.ctors.keys().cloned().collect(),
-            ),
-            (
-                self.rehearsal.role,
-                self.rehearsal.ctors.keys().cloned().collect(),
-            ),
-            (
-                self.classifiers.role,
-                self.classifiers.ctors.keys().cloned().collect(),
-            ),
-            (self.queries.role, queries),
-            (
-                self.backbones.role,
-                self.backbones.ctors.keys().cloned().collect(),
-            ),
+        [
+            role::CLUSTERER,
+            role::REHEARSAL,
+            role::CLASSIFIER,
+            role::QUERY,
+            role::BACKBONE,
         ]
+        .into_iter()
+        .map(|r| (r, self.kinds_of(r)))
+        .collect()
     }
 
-    /// Whether `kind` is registered for `role` (a role name as in [`Registry::kinds`]).
+    /// The registered kinds of `role` (a [`role`] constant), sorted; none for another name.
+    pub fn kinds_of(&self, role: &str) -> Vec<String> {
+        fn keys<T: ?Sized>(t: &Table<T>) -> Vec<String> {
+            t.ctors.keys().cloned().collect()
+        }
+        match role {
+            role::CLUSTERER => keys(&self.clusterers),
+            role::REHEARSAL => keys(&self.rehearsal),
+            role::CLASSIFIER => keys(&self.classifiers),
+            role::BACKBONE => keys(&self.backbones),
+            role::QUERY => {
+                let mut q = keys(&self.queries);
+                q.extend(self.composites.keys().cloned());
+                q.sort();
+                q
+            }
+            _ => Vec::new(),
+        }
+    }
+
+    /// Whether `kind` is registered for `role` (a [`role`] constant).
     pub fn has(&self, role: &str, kind: &str) -> bool {
-        self.kinds()
-            .iter()
-            .any(|(r, ks)| *r == role && ks.iter().any(|k| k == kind))
+        match role {
+            role::CLUSTERER => self.clusterers.ctors.contains_key(kind),
+            role::REHEARSAL => self.rehearsal.ctors.contains_key(kind),
+            role::CLASSIFIER => self.classifiers.ctors.contains_key(kind),
+            role::BACKBONE => self.backbones.ctors.contains_key(kind),
+            role::QUERY => {
+                self.queries.ctors.contains_key(kind) || self.composites.contains_key(kind)
+            }
+            _ => false,
+        }
     }
 
     /// Build a clusterer.
@@ -471,24 +494,11 @@ impl Registry {
             return f(c, self);
         }
         self.queries.build(c).map_err(|e| match e {
-            RegistryError::UnknownKind { role, kind, .. } => {
-                let mut known: Vec<&String> = self
-                    .queries
-                    .ctors
-                    .keys()
-                    .chain(self.composites.keys())
-                    .collect();
-                known.sort();
-                RegistryError::UnknownKind {
-                    role,
-                    kind,
-                    known: known
-                        .iter()
-                        .map(|k| k.as_str())
-                        .collect::<Vec<_>>()
-                        .join(", "),
-                }
-            }
+            RegistryError::UnknownKind { role, kind, .. } => RegistryError::UnknownKind {
+                role,
+                kind,
+                known: self.kinds_of(role::QUERY).join(", "),
+            },
             other => other,
         })
     }

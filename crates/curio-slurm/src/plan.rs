@@ -230,7 +230,7 @@ impl Plan {
         resources.validate()?;
         if !curio.is_file() {
             return Err(SlurmError::Option(format!(
-                "{}: not found (the curio binary the jobs run; build it with `cargo build --release -p curio-cli` or pass --curio)",
+                "{}: not found (the binary the jobs run, given with --curio)",
                 curio.display()
             )));
         }
@@ -355,12 +355,7 @@ impl Plan {
     pub fn load_for(dir: &Path, registry: &Registry) -> Result<Plan, SlurmError> {
         let plan = Plan::load(dir)?;
         if let Some(k) = plan.kinds.iter().find(|k| !registry.has(&k.role, &k.kind)) {
-            let known = registry
-                .kinds()
-                .into_iter()
-                .find(|(r, _)| *r == k.role)
-                .map(|(_, ks)| ks.join(", "))
-                .unwrap_or_default();
+            let known = registry.kinds_of(&k.role).join(", ");
             return Err(SlurmError::Plan {
                 path: Plan::path(dir),
                 message: format!(
