@@ -286,3 +286,71 @@ fn progress_lines_warnings_and_resume_are_reported() {
         "nothing recomputed: {said}"
     );
 }
+
+#[test]
+fn runs_on_other_features_are_not_reused() {
+    let Some(mut prep) = prepared() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let text = CONFIG.replace("seeds = [0, 1]", "seeds = [0]");
+    let cfg = EvalConfig::parse(&text, "f.toml".as_ref()).unwrap();
+    let run = |prep: &Prepared| {
+        evaluate(&cfg, prep, dir.path(), &registry(), &EvalOptions::default()).unwrap()
+    };
+    let first = run(&prep);
+    // The same instances, names and sources; one feature value changed (an image replaced).
+    prep.instances[3][[0, 400]] += 0.5;
+    let second = run(&prep);
+    for (a, b) in first.runs.iter().zip(&second.runs) {
+        assert_ne!(a.fingerprint, b.fingerprint, "{}", a.strategy);
+    }
+}
+
+#[test]
+fn run_files_that_would_collide_are_refused_by_name() {
+    let text = CONFIG
+        .replace("name = \"curiosity\"", "name = \"margin v2\"")
+        .replace("name = \"softmax\"", "name = \"margin_v2\"");
+    let e = EvalConfig::parse(&text, "names.toml".as_ref())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("names.toml") && e.contains("\"margin v2\"") && e.contains("\"margin_v2\""),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_diagnostic_is_never_the_baseline() {
+    let oracle = "[[strategies]]\nname = \"oracle\"\nkind = \"oracle-novel\"\n";
+    let first = CONFIG.replacen("[[strategies]]", &format!("{oracle}[[strategies]]"), 1);
+    // Named as the baseline: refused, naming it, before anything runs.
+    let named = format!("baseline = \"oracle\"\n{first}");
+    let cfg = EvalConfig::parse(&named, "b.toml".as_ref()).unwrap();
+    let e = cfg.check_components(&registry()).unwrap_err().to_string();
+    assert!(
+        e.contains("baseline = \"oracle\"") && e.contains("diagnostic"),
+        "{e}"
+    );
+    // Listed first with no baseline given: the first label-free strategy is the baseline.
+    let Some(prep) = prepared() else { return };
+    let text = first.replace("seeds = [0, 1]", "seeds = [0, 1, 2]");
+    let cfg = EvalConfig::parse(&text, "b.toml".as_ref()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let res = evaluate(
+        &cfg,
+        &prep,
+        dir.path(),
+        &registry(),
+        &EvalOptions::default(),
+    )
+    .unwrap();
+    assert!(res.comparisons.iter().all(|c| c.baseline == "curiosity"));
+    let oracle = res
+        .comparisons
+        .iter()
+        .find(|c| c.strategy == "oracle")
+        .unwrap();
+    assert!(oracle.diagnostic);
+    let report = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
+    assert!(report.contains("oracle (diagnostic)"), "{report}");
+}

@@ -256,7 +256,7 @@ pub fn compare(first: &Path, second: &Path) -> Result<()> {
     for r in rows {
         println!(
             "| {} | {} | {} | {} |",
-            r.strategy,
+            curio_eval::strategy_label(&r.strategy, r.diagnostic),
             r.aia.pairs,
             ci(&r.aia, 4),
             ci(&r.all_classes, 2)

@@ -69,6 +69,7 @@ fn features(dir: &Path) -> Option<PathBuf> {
         instances: names,
         sources,
         skipped: vec![],
+        inputs_sha256: "none".into(),
     };
     let file = FeatureFile {
         meta,

@@ -84,11 +84,7 @@ fn setup(dir: &Path, root: &Path) -> (PathBuf, PathBuf) {
         std: [1.0; 3],
         scale: 1.0,
     });
-    let job = curio_features::Job {
-        index: &index,
-        extractor: &net,
-        weight_sha256: "none",
-    };
+    let job = curio_features::Job::new(&index, &net, "none");
     let feats = dir.join("grid.safetensors");
     let opts = curio_features::ExtractOptions {
         progress: false,

@@ -104,6 +104,49 @@ impl DatasetIndex {
         s
     }
 
+    /// sha256 of every file the index reads (each distinct image or IDX file once, in order:
+    /// its path, length and bytes), so that a file replaced at the same path changes it. An
+    /// unreadable file counts by its error, for extraction to report or skip.
+    pub fn content_sha256(&self) -> String {
+        use sha2::{Digest, Sha256};
+        use std::io::Read;
+        let mut h = Sha256::new();
+        let mut seen = std::collections::HashSet::new();
+        let mut buf = vec![0u8; 1 << 16];
+        for item in &self.items {
+            let file = match &item.source {
+                Source::File(p) => p,
+                Source::Idx { file, .. } => file,
+            };
+            if !seen.insert(file) {
+                continue;
+            }
+            h.update(file.as_os_str().as_encoded_bytes());
+            h.update([0]);
+            match std::fs::File::open(file) {
+                Ok(mut f) => {
+                    let mut len = 0u64;
+                    loop {
+                        match f.read(&mut buf) {
+                            Ok(0) => break,
+                            Ok(n) => {
+                                h.update(&buf[..n]);
+                                len += n as u64;
+                            }
+                            Err(e) => {
+                                h.update(format!("unreadable: {}", e.kind()));
+                                break;
+                            }
+                        }
+                    }
+                    h.update(len.to_le_bytes());
+                }
+                Err(e) => h.update(format!("unreadable: {}", e.kind())),
+            }
+        }
+        h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    }
+
     /// Decode image `i` as RGB (grey images are expanded to three channels).
     pub fn load_image(&self, i: usize, idx_cache: &IdxCache) -> Result<image::RgbImage, DataError> {
         match &self.items[i].source {

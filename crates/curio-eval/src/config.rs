@@ -88,7 +88,7 @@ pub struct EvalConfig {
     /// Strategies to compare.
     pub strategies: Vec<StrategyConfig>,
     /// The strategy (display name) every other is compared with, seed by seed; the first
-    /// strategy when absent.
+    /// strategy that reads no labels when absent. Never a diagnostic.
     #[serde(default)]
     pub baseline: Option<String>,
 }
@@ -100,12 +100,36 @@ impl EvalConfig {
         serde_json::to_string(&(&self.dataset, &self.backbone)).expect("a config serialises")
     }
 
-    /// The baseline's display name.
-    pub fn baseline_name(&self) -> String {
-        self.baseline
-            .clone()
-            .or_else(|| self.strategies.first().map(|s| s.display()))
-            .unwrap_or_default()
+    /// The baseline's display name, given the strategies as built (in config order):
+    /// `baseline` as written, else the first strategy that reads no labels. A diagnostic (one
+    /// that reads the true labels) is refused as the baseline, naming it.
+    pub fn baseline_of(
+        &self,
+        built: &[Box<dyn curio_core::QueryStrategy>],
+    ) -> Result<String, EvalError> {
+        let named = |i: usize| self.strategies[i].display();
+        match &self.baseline {
+            Some(b) => {
+                let i = (0..self.strategies.len())
+                    .find(|&i| &named(i) == b)
+                    .ok_or_else(|| EvalError::Other(format!("baseline = {b:?} names no strategy")))?;
+                if built[i].reads_labels() {
+                    return Err(EvalError::Other(format!(
+                        "baseline = {b:?} is a diagnostic (`{}` reads the candidates' true labels): compare with a strategy that does not",
+                        self.strategies[i].component.kind
+                    )));
+                }
+                Ok(b.clone())
+            }
+            None => (0..built.len())
+                .find(|&i| !built[i].reads_labels())
+                .map(named)
+                .ok_or_else(|| {
+                    EvalError::Other(
+                        "every strategy is a diagnostic that reads the true labels; add one that does not, to be the baseline".into(),
+                    )
+                }),
+        }
     }
 
     /// The backbone section for the registry (with `cache_dir` filled in) and the batch size.
@@ -131,7 +155,8 @@ impl EvalConfig {
     /// built with the thresholds as written, even where `[calibrate]` will replace them.
     pub fn check_components(&self, registry: &Registry) -> Result<(), EvalError> {
         self.check_learner(registry)?;
-        self.build_strategies(registry).map(drop)
+        let built = self.build_strategies(registry)?;
+        self.baseline_of(&built).map(drop)
     }
 
     /// Build the learner as written (an error is prefixed `[learner]`).
@@ -179,13 +204,22 @@ impl EvalConfig {
         out
     }
 
-    /// Refuse two strategies with the same display name (their runs would share files).
+    /// Refuse two strategies whose run files would be one: the same display name, or names
+    /// that differ only where a file name cannot (`margin v2`, `margin_v2`).
     pub fn check_names(&self) -> Result<(), String> {
-        let mut names: Vec<String> = self.strategies.iter().map(|s| s.display()).collect();
-        names.sort();
-        names.dedup();
-        if names.len() != self.strategies.len() {
-            return Err("two strategies have the same name; give them distinct `name`s".into());
+        let mut seen: std::collections::HashMap<String, String> = Default::default();
+        for s in &self.strategies {
+            let name = s.display();
+            if let Some(first) = seen.insert(crate::resume::slug(&name), name.clone()) {
+                return Err(if first == name {
+                    format!("two strategies are named {name:?}; give them distinct `name`s")
+                } else {
+                    format!(
+                        "strategies {first:?} and {name:?} would share run files (runs/{}-seed*.json); give them names that differ in letters, digits or `-`",
+                        crate::resume::slug(&name)
+                    )
+                });
+            }
         }
         Ok(())
     }

@@ -142,9 +142,13 @@ where
         let upper = mean.iter().zip(std).map(|(m, sd)| (m + sd).min(cap));
         chart.draw_series(std::iter::once(band(lower, upper, c.mix(0.18))))?;
         let label = if accuracy {
-            format!("{} (AIA {:.3})", s.strategy, s.aia_mean)
+            format!(
+                "{} (AIA {:.3})",
+                crate::strategy_label(&s.strategy, s.diagnostic),
+                s.aia_mean
+            )
         } else {
-            s.strategy.clone()
+            crate::strategy_label(&s.strategy, s.diagnostic)
         };
         chart
             .draw_series(LineSeries::new(
@@ -231,7 +235,11 @@ where
                 xs.zip(c.accuracy.iter().map(|p| p.mean)),
                 col.stroke_width(2),
             ))?
-            .label(format!("{} (ΔAIA {:+.3})", c.strategy, c.aia.mean))
+            .label(format!(
+                "{} (ΔAIA {:+.3})",
+                crate::strategy_label(&c.strategy, c.diagnostic),
+                c.aia.mean
+            ))
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], col.stroke_width(3)));
     }
     legend(&mut chart)

@@ -35,7 +35,7 @@ pub use prepare::{
 };
 pub use protocol::{run_protocol, IncrementRecord, RunRecord};
 pub use stats::{between, paired_t, Between, Comparison, PairedDifference};
-pub use summary::{summarise, Discovery, StrategySummary};
+pub use summary::{strategy_label, summarise, Discovery, StrategySummary};
 
 /// Errors of an evaluation; each names the file, section or run involved.
 #[derive(Debug, Error)]
@@ -205,13 +205,15 @@ struct Job {
 /// Every run of `cfg` (calibrated) with its fingerprint, file and, when one is on disk, its
 /// finished record.
 fn plan_jobs(cfg: &EvalConfig, prep: &Prepared, runs_dir: &Path) -> Vec<Job> {
+    let digest = prep.digest();
+    let digest = &digest;
     cfg.strategies
         .iter()
         .enumerate()
         .flat_map(|(s, sc)| {
             let name = sc.display();
             cfg.protocol.seeds.iter().map(move |&seed| {
-                let fingerprint = resume::fingerprint(cfg, prep, &sc.component, seed);
+                let fingerprint = resume::fingerprint(cfg, digest, &sc.component, seed);
                 let path = resume::run_path(runs_dir, &name, seed);
                 let done = resume::finished(&path, &fingerprint);
                 Job {
@@ -279,8 +281,9 @@ pub fn evaluate_selected(
         }
     }
     let runs_dir = out.join("runs");
-    let strategies: Vec<(String, Box<dyn QueryStrategy>, &StrategyConfig)> = cfg
-        .build_strategies(registry)?
+    let built = cfg.build_strategies(registry)?;
+    let baseline = cfg.baseline_of(&built)?;
+    let strategies: Vec<(String, Box<dyn QueryStrategy>, &StrategyConfig)> = built
         .into_iter()
         .zip(&cfg.strategies)
         .map(|(q, s)| (s.display(), q, s))
@@ -405,7 +408,6 @@ pub fn evaluate_selected(
     }
     let order: Vec<String> = strategies.iter().map(|s| s.0.clone()).collect();
     let summaries = summarise(&runs, &order, cfg.protocol.report_first);
-    let baseline = cfg.baseline_name();
     let comparisons = stats::compare(
         &runs,
         &order,

@@ -63,6 +63,34 @@ impl Prepared {
     }
 }
 
+impl Prepared {
+    /// sha256 of what a run reads: every instance's features and class, the test features and
+    /// classes, the class count. Runs are reused only while this is unchanged, whatever the
+    /// feature file's name or metadata say.
+    pub fn digest(&self) -> String {
+        use sha2::{Digest, Sha256};
+        let mut h = Sha256::new();
+        let matrix = |h: &mut Sha256, x: &Array2<f32>| {
+            h.update((x.nrows() as u64).to_le_bytes());
+            h.update((x.ncols() as u64).to_le_bytes());
+            for row in x.rows() {
+                let bytes: Vec<u8> = row.iter().flat_map(|v| v.to_le_bytes()).collect();
+                h.update(bytes);
+            }
+        };
+        h.update((self.n_classes as u64).to_le_bytes());
+        for (x, &l) in self.instances.iter().zip(&self.labels) {
+            matrix(&mut h, x);
+            h.update((l as u64).to_le_bytes());
+        }
+        matrix(&mut h, &self.test_x);
+        for &l in &self.test_y {
+            h.update((l as u64).to_le_bytes());
+        }
+        h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    }
+}
+
 /// `m` candidates drawn uniformly without replacement from `pool`, with their features.
 pub fn draw_candidates<'a>(
     prep: &'a Prepared,
@@ -87,6 +115,8 @@ pub struct Extraction {
     pub fingerprint: String,
     /// Images per forward pass.
     pub batch_size: usize,
+    /// The data set's files ([`curio_data::DatasetIndex::content_sha256`]).
+    pub inputs_sha256: String,
 }
 
 impl Extraction {
@@ -96,11 +126,13 @@ impl Extraction {
         let (section, batch_size) = cfg.backbone_section(cache)?;
         let net = registry.backbone(&section)?;
         let fingerprint = net.fingerprint();
+        let inputs_sha256 = index.content_sha256();
         Ok(Self {
             index,
             net,
             fingerprint,
             batch_size,
+            inputs_sha256,
         })
     }
 
@@ -125,6 +157,11 @@ impl Extraction {
             ),
             ("data set", meta.dataset.clone(), self.index.name.clone()),
             ("split", meta.split.clone(), self.index.split.clone()),
+            (
+                "image files (sha256; an image was replaced, added or removed since)",
+                meta.inputs_sha256.clone(),
+                self.inputs_sha256.clone(),
+            ),
         ];
         let instances = |v: &[String]| format!("{} training instances", v.len());
         let checks = checks.into_iter().chain((meta.instances != names).then(|| {
@@ -151,6 +188,7 @@ impl Extraction {
             index: &self.index,
             extractor: self.net.as_ref(),
             weight_sha256: &self.fingerprint,
+            inputs_sha256: self.inputs_sha256.clone(),
         }
     }
 }
@@ -300,8 +338,10 @@ mod tests {
             std: [1.0; 3],
             scale: 1.0,
         };
+        let index = spec.load().unwrap();
         let ex = Extraction {
-            index: spec.load().unwrap(),
+            inputs_sha256: index.content_sha256(),
+            index,
             net: Box::new(MeanColour(pre)),
             fingerprint: "abc".into(),
             batch_size: 4,
@@ -328,5 +368,17 @@ mod tests {
         other.instances.pop();
         let e = ex.check(&other, &path).unwrap_err().to_string();
         assert!(e.contains("instances"), "{e}");
+        // The same file given after an image was replaced at its path: refused.
+        let img = dir.path().join("data/cup/cup1/cup1-3.png");
+        assert!(img.is_file());
+        image::RgbImage::from_pixel(2, 2, image::Rgb([9, 9, 9]))
+            .save(&img)
+            .unwrap();
+        let ex = Extraction {
+            inputs_sha256: ex.index.content_sha256(),
+            ..ex
+        };
+        let e = ex.check(&file.meta, &path).unwrap_err().to_string();
+        assert!(e.contains("image files") && e.contains("replaced"), "{e}");
     }
 }

@@ -49,21 +49,13 @@ pub fn paired_table(r: &Results) -> String {
     for c in &r.comparisons {
         s.push_str(&format!(
             "| {} | {} | {} | {} |\n",
-            display(&c.strategy, c.diagnostic),
+            crate::strategy_label(&c.strategy, c.diagnostic),
             c.aia.pairs,
             diff(&c.aia, 4),
             diff(&c.all_classes, 1)
         ));
     }
     s
-}
-
-fn display(name: &str, diagnostic: bool) -> String {
-    if diagnostic {
-        format!("{name} (diagnostic)")
-    } else {
-        name.to_string()
-    }
 }
 
 fn pct(v: Option<f64>) -> String {
@@ -86,7 +78,7 @@ pub fn table(r: &Results) -> String {
         let d = &x.discovery;
         s.push_str(&format!(
             "| {} | {} | {:.4} ± {:.4} | {} | {}/{} | {} | {} | {}/{} | {} | {} |\n",
-            display(&x.strategy, x.diagnostic),
+            crate::strategy_label(&x.strategy, x.diagnostic),
             x.runs,
             x.aia_mean,
             x.aia_std,

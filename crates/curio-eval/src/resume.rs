@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use curio_registry::Component;
 use sha2::{Digest, Sha256};
 
-use crate::{EvalConfig, Prepared, RunRecord};
+use crate::{EvalConfig, RunRecord};
 
 /// Bumped whenever a run record gains information or the computation changes its rounding (3:
 /// the fused head step), so that older run files are recomputed.
@@ -14,10 +14,10 @@ const RECORD_VERSION: u32 = 3;
 
 /// A hash of everything that determines one run: Curio's version, the record format, the
 /// learner, the protocol (including the reported window), the strategy, the seed and the
-/// features.
+/// features' content (`digest`, [`Prepared::digest`]).
 pub(crate) fn fingerprint(
     cfg: &EvalConfig,
-    prep: &Prepared,
+    digest: &str,
     strategy: &Component,
     seed: u64,
 ) -> String {
@@ -32,12 +32,7 @@ pub(crate) fn fingerprint(
     );
     h.update(serde_json::to_string(strategy).unwrap_or_default());
     h.update(seed.to_le_bytes());
-    if let Some((_, meta)) = &prep.features {
-        h.update(&meta.weight_sha256);
-        h.update(&meta.backbone);
-        h.update(serde_json::to_string(&meta.sources).unwrap_or_default());
-    }
-    h.update((prep.instances.len() as u64).to_le_bytes());
+    h.update(digest);
     h.finalize()
         .iter()
         .take(12)
@@ -45,9 +40,15 @@ pub(crate) fn fingerprint(
         .collect()
 }
 
-/// Where the run of `strategy` (display name) and `seed` is stored under `runs_dir`.
+/// Where the run of `strategy` (display name) and `seed` is stored under `runs_dir`. Two
+/// names with one [`slug`] would share files; the config refuses them.
 pub(crate) fn run_path(runs_dir: &Path, strategy: &str, seed: u64) -> PathBuf {
-    let slug: String = strategy
+    runs_dir.join(format!("{}-seed{seed}.json", slug(strategy)))
+}
+
+/// A strategy's display name as a file name: ASCII letters, digits and `-` kept, the rest `_`.
+pub(crate) fn slug(strategy: &str) -> String {
+    strategy
         .chars()
         .map(|c| {
             if c.is_ascii_alphanumeric() || c == '-' {
@@ -56,8 +57,7 @@ pub(crate) fn run_path(runs_dir: &Path, strategy: &str, seed: u64) -> PathBuf {
                 '_'
             }
         })
-        .collect();
-    runs_dir.join(format!("{slug}-seed{seed}.json"))
+        .collect()
 }
 
 /// The finished run stored at `path`, if there is one with fingerprint `fp`.

@@ -154,6 +154,8 @@ pub fn compare(
 pub struct Between {
     /// The strategy.
     pub strategy: String,
+    /// It reads the true labels (a diagnostic bound), in either file.
+    pub diagnostic: bool,
     /// Average incremental accuracy, second minus first.
     pub aia: PairedDifference,
     /// The increment at which every class was learned, second minus first.
@@ -185,6 +187,7 @@ pub fn between(
             let (aia, all_classes) = aia_and_all_classes(&pairs, censor)?;
             Some(Between {
                 strategy: name.clone(),
+                diagnostic: pairs.iter().any(|(a, b)| a.diagnostic || b.diagnostic),
                 aia,
                 all_classes,
             })

@@ -46,6 +46,16 @@ impl Discovery {
     }
 }
 
+/// A strategy's name as every table, figure and comparison shows it: a diagnostic (one that
+/// reads the true labels) is marked `(diagnostic)`.
+pub fn strategy_label(name: &str, diagnostic: bool) -> String {
+    if diagnostic {
+        format!("{name} (diagnostic)")
+    } else {
+        name.to_string()
+    }
+}
+
 /// Mean and standard deviation (population, over seeds) per strategy.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StrategySummary {

@@ -206,7 +206,7 @@ pub fn table(keys: &[String], rows: &[(Vec<String>, StrategySummary)]) -> (Strin
         "|{}\n",
         "---|".repeat(keys.len() + 4 + sh.len().min(1))
     ));
-    let mut csv = format!("{},{sc}runs,aia_mean,aia_std,all_classes_mean,all_classes_std,final_accuracy_mean,final_accuracy_std\n", keys.join(","));
+    let mut csv = format!("{},{sc}diagnostic,runs,aia_mean,aia_std,all_classes_mean,all_classes_std,final_accuracy_mean,final_accuracy_std\n", keys.join(","));
     for (vals, s) in rows {
         let all = s.all_classes_mean.map_or("never".into(), |m| {
             format!("{m:.1} ± {:.1}", s.all_classes_std.unwrap_or(0.0))
@@ -215,14 +215,24 @@ pub fn table(keys: &[String], rows: &[(Vec<String>, StrategySummary)]) -> (Strin
             s.accuracy_mean.last().copied().unwrap_or(f64::NAN),
             s.accuracy_std.last().copied().unwrap_or(f64::NAN),
         );
-        let name = if sh.is_empty() {
-            String::new()
+        let mark = if s.diagnostic { " (diagnostic)" } else { "" };
+        let (vals_md, name) = if sh.is_empty() {
+            // The strategy axis names it: the mark goes on that value.
+            let at = keys.iter().position(|k| k == "strategy").unwrap_or(0);
+            let mut v = vals.clone();
+            if let Some(x) = v.get_mut(at) {
+                x.push_str(mark);
+            }
+            (v, String::new())
         } else {
-            format!(" {} |", s.strategy)
+            (
+                vals.clone(),
+                format!(" {} |", crate::strategy_label(&s.strategy, s.diagnostic)),
+            )
         };
         md.push_str(&format!(
             "| {} |{name} {} | {:.4} ± {:.4} | {} | {:.4} ± {:.4} |\n",
-            vals.join(" | "),
+            vals_md.join(" | "),
             s.runs,
             s.aia_mean,
             s.aia_std,
@@ -235,13 +245,14 @@ pub fn table(keys: &[String], rows: &[(Vec<String>, StrategySummary)]) -> (Strin
             .map(|v| format!("\"{}\"", v.replace('"', "'")))
             .collect();
         csv.push_str(&format!(
-            "{},{}{},{:.6},{:.6},{},{},{:.6},{:.6}\n",
+            "{},{}{},{},{:.6},{:.6},{},{},{:.6},{:.6}\n",
             quoted.join(","),
             if sc.is_empty() {
                 String::new()
             } else {
                 format!("{},", s.strategy)
             },
+            s.diagnostic,
             s.runs,
             s.aia_mean,
             s.aia_std,
@@ -266,4 +277,51 @@ pub fn write_table(
     crate::write_atomic(&out.join("sweep.md"), md.as_bytes())?;
     crate::write_atomic(&out.join("sweep.csv"), csv.as_bytes())?;
     Ok(md)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn summary(name: &str, diagnostic: bool) -> StrategySummary {
+        StrategySummary {
+            strategy: name.into(),
+            diagnostic,
+            runs: 2,
+            accuracy_mean: vec![0.5],
+            accuracy_std: vec![0.1],
+            classes_mean: vec![2.0],
+            classes_std: vec![0.0],
+            aia_mean: 0.5,
+            aia_std: 0.1,
+            all_classes_mean: None,
+            all_classes_std: None,
+            all_classes_reached: 0,
+            fallback_increments: 0,
+            discovery: Default::default(),
+        }
+    }
+
+    #[test]
+    fn diagnostics_are_marked_in_both_tables() {
+        let rows = vec![
+            (vec!["1".to_string()], summary("margin", false)),
+            (vec!["1".to_string()], summary("oracle", true)),
+        ];
+        let (md, csv) = table(&["seed".into()], &rows);
+        assert!(
+            md.contains("| oracle (diagnostic) |") && md.contains("| margin |"),
+            "{md}"
+        );
+        let lines: Vec<&str> = csv.lines().collect();
+        assert!(lines[0].starts_with("seed,strategy,diagnostic,"), "{csv}");
+        assert!(lines[1].starts_with("\"1\",margin,false,"), "{csv}");
+        assert!(lines[2].starts_with("\"1\",oracle,true,"), "{csv}");
+        // With a strategy axis, the mark goes on the axis value.
+        let (md, _) = table(
+            &["strategy".into()],
+            &[(vec!["oracle".into()], summary("oracle", true))],
+        );
+        assert!(md.contains("| oracle (diagnostic) |"), "{md}");
+    }
 }

@@ -24,7 +24,7 @@ use sha2::{Digest, Sha256};
 use thiserror::Error;
 
 /// Version of the feature file format.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 
 /// Bumped when the backbones compute their features differently (in rounding), so that cached
 /// files from the old code are recomputed rather than mixed with new ones. 2: the channels-last
@@ -96,6 +96,9 @@ pub struct FeatureMeta {
     pub sources: Vec<String>,
     /// Images skipped as unreadable.
     pub skipped: Vec<String>,
+    /// The data set's files when the features were made
+    /// ([`curio_data::DatasetIndex::content_sha256`]).
+    pub inputs_sha256: String,
 }
 
 /// Features of a data set, row per image.
@@ -171,15 +174,34 @@ pub struct Job<'a> {
     pub extractor: &'a dyn FeatureExtractor,
     /// sha256 of its weights.
     pub weight_sha256: &'a str,
+    /// The index's [`content_sha256`](curio_data::DatasetIndex::content_sha256): features are
+    /// made again when an image is replaced at the same path.
+    pub inputs_sha256: String,
 }
 
-impl Job<'_> {
+impl<'a> Job<'a> {
+    /// The job of `extractor` (weights `weight_sha256`) on `index`, whose files are read once
+    /// here for their digest.
+    pub fn new(
+        index: &'a DatasetIndex,
+        extractor: &'a dyn FeatureExtractor,
+        weight_sha256: &'a str,
+    ) -> Self {
+        Self {
+            index,
+            extractor,
+            weight_sha256,
+            inputs_sha256: index.content_sha256(),
+        }
+    }
+
     /// A key that changes whenever the images, the backbone, its weights, its preprocessing or
     /// the way features are computed ([`CACHE_REVISION`]) change.
     pub fn key(&self) -> String {
         let mut h = Sha256::new();
         h.update(self.extractor.name());
         h.update(self.weight_sha256);
+        h.update(&self.inputs_sha256);
         h.update(serde_json::to_string(self.extractor.preprocessing()).unwrap_or_default());
         h.update(serde_json::to_string(&self.index.items).unwrap_or_default());
         h.update(serde_json::to_string(&self.index.train).unwrap_or_default());
@@ -435,6 +457,7 @@ fn assemble(
         instances: index.train.iter().map(|i| i.name.clone()).collect(),
         sources,
         skipped,
+        inputs_sha256: job.inputs_sha256.clone(),
     };
     let rows = labels.len();
     let features =

@@ -26,6 +26,7 @@ fn small() -> FeatureFile {
             instances: vec!["i0".into()],
             sources: vec!["x0".into(), "x1".into()],
             skipped: vec![],
+            inputs_sha256: "none".into(),
         },
         features: ndarray::array![[1.0f32, 2.0, 3.0], [4.0, 5.0, 6.0]],
         labels: vec![0, 1],

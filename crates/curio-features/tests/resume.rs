@@ -66,11 +66,7 @@ fn interrupted_extraction_resumes_to_identical_bytes() {
     let index =
         curio_data::folder::load("toy", &dir.path().join("data"), &Default::default()).unwrap();
     let net = ColourStats(pre());
-    let job = Job {
-        index: &index,
-        extractor: &net,
-        weight_sha256: "none",
-    };
+    let job = Job::new(&index, &net, "none");
     let opts = ExtractOptions {
         chunk_size: 10,
         batch_size: 4,
@@ -116,11 +112,7 @@ fn a_corrupt_image_is_named_or_skipped() {
     std::fs::write(&bad, b"not a png").unwrap();
     let index = curio_data::folder::load("toy", &data, &Default::default()).unwrap();
     let net = ColourStats(pre());
-    let job = Job {
-        index: &index,
-        extractor: &net,
-        weight_sha256: "none",
-    };
+    let job = Job::new(&index, &net, "none");
     let opts = ExtractOptions {
         progress: false,
         ..Default::default()
@@ -141,4 +133,40 @@ fn a_corrupt_image_is_named_or_skipped() {
     assert_eq!(f.features.nrows(), 47);
     assert_eq!(f.meta.skipped.len(), 1);
     assert!(f.meta.skipped[0].ends_with("v03.png"));
+}
+
+#[test]
+fn an_image_replaced_at_the_same_path_is_extracted_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    tree(&data);
+    let cache = dir.path().join("cache");
+    let net = ColourStats(pre());
+    let opts = ExtractOptions {
+        progress: false,
+        ..Default::default()
+    };
+    let load = || curio_data::folder::load("toy", &data, &Default::default()).unwrap();
+    let index = load();
+    let (before, p1) =
+        curio_features::cached(&Job::new(&index, &net, "none"), &cache, &opts).unwrap();
+    // Same path, same size and shape, other pixels.
+    let replaced = data.join("c0/o1/v02.png");
+    image::RgbImage::from_pixel(6, 5, image::Rgb([250, 0, 0]))
+        .save(&replaced)
+        .unwrap();
+    let index = load();
+    let (after, p2) =
+        curio_features::cached(&Job::new(&index, &net, "none"), &cache, &opts).unwrap();
+    assert_ne!(p1, p2, "a new cache key");
+    let row = after
+        .meta
+        .sources
+        .iter()
+        .position(|s| s.ends_with("c0/o1/v02.png"))
+        .unwrap();
+    assert_ne!(before.features.row(row), after.features.row(row));
+    assert!((after.features[[row, 0]] - 250.0).abs() < 1e-3);
+    assert_eq!(after.meta.inputs_sha256, index.content_sha256());
+    assert_ne!(before.meta.inputs_sha256, after.meta.inputs_sha256);
 }

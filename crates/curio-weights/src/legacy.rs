@@ -102,6 +102,36 @@ impl Value {
     }
 }
 
+/// How deeply containers may nest: a state dict needs four levels; far deeper nesting would
+/// overflow the stack when the value is dropped.
+const MAX_DEPTH: usize = 32;
+
+/// Containers nested in `v`, counted with `v` (a scalar is 0). Values on the stack never nest
+/// deeper than [`MAX_DEPTH`], so this recursion is bounded.
+fn depth(v: &Value) -> usize {
+    match v {
+        Value::Tuple(x) | Value::List(x) => 1 + x.iter().map(depth).max().unwrap_or(0),
+        Value::Dict(x) => {
+            1 + x
+                .iter()
+                .map(|(k, v)| depth(k).max(depth(v)))
+                .max()
+                .unwrap_or(0)
+        }
+        _ => 0,
+    }
+}
+
+/// Refuse putting `items` into a container when it would nest deeper than [`MAX_DEPTH`].
+fn nest<'v>(items: impl IntoIterator<Item = &'v Value>) -> Result<(), WeightsError> {
+    if items.into_iter().any(|v| depth(v) >= MAX_DEPTH) {
+        return Err(bad(format!(
+            "the pickle nests containers more than {MAX_DEPTH} deep; a state dict needs a few"
+        )));
+    }
+    Ok(())
+}
+
 /// What copying memoised values may cost in all (a pickle can double a structure with every
 /// memo fetch); the backbones' files need a few thousand.
 const COPY_BUDGET: usize = 1 << 24;
@@ -379,6 +409,7 @@ impl<'a> Machine<'a> {
                 }
                 b't' => {
                     let items = self.pop_mark()?;
+                    nest(&items)?;
                     self.stack.push(Value::Tuple(items))
                 }
                 0x85..=0x87 => {
@@ -387,18 +418,22 @@ impl<'a> Machine<'a> {
                         return Err(bad("pickle stack underflow"));
                     }
                     let items = self.stack.split_off(self.stack.len() - n);
+                    nest(&items)?;
                     self.stack.push(Value::Tuple(items))
                 }
                 b'l' => {
                     let items = self.pop_mark()?;
+                    nest(&items)?;
                     self.stack.push(Value::List(items))
                 }
                 b'd' => {
                     let items = self.pop_mark()?;
+                    nest(&items)?;
                     self.stack.push(Value::Dict(pairs(items)?))
                 }
                 b'a' => {
                     let v = self.pop()?;
+                    nest([&v])?;
                     match self.top()? {
                         Value::List(l) => l.push(v),
                         _ => return Err(bad("APPEND to a non-list")),
@@ -406,6 +441,7 @@ impl<'a> Machine<'a> {
                 }
                 b'e' => {
                     let items = self.pop_mark()?;
+                    nest(&items)?;
                     match self.top()? {
                         Value::List(l) => l.extend(items),
                         _ => return Err(bad("APPENDS to a non-list")),
@@ -414,6 +450,7 @@ impl<'a> Machine<'a> {
                 b's' => {
                     let v = self.pop()?;
                     let k = self.pop()?;
+                    nest([&k, &v])?;
                     match self.top()? {
                         Value::Dict(d) => d.push((k, v)),
                         _ => return Err(bad("SETITEM on a non-dict")),
@@ -421,6 +458,7 @@ impl<'a> Machine<'a> {
                 }
                 b'u' => {
                     let items = self.pop_mark()?;
+                    nest(&items)?;
                     let p = pairs(items)?;
                     match self.top()? {
                         Value::Dict(d) => d.extend(p),
@@ -569,7 +607,10 @@ pub fn read_legacy(bytes: &[u8]) -> Result<Vec<(String, RawTensor)>, WeightsErro
     let Value::Dict(entries) = state else {
         return Err(bad("the state dict is not a dict"));
     };
-    let mut out = Vec::new();
+    // Every entry checked and sized before any is gathered: many entries may view one storage,
+    // so what all of them gather together is bounded, not just each.
+    let mut views = Vec::new();
+    let mut total = 0usize;
     for (name, t) in entries {
         let Value::Str(name) = name else {
             return Err(bad("state dict key is not a string"));
@@ -587,13 +628,26 @@ pub fn read_legacy(bytes: &[u8]) -> Result<Vec<(String, RawTensor)>, WeightsErro
         else {
             return Err(bad(format!("state dict entry `{name}` is not a tensor")));
         };
-        let (dtype, data) = storages
-            .get(&key)
-            .ok_or_else(|| bad(format!("storage {key} of `{name}` missing")))?;
-        out.push((
-            name.clone(),
-            gather(&name, *dtype, data, offset, &size, &stride)?,
-        ));
+        let n = size
+            .iter()
+            .try_fold(1usize, |a, &d| a.checked_mul(d))
+            .ok_or_else(|| bad(format!("`{name}` has an impossible size {size:?}")))?;
+        total = total.saturating_add(n);
+        if total > MAX_ELEMENTS {
+            return Err(bad(format!(
+                "`{name}` ({size:?}) takes the file past {MAX_ELEMENTS} elements in all; no backbone comes near that"
+            )));
+        }
+        if !storages.contains_key(&key) {
+            return Err(bad(format!("storage {key} of `{name}` missing")));
+        }
+        views.push((name, key, offset, size, stride));
+    }
+    let mut out = Vec::new();
+    for (name, key, offset, size, stride) in views {
+        let (dtype, data) = storages[&key];
+        let t = gather(&name, dtype, data, offset, &size, &stride)?;
+        out.push((name, t));
     }
     Ok(out)
 }
@@ -640,6 +694,10 @@ fn half_to_f32(h: u16) -> f32 {
     f32::from_bits(bits)
 }
 
+/// The elements all tensors of one file may hold together (1 GiB of f32); the backbones have a
+/// few million.
+const MAX_ELEMENTS: usize = 1 << 28;
+
 fn gather(
     name: &str,
     dtype: Dtype,
@@ -648,13 +706,8 @@ fn gather(
     size: &[usize],
     stride: &[usize],
 ) -> Result<RawTensor, WeightsError> {
-    /// No tensor of the backbones comes near this many elements (1 GiB of f32).
-    const MAX_ELEMENTS: usize = 1 << 28;
-    let n = size
-        .iter()
-        .try_fold(1usize, |a, &d| a.checked_mul(d))
-        .filter(|&n| n <= MAX_ELEMENTS)
-        .ok_or_else(|| bad(format!("`{name}` has an impossible size {size:?}")))?;
+    // Sized and bounded by the caller.
+    let n: usize = size.iter().product();
     let past = || bad(format!("`{name}` reads past its storage"));
     // Allocate no more than the storage can fill (strides may repeat elements; the vector grows).
     let mut out = Vec::with_capacity(n.min(data.len() / dtype.size() + 1));
@@ -832,5 +885,40 @@ pub(crate) mod tests {
         f.push(b'.');
         let e = read_legacy(&f).unwrap_err().to_string();
         assert!(e.contains("copies more values"), "{e}");
+    }
+
+    #[test]
+    fn deep_nesting_is_refused_not_a_stack_overflow() {
+        // 100,000 TUPLE1s around one integer: dropping it recursed once per level and aborted.
+        let mut f = vec![0x80, 2, 0x8a, 10];
+        f.extend(MAGIC);
+        f.push(b'.');
+        f.extend([0x80, 2, b'K', 1]);
+        f.extend(std::iter::repeat_n(0x85, 100_000));
+        f.push(b'.');
+        let e = read_legacy(&f).unwrap_err().to_string();
+        assert!(e.contains("nests containers more than 32 deep"), "{e}");
+    }
+
+    #[test]
+    fn many_views_of_one_storage_are_bounded_in_all() {
+        // Seventeen 255^3 views (stride 0) of one element: each under the per-file limit,
+        // together past it; refused before anything is gathered.
+        let bytes = file(|f| {
+            for i in 0..17 {
+                tensor(
+                    f,
+                    &format!("w{i}"),
+                    "FloatStorage",
+                    "0",
+                    6,
+                    &[255, 255, 255],
+                    &[0, 0, 0],
+                );
+            }
+            tensor(f, "n.num_batches_tracked", "LongStorage", "1", 1, &[], &[]);
+        });
+        let e = read_legacy(&bytes).unwrap_err().to_string();
+        assert!(e.contains("`w16`") && e.contains("elements in all"), "{e}");
     }
 }

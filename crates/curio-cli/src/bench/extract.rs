@@ -147,11 +147,7 @@ pub fn run(cache: &Path, root: &Path, against_pytorch: bool) -> Result<()> {
                 .collect::<curio_core::Result<Vec<_>>>()?;
         }
         let forward = t.elapsed().as_secs_f64() / REPEATS as f64;
-        let job = curio_features::Job {
-            index: &index,
-            extractor: &net,
-            weight_sha256: "bench",
-        };
+        let job = curio_features::Job::new(&index, &net, "bench");
         let t = Instant::now();
         curio_features::extract(
             &job,
