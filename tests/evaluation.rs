@@ -354,3 +354,77 @@ fn a_diagnostic_is_never_the_baseline() {
     let report = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
     assert!(report.contains("oracle (diagnostic)"), "{report}");
 }
+
+/// Records what a label-free strategy is shown: each candidate's id, label and first feature row.
+#[derive(Debug, Default)]
+struct Recorder(std::sync::Arc<std::sync::Mutex<Vec<(usize, Option<usize>, Vec<f32>)>>>);
+
+impl curio_core::QueryStrategy for Recorder {
+    fn name(&self) -> &str {
+        "recorder"
+    }
+    fn scores(
+        &self,
+        _: &dyn curio_core::LearnerView,
+        candidates: &[curio_core::Candidate<'_>],
+    ) -> curio_core::Result<Option<Vec<f64>>> {
+        let mut seen = self.0.lock().unwrap();
+        for c in candidates {
+            seen.push((c.id, c.label, c.features.row(0).to_vec()));
+        }
+        Ok(None)
+    }
+}
+
+#[test]
+fn label_free_strategies_see_no_labels_and_ids_that_say_nothing_of_the_class() {
+    let Some(prep) = prepared() else { return };
+    let log = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let mut reg = registry();
+    let l = log.clone();
+    reg.register_query(
+        "recorder",
+        Box::new(move |_| Ok(Box::new(Recorder(l.clone())) as Box<dyn curio_core::QueryStrategy>)),
+    );
+    let text = CONFIG
+        .replace("seeds = [0, 1]", "seeds = [3]")
+        .replace("increments = 12", "increments = 40");
+    let mut cfg = EvalConfig::parse(&text, "r.toml".as_ref()).unwrap();
+    cfg.strategies.truncate(1);
+    cfg.strategies[0].component = curio_registry::Component::kind("recorder");
+    let dir = tempfile::tempdir().unwrap();
+    evaluate(&cfg, &prep, dir.path(), &reg, &EvalOptions::default()).unwrap();
+    let seen = log.lock().unwrap();
+    assert_eq!(seen.len(), 200);
+    // The class of each candidate, found by its features; ids are class-ordered no more than
+    // chance: of the pairs with id a < id b, about half have class a <= class b... plus ties.
+    let class_of = |row: &[f32]| {
+        let i = prep
+            .instances
+            .iter()
+            .position(|x| x.row(0).to_vec() == row)
+            .unwrap();
+        prep.labels[i]
+    };
+    let pts: Vec<(usize, usize)> = seen
+        .iter()
+        .map(|(id, label, row)| {
+            assert_eq!(*label, None, "a label-free strategy was given a label");
+            (*id, class_of(row))
+        })
+        .collect();
+    let (mut concordant, mut pairs) = (0usize, 0usize);
+    for a in &pts {
+        for b in &pts {
+            if a.0 < b.0 && a.1 != b.1 {
+                pairs += 1;
+                concordant += (a.1 < b.1) as usize;
+            }
+        }
+    }
+    let share = concordant as f64 / pairs as f64;
+    assert!(
+        (0.35..0.65).contains(&share),
+        "ids predict the class order: {share:.3}"
+    );
+}

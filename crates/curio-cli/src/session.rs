@@ -169,10 +169,12 @@ impl<'a> Session<'a> {
         if pool.is_empty() {
             return Ok(None);
         }
-        let cands = curio_eval::draw_candidates(
+        let ids = curio_eval::CandidateIds::new(prep.instances.len(), self.seed);
+        let (drawn, cands) = curio_eval::draw_candidates(
             prep,
             &pool,
             self.candidates,
+            &ids,
             &mut seeded_rng(self.seed, POOL_STREAM + self.round),
         );
         let sel = self.strategy.select(
@@ -181,7 +183,7 @@ impl<'a> Session<'a> {
             1,
             &mut seeded_rng(self.seed, ASK_STREAM + self.round),
         )?;
-        let i = cands[sel.chosen[0]].id;
+        let i = drawn[sel.chosen[0]];
         let labels = self.learner.labels();
         let guess = if labels.is_empty() {
             None

@@ -104,6 +104,35 @@ impl DatasetIndex {
         s
     }
 
+    /// Check that every image is in exactly one training instance or in the test set (a
+    /// feature file marks test rows as those of no instance).
+    pub fn check_partition(&self) -> Result<(), DataError> {
+        let mut owners = vec![0u32; self.items.len()];
+        let all = self.train.iter().flat_map(|i| &i.items).chain(&self.test);
+        for &i in all {
+            match owners.get_mut(i) {
+                Some(n) => *n += 1,
+                None => {
+                    return Err(DataError::malformed(
+                        &self.root,
+                        format!("the index names image {i} of {}", self.items.len()),
+                    ))
+                }
+            }
+        }
+        if let Some(i) = owners.iter().position(|&n| n != 1) {
+            return Err(DataError::malformed(
+                &self.root,
+                format!(
+                    "{} is in {} of the training instances and test set, not exactly one",
+                    self.items[i].source.describe(),
+                    owners[i]
+                ),
+            ));
+        }
+        Ok(())
+    }
+
     /// sha256 of every file the index reads (each distinct image or IDX file once, in order:
     /// its path, length and bytes), so that a file replaced at the same path changes it. An
     /// unreadable file counts by its error, for extraction to report or skip.

@@ -146,6 +146,7 @@ pub fn load(dir: &Path, split: Split) -> Result<IdxImages, DataError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::index::Source;
 
     fn write_idx(dir: &Path, n: usize) {
         let mut img = vec![0, 0, 8, 3];
@@ -217,6 +218,47 @@ mod tests {
         }
         let e = parse(&huge).unwrap_err().to_string();
         assert!(e.contains("images of 4294967295x4294967295"), "{e}");
+    }
+
+    #[test]
+    fn a_group_that_never_fills_is_left_out_not_tested_on() {
+        let dir = tempfile::tempdir().unwrap();
+        write_idx(dir.path(), 25);
+        for f in ["images-idx3-ubyte", "labels-idx1-ubyte"] {
+            std::fs::copy(
+                dir.path().join(format!("t10k-{f}")),
+                dir.path().join(format!("train-{f}")),
+            )
+            .unwrap();
+        }
+        // Three training images per class (labels i % 10, 25 images): one full pair each for
+        // classes 0-4 and a leftover image.
+        let split = MnistSplit {
+            group_size: 2,
+            instances_per_class: 5,
+            test_per_class: 1,
+            class_names: None,
+        };
+        let idx = index("t", dir.path(), &split).unwrap();
+        let mut owner = vec![0usize; idx.items.len()];
+        for inst in &idx.train {
+            assert_eq!(inst.items.len(), 2);
+            for &i in &inst.items {
+                owner[i] += 1;
+            }
+        }
+        for &i in &idx.test {
+            owner[i] += 1;
+            assert!(
+                matches!(&idx.items[i].source, Source::Idx { file, .. } if file.ends_with("t10k-images-idx3-ubyte"))
+            );
+        }
+        assert!(
+            owner.iter().all(|&n| n == 1),
+            "every image is a training image or a test image: {owner:?}"
+        );
+        assert_eq!(idx.train.len(), 10);
+        assert_eq!(idx.test.len(), 10);
     }
 }
 
@@ -305,6 +347,8 @@ pub fn index(name: &str, dir: &Path, split: &MnistSplit) -> Result<crate::Datase
             split.group_size, split.instances_per_class, split.test_per_class
         ),
     };
+    // A group's images become items only once it is full: a group that never fills is left
+    // out, never mistaken for test images.
     let mut groups: Vec<Vec<usize>> = vec![Vec::new(); n_classes];
     let mut done = vec![0usize; n_classes];
     for (i, &l) in train.labels.iter().enumerate() {
@@ -312,20 +356,22 @@ pub fn index(name: &str, dir: &Path, split: &MnistSplit) -> Result<crate::Datase
         if done[l] >= split.instances_per_class {
             continue;
         }
-        groups[l].push(idx.items.len());
-        idx.items.push(Item {
-            source: Source::Idx {
-                file: trf.clone(),
-                index: i,
-            },
-            label: l,
-        });
+        groups[l].push(i);
         if groups[l].len() == split.group_size {
-            let n = done[l];
+            let first = idx.items.len();
+            for f in std::mem::take(&mut groups[l]) {
+                idx.items.push(Item {
+                    source: Source::Idx {
+                        file: trf.clone(),
+                        index: f,
+                    },
+                    label: l,
+                });
+            }
             idx.train.push(Instance {
-                name: format!("{}#{n}", idx.classes[l]),
+                name: format!("{}#{}", idx.classes[l], done[l]),
                 label: l,
-                items: std::mem::take(&mut groups[l]),
+                items: (first..idx.items.len()).collect(),
             });
             done[l] += 1;
         }

@@ -91,18 +91,48 @@ impl Prepared {
     }
 }
 
-/// `m` candidates drawn uniformly without replacement from `pool`, with their features.
+/// The ids strategies see for one run or session: a seeded permutation of the instances, so an
+/// id names an instance throughout the run but says nothing of its class or its place in the
+/// data set (instances are stored class by class).
+#[derive(Debug, Clone)]
+pub struct CandidateIds(Vec<usize>);
+
+impl CandidateIds {
+    /// The stream of [`curio_core::seeded_rng`] the permutation is drawn from.
+    pub const STREAM: u64 = 4;
+
+    /// Ids for `n` instances, drawn from `seed`.
+    pub fn new(n: usize, seed: u64) -> Self {
+        use rand::seq::SliceRandom;
+        let mut ids: Vec<usize> = (0..n).collect();
+        ids.shuffle(&mut curio_core::seeded_rng(seed, Self::STREAM));
+        Self(ids)
+    }
+
+    /// The id of instance `i`.
+    pub fn of(&self, i: usize) -> usize {
+        self.0[i]
+    }
+}
+
+/// `m` candidates drawn uniformly without replacement from `pool` (instance indices), with
+/// their features and their `ids`: the drawn instances, and the candidates in the same order.
 pub fn draw_candidates<'a>(
     prep: &'a Prepared,
     pool: &[usize],
     m: usize,
+    ids: &CandidateIds,
     rng: &mut dyn rand::RngCore,
-) -> Vec<Candidate<'a>> {
-    let picks = sample(rng, pool.len(), m.min(pool.len())).into_vec();
-    picks
+) -> (Vec<usize>, Vec<Candidate<'a>>) {
+    let drawn: Vec<usize> = sample(rng, pool.len(), m.min(pool.len()))
+        .into_iter()
+        .map(|p| pool[p])
+        .collect();
+    let cands = drawn
         .iter()
-        .map(|&p| Candidate::new(pool[p], prep.instances[pool[p]].view()))
-        .collect()
+        .map(|&i| Candidate::new(ids.of(i), prep.instances[i].view()))
+        .collect();
+    (drawn, cands)
 }
 
 /// A data set index and the backbone that will read it, as a config describes them.

@@ -3,12 +3,12 @@
 
 use std::time::Instant;
 
-use curio_core::{seeded_rng, Candidate, QueryStrategy};
+use curio_core::{seeded_rng, QueryStrategy};
 use curio_learner::Labeled;
 use curio_registry::{LearnerConfig, Registry};
 use serde::{Deserialize, Serialize};
 
-use crate::{draw_candidates, EvalError, Prepared, ProtocolConfig};
+use crate::{draw_candidates, CandidateIds, EvalError, Prepared, ProtocolConfig};
 
 /// One increment of one run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -86,23 +86,20 @@ pub fn run_protocol(
     let mut seen = vec![false; prep.n_classes.max(1)];
     let is_new = |seen: &[bool], i: usize| !seen.get(prep.labels[i]).copied().unwrap_or(true);
     let diagnostic = strategy.reads_labels();
+    let opaque = CandidateIds::new(prep.instances.len(), seed);
     let mut records = Vec::new();
     let mut all_at = None;
     for inc in 1..=protocol.increments {
         if pool.is_empty() {
             break;
         }
-        let mut cands = draw_candidates(prep, &pool, protocol.candidates, &mut pool_rng);
+        let (ids, mut cands) =
+            draw_candidates(prep, &pool, protocol.candidates, &opaque, &mut pool_rng);
         if diagnostic {
-            cands = cands
-                .into_iter()
-                .map(|c| Candidate {
-                    label: Some(prep.labels[c.id]),
-                    ..c
-                })
-                .collect();
+            for (c, &i) in cands.iter_mut().zip(&ids) {
+                c.label = Some(prep.labels[i]);
+            }
         }
-        let ids: Vec<usize> = cands.iter().map(|c| c.id).collect();
         let sel = strategy
             .select(&learner, &cands, protocol.ask, &mut ask_rng)
             .map_err(learn_err)?;

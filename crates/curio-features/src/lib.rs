@@ -55,6 +55,9 @@ pub enum FeatureError {
     /// The extractor failed.
     #[error("feature extraction failed: {0}")]
     Extractor(#[from] curio_core::CurioError),
+    /// The data set's index is inconsistent.
+    #[error(transparent)]
+    Data(#[from] curio_data::DataError),
     /// Extraction was stopped (a stop flag, or the test hook) after some chunks.
     #[error("extraction stopped after {0} chunks (resume by running again)")]
     Stopped(usize),
@@ -291,6 +294,7 @@ pub fn extract(
     opts: &ExtractOptions,
 ) -> Result<FeatureFile, FeatureError> {
     let index = job.index;
+    index.check_partition()?;
     let dim = job.extractor.dim();
     let n = index.items.len();
     let chunk = opts.chunk_size.max(1);

@@ -236,9 +236,10 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
             l.restore(memory.clone(), &Default::default(), t - 1)?;
             let start = Instant::now();
             let pool: Vec<usize> = (t - 1..400).collect();
-            let cands = curio_eval::draw_candidates(&prep, &pool, 5, &mut rng);
+            let ids = curio_eval::CandidateIds::new(prep.instances.len(), 0);
+            let (drawn, cands) = curio_eval::draw_candidates(&prep, &pool, 5, &ids, &mut rng);
             let sel = strat.select(&l, &cands, 1, &mut rng)?;
-            let i = cands[sel.chosen[0]].id;
+            let i = drawn[sel.chosen[0]];
             l.learn(prep.instances[i].view(), prep.labels[i], &mut rng)?;
             let _acc = l.accuracy(prep.test_x.view(), &prep.test_y)?;
             let rehearsed = match budget {
