@@ -220,14 +220,18 @@ impl<'a> Session<'a> {
             Some(q) if q.id == id => q.clone(),
             _ => return Err(Refused::NotOpen(id).into()),
         };
+        // Staged: the learner, the names and the question change only once the new state is on
+        // disk; when saving fails the learner is put back, and the question stays open.
+        let mut names = self.state.class_names.clone();
+        let mut asked = self.asked.clone();
         let mut new = false;
         if let Some(name) = answer {
-            let label = match self.state.class_names.iter().position(|c| c == name) {
+            let label = match names.iter().position(|c| c == name) {
                 Some(l) => l,
                 None => {
-                    self.state.class_names.push(name.to_string());
+                    names.push(name.to_string());
                     new = true;
-                    self.state.class_names.len() - 1
+                    names.len() - 1
                 }
             };
             self.learner.learn(
@@ -235,18 +239,25 @@ impl<'a> Session<'a> {
                 label,
                 &mut seeded_rng(self.seed, LEARN_STREAM + self.round),
             )?;
-            self.asked.push(self.prep.names[q.instance].clone());
+            asked.push(self.prep.names[q.instance].clone());
         }
-        self.round += 1;
-        let names = std::mem::take(&mut self.state.class_names);
-        let extra = std::mem::take(&mut self.state.extra);
-        self.state = LearnerState::capture(&self.learner, &self.state.learner, names);
-        self.state.extra = extra;
-        self.state.extra.insert("round".into(), self.round.into());
-        self.state
-            .extra
-            .insert("asked".into(), serde_json::to_value(&self.asked)?);
-        self.state.save(&self.path)?;
+        let round = self.round + 1;
+        let mut next = LearnerState::capture(&self.learner, &self.state.learner, names);
+        next.extra = self.state.extra.clone();
+        next.extra.insert("round".into(), round.into());
+        next.extra
+            .insert("asked".into(), serde_json::to_value(&asked)?);
+        if let Err(e) = next.save(&self.path) {
+            if answer.is_some() {
+                let s = &self.state;
+                self.learner
+                    .restore(s.memory.clone(), &s.classifier, s.increments)?;
+            }
+            return Err(e.into());
+        }
+        self.state = next;
+        self.round = round;
+        self.asked = asked;
         self.open = None;
         Ok(new)
     }
@@ -288,5 +299,76 @@ impl<'a> Session<'a> {
     /// The state file.
     pub fn path(&self) -> &Path {
         &self.path
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::Array2;
+
+    const CONFIG: &str = r#"
+name = "t"
+[dataset]
+kind = "mnist"
+root = "unused"
+[backbone]
+kind = "none"
+[learner]
+clusterer = { kind = "agg-var", threshold = 1.0 }
+rehearsal = { kind = "gaussian" }
+classifier = { kind = "linear", epochs = 5 }
+[protocol]
+increments = 3
+seeds = [0]
+[[strategies]]
+kind = "random"
+"#;
+
+    /// Two classes of four-image instances in separate blobs.
+    fn prepared() -> curio_eval::Prepared {
+        let blob = |c: usize, i: usize| {
+            Array2::from_shape_fn((4, 3), |(r, d)| (c * 10 + d) as f32 + 0.01 * (i + r) as f32)
+        };
+        let (labels, instances): (Vec<usize>, Vec<Array2<f32>>) =
+            (0..6).map(|i| (i % 2, blob(i % 2, i))).unzip();
+        curio_eval::Prepared {
+            names: (0..6).map(|i| format!("i{i}")).collect(),
+            sources: (0..6).map(|i| vec![format!("img{i}.png")]).collect(),
+            test_x: blob(0, 9),
+            test_y: vec![0; 4],
+            instances,
+            labels,
+            n_classes: 2,
+            features: None,
+        }
+    }
+
+    #[test]
+    fn an_answer_whose_state_cannot_be_saved_is_not_learned() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = curio_eval::EvalConfig::parse(CONFIG, "t.toml".as_ref()).unwrap();
+        let prep = prepared();
+        let folder = dir.path().join("state");
+        let path = folder.join("s.json");
+        let registry = Registry::with_builtins();
+        let mut s = Session::open(&mut cfg, &prep, &path, 1, &registry).unwrap();
+        let q = s.question().unwrap().unwrap();
+        // The state's folder is a file now: saving fails (as root, permissions would not).
+        std::fs::write(&folder, b"in the way").unwrap();
+        assert!(s.answer(q.id, Some("cup")).is_err());
+        assert_eq!(s.round(), 0);
+        assert!(s.class_names().is_empty());
+        assert_eq!(s.learner.increments(), 0);
+        assert_eq!(s.learner.memory().n_classes(), 0);
+        assert_eq!(s.question().unwrap().unwrap().id, q.id, "still open");
+        // Retried once the folder can be written: learned once.
+        std::fs::remove_file(&folder).unwrap();
+        assert!(s.answer(q.id, Some("cup")).unwrap());
+        assert_eq!(s.learner.increments(), 1);
+        assert_eq!(s.learner.memory().classes[0].represented(), 4);
+        let saved = LearnerState::load(&path).unwrap();
+        assert_eq!(saved.class_names, vec!["cup".to_string()]);
+        assert_eq!(saved.increments, 1);
     }
 }

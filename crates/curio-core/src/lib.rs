@@ -10,6 +10,7 @@
 
 mod apportion;
 mod error;
+pub mod fsio;
 mod memory;
 mod params;
 mod rng;
@@ -17,6 +18,7 @@ mod roles;
 
 pub use apportion::apportion;
 pub use error::{CurioError, ParamError, Result};
+pub use fsio::{write_atomic, write_atomic_with};
 pub use memory::{ClassClusters, Cluster, ClusterMemory};
 pub use params::{check_finite, check_positive, check_range, Checked};
 pub use rng::{seeded_rng, CurioRng};

@@ -18,7 +18,6 @@ pub mod stats;
 mod summary;
 pub mod sweep;
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use curio_core::QueryStrategy;
@@ -95,29 +94,12 @@ pub enum EvalError {
     Other(String),
 }
 
-/// Write `bytes` to `path` atomically (temporary file in the same directory, then rename).
+/// [`curio_core::write_atomic`], its error naming `path` as an [`EvalError::Write`].
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
-    let werr = |m: String| EvalError::Write {
+    curio_core::write_atomic(path, bytes).map_err(|e| EvalError::Write {
         path: path.to_path_buf(),
-        message: m,
-    };
-    let dir = path.parent().unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(|e| werr(e.to_string()))?;
-    let mut tmp = tempfile::Builder::new()
-        .prefix(".tmp")
-        .tempfile_in(dir)
-        .map_err(|e| werr(e.to_string()))?;
-    tmp.write_all(bytes).map_err(|e| werr(e.to_string()))?;
-    // Temporary files are created 0600; results are shared like any other output file.
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        tmp.as_file()
-            .set_permissions(std::fs::Permissions::from_mode(0o644))
-            .map_err(|e| werr(e.to_string()))?;
-    }
-    tmp.persist(path).map_err(|e| werr(e.error.to_string()))?;
-    Ok(())
+        message: e.to_string(),
+    })
 }
 
 /// This process's peak resident memory in bytes (Linux: `VmHWM` in /proc/self/status).

@@ -10,7 +10,6 @@
 #![deny(missing_docs)]
 
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::sync_channel;
 use std::time::Instant;
@@ -235,16 +234,7 @@ fn bytes_f32(v: &[f32]) -> Vec<u8> {
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), FeatureError> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
-    let mut tmp = tempfile::Builder::new()
-        .prefix(".tmp")
-        .tempfile_in(dir)
-        .map_err(|e| file_err(dir, e))?;
-    tmp.write_all(bytes).map_err(|e| file_err(path, e))?;
-    tmp.as_file().sync_all().map_err(|e| file_err(path, e))?;
-    tmp.persist(path).map_err(|e| file_err(path, e.error))?;
-    Ok(())
+    curio_core::write_atomic(path, bytes).map_err(|e| file_err(path, e))
 }
 
 /// One chunk's result: kept flags and the features of the kept images.

@@ -169,4 +169,10 @@ fn an_image_replaced_at_the_same_path_is_extracted_again() {
     assert!((after.features[[row, 0]] - 250.0).abs() < 1e-3);
     assert_eq!(after.meta.inputs_sha256, index.content_sha256());
     assert_ne!(before.meta.inputs_sha256, after.meta.inputs_sha256);
+    // Readable by all, as any output file (temporary files start 0600).
+    use std::os::unix::fs::PermissionsExt;
+    for f in [p2.clone(), curio_features::sidecar(&p2)] {
+        let mode = std::fs::metadata(&f).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o644, "{}", f.display());
+    }
 }

@@ -129,13 +129,15 @@ impl Learner {
             ));
         };
         let dim = first.features.ncols();
-        if self.memory.dim == 0 {
-            self.memory.dim = dim;
-        }
+        let expected = if self.memory.dim == 0 {
+            dim
+        } else {
+            self.memory.dim
+        };
         for b in batch {
-            if b.features.ncols() != self.memory.dim {
+            if b.features.ncols() != expected {
                 return Err(CurioError::Dimension {
-                    expected: self.memory.dim,
+                    expected,
                     got: b.features.ncols(),
                 });
             }
@@ -145,6 +147,25 @@ impl Learner {
                     b.label
                 )));
             }
+        }
+        // Staged: on any error below, the memory and the head are put back as they were, so a
+        // failed increment changes nothing and can be retried.
+        let undo = Undo::take(&self.memory, batch, self.max_clusters.is_some());
+        let head = (self.increments > 0).then(|| self.classifier.state());
+        let result = self.stage(batch, dim, rng);
+        if result.is_err() {
+            undo.apply(&mut self.memory);
+            if let Some(h) = &head {
+                self.classifier.load_state(h)?;
+            }
+        }
+        result
+    }
+
+    /// [`Learner::learn_increment`] on checked input, changing the learner as it goes.
+    fn stage(&mut self, batch: &[Labeled<'_>], dim: usize, rng: &mut dyn RngCore) -> Result<()> {
+        if self.memory.dim == 0 {
+            self.memory.dim = dim;
         }
         // 1. Pseudo-exemplars of what every class held before this increment.
         let mut parts: Vec<Array2<f32>> = Vec::new();
@@ -298,6 +319,51 @@ impl LearnerView for Learner {
     }
 }
 
+/// What an increment may change in the memory, saved before it starts: the classes it learns
+/// (a new one is removed again), or the whole memory when a cluster budget may reduce any class.
+enum Undo {
+    Whole(ClusterMemory),
+    Classes {
+        dim: usize,
+        len: usize,
+        saved: Vec<(usize, curio_core::ClassClusters)>,
+    },
+}
+
+impl Undo {
+    fn take(memory: &ClusterMemory, batch: &[Labeled<'_>], whole: bool) -> Self {
+        if whole {
+            return Undo::Whole(memory.clone());
+        }
+        let mut saved: Vec<(usize, curio_core::ClassClusters)> = Vec::new();
+        for b in batch {
+            if let Some(i) = memory.index_of(b.label) {
+                if saved.iter().all(|(j, _)| *j != i) {
+                    saved.push((i, memory.classes[i].clone()));
+                }
+            }
+        }
+        Undo::Classes {
+            dim: memory.dim,
+            len: memory.classes.len(),
+            saved,
+        }
+    }
+
+    fn apply(self, memory: &mut ClusterMemory) {
+        match self {
+            Undo::Whole(m) => *memory = m,
+            Undo::Classes { dim, len, saved } => {
+                memory.dim = dim;
+                memory.classes.truncate(len);
+                for (i, c) in saved {
+                    memory.classes[i] = c;
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -348,6 +414,84 @@ mod tests {
         l.learn(ndarray::array![[9.0f32, 0.0]].view(), 7, &mut rng)
             .unwrap();
         assert_eq!(origin(&l, 0), vec![Some(1), Some(4)]);
+    }
+
+    /// A real head that, once told to, fits and then reports an error (a fit that fails late).
+    #[derive(Debug)]
+    struct FailsLate(
+        Box<dyn Classifier>,
+        std::sync::Arc<std::sync::atomic::AtomicBool>,
+    );
+
+    impl Classifier for FailsLate {
+        fn name(&self) -> &str {
+            "fails-late"
+        }
+        fn fit(&mut self, d: &TrainingSet, m: &ClusterMemory, r: &mut dyn RngCore) -> Result<()> {
+            self.0.fit(d, m, r)?;
+            if self.1.load(std::sync::atomic::Ordering::SeqCst) {
+                return Err(CurioError::Other("the fit failed".into()));
+            }
+            Ok(())
+        }
+        fn predict_proba(&self, x: ArrayView2<'_, f32>) -> Result<Array2<f32>> {
+            self.0.predict_proba(x)
+        }
+        fn state(&self) -> curio_core::ClassifierState {
+            self.0.state()
+        }
+        fn load_state(&mut self, s: &curio_core::ClassifierState) -> Result<()> {
+            self.0.load_state(s)
+        }
+    }
+
+    #[test]
+    fn a_failed_increment_changes_nothing() {
+        let fail = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let head = NearestCentroidParams::default().check().unwrap();
+        let mut l = Learner::new(
+            Box::new(AggVarParams { threshold: 1.0 }.check().unwrap()),
+            Box::new(GaussianParams::default().check().unwrap()),
+            Box::new(FailsLate(Box::new(head), fail.clone())),
+        );
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        l.learn(ndarray::array![[0.0f32, 0.0]].view(), 1, &mut rng)
+            .unwrap();
+        l.learn(ndarray::array![[5.0f32, 5.0]].view(), 2, &mut rng)
+            .unwrap();
+        let probe = ndarray::array![[9.0f32, 0.0], [4.0, 4.0], [0.1, 0.0]];
+        let (memory, head, p) = (
+            l.memory().clone(),
+            l.classifier.state(),
+            l.predict_proba(probe.view()).unwrap(),
+        );
+        fail.store(true, std::sync::atomic::Ordering::SeqCst);
+        // A new class and a known one in one increment; the head fits, then fails.
+        let (x3, x1) = (
+            ndarray::array![[9.0f32, 0.0]],
+            ndarray::array![[0.0f32, 3.0]],
+        );
+        let batch = [
+            Labeled {
+                features: x3.view(),
+                label: 3,
+            },
+            Labeled {
+                features: x1.view(),
+                label: 1,
+            },
+        ];
+        let e = l.learn_increment(&batch, &mut rng).unwrap_err().to_string();
+        assert!(e.contains("the fit failed"), "{e}");
+        assert_eq!(l.memory(), &memory);
+        assert_eq!(l.classifier.state(), head);
+        assert_eq!(l.predict_proba(probe.view()).unwrap(), p);
+        assert_eq!(l.increments(), 2);
+        // Retried, it learns the increment once.
+        fail.store(false, std::sync::atomic::Ordering::SeqCst);
+        l.learn_increment(&batch, &mut rng).unwrap();
+        assert_eq!(l.labels(), vec![1, 2, 3]);
+        assert_eq!(l.memory().classes[0].represented(), 2);
     }
 
     /// Records how many rows each fit trains on.

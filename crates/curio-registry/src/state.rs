@@ -102,26 +102,13 @@ impl LearnerState {
             path: path.to_path_buf(),
             message: m,
         };
-        let dir = path
-            .parent()
-            .filter(|p| !p.as_os_str().is_empty())
-            .unwrap_or(Path::new("."));
-        std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;
-        let tmp = tempfile::NamedTempFile::new_in(dir).map_err(|e| err(e.to_string()))?;
-        let mut w = std::io::BufWriter::new(tmp.as_file());
-        serde_json::to_writer(&mut w, self).map_err(|e| err(e.to_string()))?;
-        std::io::Write::flush(&mut w).map_err(|e| err(e.to_string()))?;
-        drop(w);
-        // Temporary files are created 0600; a state file is shared like any other output.
-        #[cfg(unix)]
-        {
-            use std::os::unix::fs::PermissionsExt;
-            tmp.as_file()
-                .set_permissions(std::fs::Permissions::from_mode(0o644))
-                .map_err(|e| err(e.to_string()))?;
-        }
-        tmp.persist(path).map_err(|e| err(e.error.to_string()))?;
-        Ok(())
+        curio_core::write_atomic_with(path, |tmp| {
+            let f = std::fs::OpenOptions::new().write(true).open(tmp)?;
+            let mut w = std::io::BufWriter::new(f);
+            serde_json::to_writer(&mut w, self)?;
+            std::io::Write::flush(&mut w)
+        })
+        .map_err(|e| err(e.to_string()))
     }
 
     /// Read `path`, checking format and version.
