@@ -18,6 +18,8 @@ pub fn run(
     registry: &curio_registry::Registry,
 ) -> Result<()> {
     let mut session = Session::open(cfg, prep, state_path, seed, registry)?;
+    let root = std::fs::canonicalize(cfg.dataset.root()).unwrap_or_default();
+    let shown = images_folder(state_path);
     let mut out = std::io::stdout().lock();
     let mut done = 0usize;
     while rounds.is_none_or(|r| done < r) {
@@ -25,12 +27,11 @@ pub fn run(
             writeln!(out, "every instance has been asked about")?;
             break;
         };
-        // An opaque id: instance names may carry the class (e.g. the folder name).
+        // No instance name or image path: they may carry the class (e.g. the folder name).
         writeln!(
             out,
-            "question {}: what is instance #{}? ({} images{})",
+            "question {}: what is this instance? ({} images{})",
             q.id,
-            q.instance,
             prep.instances[q.instance].nrows(),
             if q.fallback {
                 ", chosen at random: nothing learned yet"
@@ -38,8 +39,8 @@ pub fn run(
                 ""
             }
         )?;
-        for src in &q.images[..q.images.len().min(3)] {
-            writeln!(out, "  {src}")?;
+        for p in show(&session, q.id, q.images.len().min(3), &root, &shown)? {
+            writeln!(out, "  {}", p.display())?;
         }
         if !session.class_names().is_empty() {
             writeln!(out, "  known classes: {}", session.class_names().join(", "))?;
@@ -78,4 +79,33 @@ pub fn run(
         )?;
     }
     Ok(())
+}
+
+/// Where the open question's images are put for the person to look at: beside the state file.
+fn images_folder(state: &Path) -> std::path::PathBuf {
+    let mut name = state.file_name().unwrap_or_default().to_os_string();
+    name.push(".images");
+    state.with_file_name(name)
+}
+
+/// Copies of the open question's first `n` images under names that say nothing
+/// (`question-ID-K.png`), replacing the last question's; their paths.
+fn show(
+    session: &Session<'_>,
+    id: u64,
+    n: usize,
+    root: &Path,
+    folder: &Path,
+) -> Result<Vec<std::path::PathBuf>> {
+    let _ = std::fs::remove_dir_all(folder);
+    std::fs::create_dir_all(folder)?;
+    let mut out = Vec::new();
+    for k in 0..n {
+        if let Some((bytes, ext)) = session.open_image(k, root) {
+            let p = folder.join(format!("question-{id}-{}.{ext}", k + 1));
+            std::fs::write(&p, bytes)?;
+            out.push(p);
+        }
+    }
+    Ok(out)
 }

@@ -66,6 +66,8 @@ pub struct Session<'a> {
     open: Option<Question>,
     /// Candidates drawn per question (`protocol.candidates`).
     candidates: usize,
+    /// IDX files read for [`Session::open_image`].
+    idx: curio_data::IdxCache,
 }
 
 fn extra_u64(s: &LearnerState, key: &str) -> Option<u64> {
@@ -88,6 +90,47 @@ fn features_id(prep: &curio_eval::Prepared) -> String {
 }
 
 impl<'a> Session<'a> {
+    /// What [`Session::open`] would refuse that needs no features, checked before they are
+    /// prepared: the config's first strategy reading the true labels (a person gives them), and
+    /// a state file at `state_path` made with another learner config.
+    pub fn check_before_features(
+        cfg: &curio_eval::EvalConfig,
+        state_path: &Path,
+        registry: &Registry,
+    ) -> Result<()> {
+        let Some(first) = cfg.strategies.first() else {
+            bail!("the config has no [[strategies]]")
+        };
+        if registry.query(&first.component)?.reads_labels() {
+            bail!(
+                "strategies[0] (`{}`) is a diagnostic that reads the candidates' true labels; `curio ask` asks a person for them: put a label-free strategy first",
+                first.display()
+            );
+        }
+        if state_path.exists() {
+            Self::check_learner(&LearnerState::load(state_path)?, cfg, state_path)?;
+        }
+        Ok(())
+    }
+
+    /// Refuse a state made with a learner config other than `cfg`'s, naming both.
+    fn check_learner(
+        s: &LearnerState,
+        cfg: &curio_eval::EvalConfig,
+        state_path: &Path,
+    ) -> Result<()> {
+        let config_learner = serde_json::to_value(&cfg.learner)?;
+        if let Some(theirs) = s.extra.get("config_learner") {
+            if theirs != &config_learner {
+                bail!(
+                    "{}: this state was made with the learner config {theirs}, but the config gives {config_learner}; use another --state or the config it was made with",
+                    state_path.display()
+                );
+            }
+        }
+        Ok(())
+    }
+
     /// Continue from `state_path`, or start a new state there (calibrating the config first).
     /// A state made with another learner config or other features is refused, naming both.
     pub fn open(
@@ -101,14 +144,7 @@ impl<'a> Session<'a> {
         let features = features_id(prep);
         let state = if state_path.exists() {
             let s = LearnerState::load(state_path)?;
-            if let Some(theirs) = s.extra.get("config_learner") {
-                if theirs != &config_learner {
-                    bail!(
-                        "{}: this state was made with the learner config {theirs}, but the config gives {config_learner}; use another --state or the config it was made with",
-                        state_path.display()
-                    );
-                }
-            }
+            Self::check_learner(&s, cfg, state_path)?;
             if let Some(theirs) = s.extra.get("features").and_then(|v| v.as_str()) {
                 if theirs != features {
                     bail!(
@@ -138,10 +174,8 @@ impl<'a> Session<'a> {
             .get("asked")
             .and_then(|a| serde_json::from_value(a.clone()).ok())
             .unwrap_or_default();
-        let Some(strategy_cfg) = cfg.strategies.first() else {
-            bail!("the config has no [[strategies]]")
-        };
-        let strategy = registry.query(&strategy_cfg.component)?;
+        Self::check_before_features(cfg, Path::new(""), registry)?;
+        let strategy = registry.query(&cfg.strategies[0].component)?;
         Ok(Self {
             prep,
             path: state_path.to_path_buf(),
@@ -153,6 +187,7 @@ impl<'a> Session<'a> {
             asked,
             open: None,
             candidates: cfg.protocol.candidates,
+            idx: Default::default(),
         })
     }
 
@@ -262,6 +297,30 @@ impl<'a> Session<'a> {
         Ok(new)
     }
 
+    /// Image `k` of the open question, as the person is shown it: encoded bytes and a file
+    /// extension, never a name (paths carry the class). Only files under `root` are read
+    /// (symlinks resolved); an IDX image (`file#index`) is decoded and given as PNG.
+    pub fn open_image(&self, k: usize, root: &Path) -> Option<(Vec<u8>, &'static str)> {
+        let src = self.open.as_ref()?.images.get(k)?;
+        let under = |p: &Path| {
+            let real = std::fs::canonicalize(p).ok()?;
+            (real.starts_with(root) && real.is_file()).then_some(real)
+        };
+        if let Some(real) = under(Path::new(src)) {
+            let ext = match real.extension().and_then(|e| e.to_str()) {
+                Some(e) if e.eq_ignore_ascii_case("png") => "png",
+                _ => "jpg",
+            };
+            return Some((std::fs::read(&real).ok()?, ext));
+        }
+        let (file, index) = src.rsplit_once('#')?;
+        let real = under(Path::new(file))?;
+        let img = self.idx.image(&real, index.parse().ok()?).ok()?;
+        let mut png = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut png, image::ImageFormat::Png).ok()?;
+        Some((png.into_inner(), "png"))
+    }
+
     /// Rounds so far (answered or skipped).
     pub fn round(&self) -> u64 {
         self.round
@@ -307,7 +366,7 @@ mod tests {
     use super::*;
     use ndarray::Array2;
 
-    const CONFIG: &str = r#"
+    pub(super) const CONFIG: &str = r#"
 name = "t"
 [dataset]
 kind = "mnist"
@@ -326,7 +385,7 @@ kind = "random"
 "#;
 
     /// Two classes of four-image instances in separate blobs.
-    fn prepared() -> curio_eval::Prepared {
+    pub(super) fn prepared() -> curio_eval::Prepared {
         let blob = |c: usize, i: usize| {
             Array2::from_shape_fn((4, 3), |(r, d)| (c * 10 + d) as f32 + 0.01 * (i + r) as f32)
         };
@@ -370,5 +429,44 @@ kind = "random"
         let saved = LearnerState::load(&path).unwrap();
         assert_eq!(saved.class_names, vec!["cup".to_string()]);
         assert_eq!(saved.increments, 1);
+    }
+}
+
+#[cfg(test)]
+mod image_tests {
+    use super::*;
+
+    #[test]
+    fn only_images_under_the_root_are_shown() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("root");
+        std::fs::create_dir_all(&root).unwrap();
+        image::RgbImage::from_pixel(3, 3, image::Rgb([1, 2, 3]))
+            .save(root.join("in.png"))
+            .unwrap();
+        let outside = dir.path().join("outside.png");
+        std::fs::copy(root.join("in.png"), &outside).unwrap();
+        std::os::unix::fs::symlink(&outside, root.join("link.png")).unwrap();
+        let mut prep = tests::prepared();
+        let srcs: Vec<String> = ["in.png", "link.png", "../outside.png", "in.png#0"]
+            .iter()
+            .map(|f| root.join(f).display().to_string())
+            .collect();
+        prep.sources = vec![srcs; prep.instances.len()];
+        let mut cfg = curio_eval::EvalConfig::parse(tests::CONFIG, "t.toml".as_ref()).unwrap();
+        let registry = Registry::with_builtins();
+        let mut s =
+            Session::open(&mut cfg, &prep, &dir.path().join("s.json"), 1, &registry).unwrap();
+        assert!(s.open_image(0, &root).is_none(), "no open question yet");
+        s.question().unwrap().unwrap();
+        let root = std::fs::canonicalize(&root).unwrap();
+        let (bytes, ext) = s.open_image(0, &root).unwrap();
+        assert_eq!(
+            (bytes, ext),
+            (std::fs::read(root.join("in.png")).unwrap(), "png")
+        );
+        for k in 1..5 {
+            assert!(s.open_image(k, &root).is_none(), "image {k}");
+        }
     }
 }

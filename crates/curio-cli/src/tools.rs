@@ -114,19 +114,22 @@ pub fn ask(cache: &Path, a: AskArgs, registry: &Registry) -> Result<()> {
     if let Some(r) = a.root {
         cfg.dataset.set_root(r);
     }
-    let prep = match a.features {
-        Some(f) => {
-            // `prepare` checks the components itself; a feature file is read only after them.
-            cfg.check_components(registry)?;
-            curio_eval::Prepared::from_features(&curio_features::load(&f)?, Some(f))
-        }
-        None => curio_eval::prepare(&cfg, cache, registry, true)?,
+    // Everything that can be refused without the features is, before they are prepared: the
+    // components, a diagnostic as the strategy, a state file made with another learner.
+    crate::session::Session::check_before_features(&cfg, &a.state, registry)?;
+    cfg.check_components(registry)?;
+    // A feature file is checked against the config exactly as `eval --features` checks it.
+    let opts = curio_eval::PrepareOptions {
+        progress: true,
+        features: a.features,
+        ..Default::default()
     };
+    let prep = curio_eval::prepare_with(&cfg, cache, registry, &opts)?;
     if let Some(mut opts) = a.web {
         let mut session =
             crate::session::Session::open(&mut cfg, &prep, &a.state, a.seed, registry)?;
         opts.root = cfg.dataset.root().to_path_buf();
-        return crate::web::serve(&mut session, &prep, &opts);
+        return crate::web::serve(&mut session, &opts);
     }
     let input: Box<dyn std::io::BufRead> = match a.answers {
         Some(p) => Box::new(std::io::BufReader::new(

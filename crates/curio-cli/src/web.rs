@@ -3,14 +3,16 @@
 //! question, the images of the data set and the answers; every answer is learned and the state
 //! file written before the next question exists.
 //!
-//! Safety: only the images of the prepared data set are served, by (instance, image) index and
+//! Safety: only the open question's images are served, by (question id, image) position, and
 //! only when the file, with symlinks resolved, lies under the data set root; request bodies are
-//! capped; every API call needs the random token printed in the page's URL; the page builds its
-//! content with `textContent`, so class names are never parsed as HTML.
+//! capped and slow requests dropped; every API call needs the random token printed in the
+//! page's URL (compared in constant time); nothing is cached; binding an address other hosts can
+//! reach prints a warning (the page is plain HTTP); the page builds its content with
+//! `textContent`, so class names are never parsed as HTML.
 
 mod http;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use serde_json::json;
@@ -31,6 +33,15 @@ pub struct WebOptions {
     pub port: u16,
     /// Data set root: only images under it are served.
     pub root: PathBuf,
+}
+
+/// The warning for an address other hosts can reach: the page is plain HTTP.
+fn exposure_warning(ip: std::net::IpAddr) -> Option<String> {
+    (!ip.is_loopback()).then(|| {
+        format!(
+            "warning: serving on {ip} over plain HTTP: other hosts can reach the page, and the token in its URL and every answer cross the network unencrypted; bind 127.0.0.1 (the default) and forward the port over SSH instead"
+        )
+    })
 }
 
 /// A random 128-bit token, hex.
@@ -55,23 +66,15 @@ fn query_token(url: &str) -> Option<&str> {
         .find_map(|kv| kv.strip_prefix("token="))
 }
 
-/// The file of image `k` of instance `i`, if it is a file under `root` (symlinks resolved).
-fn image_file(prep: &curio_eval::Prepared, root: &Path, i: usize, k: usize) -> Option<PathBuf> {
-    let src = prep.sources.get(i)?.get(k)?;
-    let real = std::fs::canonicalize(src).ok()?;
-    (real.starts_with(root) && real.is_file()).then_some(real)
-}
-
 /// Serve until the process is stopped.
-pub fn serve(
-    session: &mut Session<'_>,
-    prep: &curio_eval::Prepared,
-    opts: &WebOptions,
-) -> Result<()> {
+pub fn serve(session: &mut Session<'_>, opts: &WebOptions) -> Result<()> {
     let root = std::fs::canonicalize(&opts.root)
         .with_context(|| format!("{}: the data set root", opts.root.display()))?;
     let server = Server::bind(&opts.bind, opts.port, MAX_BODY)?;
     let addr = server.addr();
+    if let Some(w) = exposure_warning(addr.ip()) {
+        eprintln!("{w}");
+    }
     let token = token();
     use std::io::Write;
     let mut out = std::io::stdout();
@@ -82,7 +85,10 @@ pub fn serve(
     for req in server.calls() {
         let url = req.url.clone();
         let path = url.split('?').next().unwrap_or("").to_string();
-        let authorised = query_token(&url) == Some(token.as_str());
+        let authorised = query_token(&url).is_some_and(|t| {
+            use subtle::ConstantTimeEq;
+            bool::from(t.as_bytes().ct_eq(token.as_bytes()))
+        });
         match (req.method.clone(), path.as_str()) {
             (Method::GET, "/") => {
                 req.respond(200, "text/html; charset=utf-8", PAGE.as_bytes().to_vec())
@@ -96,22 +102,26 @@ pub fn serve(
             },
             (Method::POST, "/api/answer") => answer(session, req),
             (Method::GET, p) if p.starts_with("/image/") => {
+                // Only the open question's images, by question id: nothing else is browsable.
                 let parts: Vec<&str> = p["/image/".len()..].split('/').collect();
-                let file = match parts.as_slice() {
-                    [i, k] => match (i.parse::<usize>(), k.parse::<usize>()) {
-                        (Ok(i), Ok(k)) => image_file(prep, &root, i, k),
+                let open = session.question().ok().flatten().map(|q| q.id);
+                let image = match parts.as_slice() {
+                    [q, k] => match (q.parse::<u64>(), k.parse::<usize>()) {
+                        (Ok(q), Ok(k)) if Some(q) == open => session.open_image(k, &root),
                         _ => None,
                     },
                     _ => None,
                 };
-                match file.and_then(|f| std::fs::read(&f).ok().map(|b| (f, b))) {
-                    Some((f, bytes)) => {
-                        let kind = match f.extension().and_then(|e| e.to_str()) {
-                            Some("png") | Some("PNG") => "image/png",
-                            _ => "image/jpeg",
-                        };
-                        req.respond(200, kind, bytes)
-                    }
+                match image {
+                    Some((bytes, ext)) => req.respond(
+                        200,
+                        if ext == "png" {
+                            "image/png"
+                        } else {
+                            "image/jpeg"
+                        },
+                        bytes,
+                    ),
                     None => not_found(req),
                 }
             }
@@ -128,8 +138,7 @@ fn state_json(session: &mut Session<'_>) -> Result<serde_json::Value> {
     Ok(json!({
         "question": q.map(|q| json!({
             "id": q.id,
-            "instance": q.instance,
-            "images": (0..q.images.len()).map(|k| format!("/image/{}/{k}", q.instance)).collect::<Vec<_>>(),
+            "images": (0..q.images.len()).map(|k| format!("/image/{}/{k}", q.id)).collect::<Vec<_>>(),
             "guess": q.guess.as_ref().map(|(n, _)| n),
             "probability": q.guess.as_ref().map(|(_, p)| p),
             "random": q.fallback,
@@ -176,5 +185,16 @@ fn answer(session: &mut Session<'_>, mut req: Call) {
             json_reply(req, 409, json!({ "error": e.to_string() }))
         }
         Err(e) => json_reply(req, 500, json!({ "error": e.to_string() })),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn an_address_other_hosts_reach_is_warned_of() {
+        let w = super::exposure_warning("0.0.0.0".parse().unwrap()).unwrap();
+        assert!(w.contains("0.0.0.0") && w.contains("plain HTTP"), "{w}");
+        assert!(super::exposure_warning("127.0.0.1".parse().unwrap()).is_none());
+        assert!(super::exposure_warning("::1".parse().unwrap()).is_none());
     }
 }

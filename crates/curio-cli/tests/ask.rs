@@ -5,16 +5,19 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use curio_core::seeded_rng;
-use curio_features::{FeatureFile, FeatureMeta};
 use curio_registry::{LearnerState, Registry};
+
+mod common;
 
 const CONFIG: &str = r#"
 name = "ask-test"
 [dataset]
 kind = "mnist"
-root = "unused"
+root = "ROOT"
+split = { group_size = 8, instances_per_class = 5, test_per_class = 10 }
 [backbone]
-kind = "none"
+kind = "efficientnet-lite0"
+input_size = 32
 [learner]
 clusterer = { kind = "agg-var", threshold = 5.0 }
 rehearsal = { kind = "gaussian" }
@@ -27,59 +30,36 @@ seeds = [0]
 kind = "curiosity"
 "#;
 
-/// MNIST pixels of digits 0-3, 5 instances of 8 images each per digit, as a feature file.
-fn features(dir: &Path) -> Option<PathBuf> {
+/// The config for the shared MNIST, written into `dir`; `None` when the data is absent and
+/// skipping was asked for.
+fn config(dir: &Path, text: &str) -> Option<PathBuf> {
     let mnist = curio_testkit::system::shared("data/mnist")?;
-    let d = curio_data::mnist::load(&mnist, curio_data::mnist::Split::Train).unwrap();
-    let (mut rows, mut labels, mut instance, mut sources, mut names) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    for digit in 0..4u8 {
-        let idx: Vec<usize> = (0..d.len())
-            .filter(|&i| d.labels[i] == digit)
-            .take(40)
-            .collect();
-        for (g, chunk) in idx.chunks(8).enumerate() {
-            names.push(format!("digit{digit}#{g}"));
-            for &i in chunk {
-                rows.extend(d.image(i).iter().map(|&p| p as f32 / 255.0));
-                labels.push(digit as u32);
-                instance.push(names.len() as i64 - 1);
-                sources.push(format!("train-images-idx3-ubyte#{i}"));
-            }
-        }
-    }
-    let n = labels.len();
-    let meta = FeatureMeta {
-        version: curio_features::FORMAT_VERSION,
-        curio_version: "test".into(),
-        backbone: "pixels".into(),
-        weight_sha256: "none".into(),
-        preprocessing: curio_core::Preprocessing {
-            input_size: 28,
-            resize_shorter: None,
-            mean: [0.0; 3],
-            std: [255.0; 3],
-            scale: 1.0,
-        },
-        image_size: 28,
-        dim: 784,
-        dataset: "mnist".into(),
-        split: "test".into(),
-        classes: (0..4).map(|c| c.to_string()).collect(),
-        instances: names,
-        sources,
-        skipped: vec![],
-        inputs_sha256: "none".into(),
-    };
-    let file = FeatureFile {
-        meta,
-        features: ndarray::Array2::from_shape_vec((n, 784), rows).unwrap(),
-        labels,
-        instance,
-    };
-    let path = dir.join("pixels.safetensors");
-    curio_features::save(&file, &path).unwrap();
-    Some(path)
+    let cfg = dir.join("ask.toml");
+    std::fs::write(&cfg, text.replace("ROOT", &mnist.display().to_string())).unwrap();
+    Some(cfg)
+}
+
+/// Real features of the config's MNIST instances (EfficientNet-Lite0 at 32 px) made by
+/// `curio extract` with a cache of the test's own in `dir/cache`.
+fn features(dir: &Path) -> Option<PathBuf> {
+    let cfg = config(dir, CONFIG)?;
+    common::cache_with_weights(&dir.join("cache"), "efficientnet-lite0");
+    let out = dir.join("mnist.safetensors");
+    let run = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .arg("--cache-dir")
+        .arg(dir.join("cache"))
+        .args(["extract", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    Some(out)
 }
 
 fn ask(dir: &Path, feats: &Path, answers: &str, rounds: usize) -> String {
@@ -92,15 +72,16 @@ fn ask(dir: &Path, feats: &Path, answers: &str, rounds: usize) -> String {
 fn ask_with(
     dir: &Path,
     feats: &Path,
-    config: &str,
+    config_text: &str,
     answers: &str,
     rounds: usize,
 ) -> (bool, String, String) {
-    let cfg = dir.join("ask.toml");
-    std::fs::write(&cfg, config).unwrap();
+    let cfg = config(dir, config_text).unwrap();
     let ans = dir.join("answers.txt");
     std::fs::write(&ans, answers).unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .arg("--cache-dir")
+        .arg(dir.join("cache"))
         .args(["ask", "--seed", "7", "--rounds", &rounds.to_string()])
         .arg("--config")
         .arg(&cfg)
@@ -138,13 +119,26 @@ fn ask_rounds_equal_learning_in_one_program() {
         second.contains("question 4:") && second.contains("known classes: zero, seven"),
         "{second}"
     );
-    // The question names an opaque id and the learner's guess, never the instance's name (which
-    // here carries the digit).
+    // The question shows the learner's guess and copies of the images under names that say
+    // nothing, never the instance's name or the image's source (which carry the digit).
     let file = curio_features::load(&feats).unwrap();
     assert!(
-        second.contains("what is instance #") && second.contains("my guess: `"),
+        second.contains("what is this instance?") && second.contains("my guess: `"),
         "{second}"
     );
+    let shown: Vec<&str> = second
+        .lines()
+        .filter(|l| l.contains("state.json.images/question-"))
+        .collect();
+    assert!(!shown.is_empty(), "{second}");
+    assert!(!second.contains("idx3-ubyte"), "{second}");
+    // Each question replaces the last one's copies: those of question 5 are there to look at.
+    let last: Vec<&&str> = shown.iter().filter(|l| l.contains("question-5-")).collect();
+    assert!(!last.is_empty(), "{second}");
+    for l in last {
+        let img = image::open(Path::new(l.trim())).unwrap();
+        assert_eq!((img.width(), img.height()), (28, 28), "{l}");
+    }
     assert!(
         file.meta
             .instances
@@ -196,7 +190,7 @@ fn ask_rounds_equal_learning_in_one_program() {
             })
             .collect();
         assert_eq!(cc.represented(), rows.len() as u64, "class {class}");
-        for d in [0, 200, 400, 783] {
+        for d in [0, 200, 400, 1279] {
             let direct = rows
                 .iter()
                 .map(|&r| file.features[[r, d]] as f64)
@@ -262,4 +256,36 @@ fn damaged_or_foreign_state_files_are_clear_errors() {
         .unwrap_err()
         .to_string()
         .contains("not a Curio learner state"));
+}
+
+#[test]
+fn ask_refuses_foreign_features_and_refuses_early() {
+    let dir = tempfile::tempdir().unwrap();
+    let Some(feats) = features(dir.path()) else {
+        return;
+    };
+    // A feature file of other instances (4 per class, not 5) is refused, naming the file.
+    let other = CONFIG.replace("instances_per_class = 5", "instances_per_class = 4");
+    let (ok, _, err) = ask_with(dir.path(), &feats, &other, "zero\n", 1);
+    assert!(
+        !ok && err.contains("mnist.safetensors") && err.contains("split"),
+        "{err}"
+    );
+    assert!(!dir.path().join("state.json").exists());
+    // Refusals that need no features come first: with the data set missing, the error is the
+    // diagnostic strategy, or the state's other learner config, not the missing data.
+    let gone = CONFIG.replace("ROOT", "/nonexistent/mnist");
+    let oracle = gone.replace("kind = \"curiosity\"", "kind = \"oracle-novel\"");
+    let (ok, _, err) = ask_with(dir.path(), &feats, &oracle, "zero\n", 1);
+    assert!(
+        !ok && err.contains("oracle-novel") && err.contains("diagnostic"),
+        "{err}"
+    );
+    ask(dir.path(), &feats, "zero\n", 1);
+    let learner = gone.replace("threshold = 5.0", "threshold = 6.0");
+    let (ok, _, err) = ask_with(dir.path(), &feats, &learner, "zero\n", 1);
+    assert!(
+        !ok && err.contains("state.json") && err.contains("6.0"),
+        "{err}"
+    );
 }

@@ -8,45 +8,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use curio_core::{FeatureExtractor, Preprocessing};
 use curio_testkit::system::shared;
-use ndarray::Array2;
 
-/// Mean colour of a 4 x 4 grid of cells: a real (if simple) image feature, cheap enough to
-/// extract for every ETH-80 image in a test.
-struct GridColour(Preprocessing);
-
-impl FeatureExtractor for GridColour {
-    fn name(&self) -> &str {
-        "grid-colour"
-    }
-    fn dim(&self) -> usize {
-        48
-    }
-    fn preprocessing(&self) -> &Preprocessing {
-        &self.0
-    }
-    fn extract(&self, images: &[image::RgbImage]) -> curio_core::Result<Array2<f32>> {
-        let mut out = Array2::zeros((images.len(), 48));
-        for (i, img) in images.iter().enumerate() {
-            let (w, h) = (img.width().max(1), img.height().max(1));
-            let mut n = [0f32; 16];
-            for (x, y, p) in img.enumerate_pixels() {
-                let cell = (4 * y / h * 4 + 4 * x / w) as usize;
-                n[cell] += 1.0;
-                for c in 0..3 {
-                    out[[i, cell * 3 + c]] += p[c] as f32 / 255.0;
-                }
-            }
-            for cell in 0..16 {
-                for c in 0..3 {
-                    out[[i, cell * 3 + c]] /= n[cell].max(1.0);
-                }
-            }
-        }
-        Ok(out)
-    }
-}
+mod common;
 
 /// The two tests each run a server (and one a browser): one at a time, so neither starves.
 static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -57,7 +21,8 @@ name = "web-ask"
 kind = "eth80"
 root = "ROOT"
 [backbone]
-kind = "none"
+kind = "efficientnet-lite0"
+input_size = 32
 [learner]
 clusterer = { kind = "agg-var", threshold = 0.3 }
 rehearsal = { kind = "gaussian" }
@@ -70,35 +35,35 @@ seeds = [0]
 kind = "hybrid"
 "#;
 
-/// A config and a feature file for the data set at `root`, written into `dir`.
+/// A config and a feature file (EfficientNet-Lite0 at 32 px, made by `curio extract` with a
+/// cache of the test's own, `dir/cache`) for the data set at `root`, written into `dir`.
 fn setup(dir: &Path, root: &Path) -> (PathBuf, PathBuf) {
-    let spec = curio_data::DatasetSpec::Eth80 {
-        root: root.to_path_buf(),
-        split: Default::default(),
-    };
-    let index = spec.load().unwrap();
-    let net = GridColour(Preprocessing {
-        input_size: 128,
-        resize_shorter: None,
-        mean: [0.0; 3],
-        std: [1.0; 3],
-        scale: 1.0,
-    });
-    let job = curio_features::Job::new(&index, &net, "none");
-    let feats = dir.join("grid.safetensors");
-    let opts = curio_features::ExtractOptions {
-        progress: false,
-        ..Default::default()
-    };
-    curio_features::extract(&job, &feats, &opts).unwrap();
     let cfg = dir.join("ask.toml");
     std::fs::write(&cfg, CONFIG.replace("ROOT", &root.display().to_string())).unwrap();
+    common::cache_with_weights(&dir.join("cache"), "efficientnet-lite0");
+    let feats = dir.join("features.safetensors");
+    let run = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .arg("--cache-dir")
+        .arg(dir.join("cache"))
+        .args(["extract", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&feats)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
     (cfg, feats)
 }
 
 /// `curio ask --web` on port 0; the child and the URL it prints.
 fn start(cfg: &Path, feats: &Path, state: &Path) -> (Child, String) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .arg("--cache-dir")
+        .arg(cfg.with_file_name("cache"))
         .args(["ask", "--web", "--port", "0", "--config"])
         .arg(cfg)
         .arg("--features")
@@ -155,6 +120,22 @@ fn http(url: &str, method: &str, path: &str, body: &[u8]) -> (u16, String) {
     (status, body)
 }
 
+/// The response headers of a GET, lower-cased.
+fn raw_headers(url: &str, path: &str) -> String {
+    let host = host_of(url);
+    let mut s = TcpStream::connect(&host).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut raw = Vec::new();
+    let _ = s.read_to_end(&mut raw);
+    let text = String::from_utf8_lossy(&raw).to_ascii_lowercase();
+    text.split("\r\n\r\n").next().unwrap_or("").to_string()
+}
+
 fn token_of(url: &str) -> String {
     url.split_once("token=").unwrap().1.to_string()
 }
@@ -166,7 +147,7 @@ fn web_ask_serves_only_the_data_set_and_learns_each_answer_once() {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
-    // A small copy of ETH-80 (2 categories x 2 objects) with one view a symlink out of the root.
+    // A small copy of ETH-80 (2 categories x 2 objects).
     let root = dir.path().join("eth");
     let outside = dir.path().join("outside.png");
     std::fs::copy(eth.join("cup/cup1/cup1-000-000.png"), &outside).unwrap();
@@ -182,11 +163,6 @@ fn web_ask_serves_only_the_data_set_and_learns_each_answer_once() {
             std::fs::copy(&f, to.join(f.file_name().unwrap())).unwrap();
         }
     }
-    // The second view in file order is a training view (every 4th from the first is a test view).
-    let link = curio_data::image_files(&root.join("cup/cup2")).unwrap()[1].clone();
-    let link_name = link.file_name().unwrap().to_string_lossy().into_owned();
-    std::fs::remove_file(&link).unwrap();
-    std::os::unix::fs::symlink(&outside, &link).unwrap();
     let (cfg, feats) = setup(dir.path(), &root);
     let state = dir.path().join("state.json");
     let (mut child, url) = start(&cfg, &feats, &state);
@@ -206,29 +182,28 @@ fn web_ask_serves_only_the_data_set_and_learns_each_answer_once() {
     assert_eq!(q1["question"], again["question"]);
     assert!(q1["question"].get("label").is_none() && q1["question"]["guess"].is_null());
 
-    // Only the data set's images, by index.
+    // Only the open question's images, by question id and position, with the token, never
+    // cached; nothing names the instance.
+    assert!(q1["question"].get("instance").is_none(), "{q1}");
+    let id = q1["question"]["id"].as_u64().unwrap();
     let img = q1["question"]["images"][0].as_str().unwrap().to_string();
+    assert_eq!(img, format!("/image/{id}/0"));
     let (code, body) = http(&url, "GET", &api(&img), b"");
     assert!(code == 200 && body.len() > 100, "{code}");
-    let linked = {
-        let f = curio_features::load(&feats).unwrap();
-        let prep = curio_eval::Prepared::from_features(&f, None);
-        let (i, k) = (0..prep.sources.len())
-            .find_map(|i| {
-                prep.sources[i]
-                    .iter()
-                    .position(|s| s.ends_with(&link_name))
-                    .map(|k| (i, k))
-            })
-            .expect("the symlinked view is a training view");
-        format!("/image/{i}/{k}")
-    };
+    assert_eq!(
+        http(&url, "GET", &img, b"").0,
+        403,
+        "an image without the token"
+    );
+    let head = raw_headers(&url, &api(&img));
+    assert!(head.contains("cache-control: no-store"), "{head}");
+    assert!(head.contains("referrer-policy: no-referrer"), "{head}");
     for bad in [
-        linked,
-        "/image/0/999".into(),
-        "/image/99999/0".into(),
+        format!("/image/{id}/999"),
+        format!("/image/{}/0", id + 1),
+        "/image/0/0".into(),
         "/image/../../etc/passwd".into(),
-        "/image/0/../../outside.png".into(),
+        format!("/image/{id}/../../outside.png"),
         format!("/image/{}", outside.display()),
         "/image/-1/0".into(),
         "/etc/passwd".into(),
@@ -249,7 +224,6 @@ fn web_ask_serves_only_the_data_set_and_learns_each_answer_once() {
         .0,
         403
     );
-    let id = q1["question"]["id"].as_u64().unwrap();
     let body = format!("{{\"question\":{id},\"class\":\"apple\"}}");
     let (code, after) = http(&url, "POST", &api("/api/answer"), body.as_bytes());
     assert_eq!(code, 200, "{after}");

@@ -199,7 +199,8 @@ pub struct IdxCache {
 type IdxPixels = (usize, usize, Vec<u8>);
 
 impl IdxCache {
-    fn image(&self, file: &Path, index: usize) -> Result<image::RgbImage, DataError> {
+    /// Image `index` of the IDX images file `file`, loading the file on first use.
+    pub fn image(&self, file: &Path, index: usize) -> Result<image::RgbImage, DataError> {
         let entry = {
             let mut files = self.files.lock().expect("idx cache lock");
             match files.iter().find(|(p, _)| p == file) {

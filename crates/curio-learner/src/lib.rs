@@ -238,11 +238,22 @@ impl Learner {
 
     /// Class probabilities; columns follow [`Learner::labels`].
     pub fn predict_proba(&self, x: ArrayView2<'_, f32>) -> Result<Array2<f32>> {
+        self.learned_something()?;
         self.classifier.predict_proba(x)
+    }
+
+    fn learned_something(&self) -> Result<()> {
+        if self.memory.classes.is_empty() {
+            return Err(CurioError::Empty(
+                "the learner holds no class yet: learn one before predicting".into(),
+            ));
+        }
+        Ok(())
     }
 
     /// The most probable class of each row.
     pub fn predict(&self, x: ArrayView2<'_, f32>) -> Result<Vec<Label>> {
+        self.learned_something()?;
         let labels = self.memory.labels();
         Ok(self
             .classifier

@@ -200,6 +200,14 @@ impl LearnerState {
                 format!("{represented} vectors of {} values would be replayed; at most {MAX_VALUES} values", m.dim),
             );
         }
+        if n_classes == 0 {
+            if let Some(name) = self.classifier.tensors.keys().next() {
+                return bad(
+                    format!("classifier.tensors.{name}"),
+                    "a fitted head, but the memory holds no class".into(),
+                );
+            }
+        }
         for (name, (shape, v)) in &self.classifier.tensors {
             let at = format!("classifier.tensors.{name}");
             let size = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
@@ -373,5 +381,33 @@ mod tests {
             Ok::<_, StateError>(())
         };
         curio_testkit::never_panics(31, &base, 1500, parse).unwrap();
+    }
+
+    #[test]
+    fn a_head_without_classes_is_refused_and_an_empty_learner_does_not_predict() {
+        let dir = tempfile::tempdir().unwrap();
+        let (p, good) = saved(dir.path());
+        // No classes, but a [0, 3] weight and a [0] bias: a head for nothing.
+        let mut v = good.clone();
+        *v.pointer_mut("/memory/classes").unwrap() = serde_json::json!([]);
+        *v.pointer_mut("/class_names").unwrap() = serde_json::json!([]);
+        let t = v.pointer_mut("/classifier/tensors").unwrap();
+        t["weight"] = serde_json::json!([[0, 3], []]);
+        t["bias"] = serde_json::json!([[0], []]);
+        std::fs::write(&p, v.to_string()).unwrap();
+        let e = LearnerState::load(&p).unwrap_err().to_string();
+        assert!(
+            e.contains("s.json") && e.contains("classifier.tensors") && e.contains("no class"),
+            "{e}"
+        );
+        // A learner that has learned nothing refuses to predict, naming why.
+        let l = Registry::with_builtins()
+            .learner(&LearnerConfig::default())
+            .unwrap();
+        let e = l
+            .predict(ndarray::array![[0.0f32, 1.0, 2.0]].view())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("no class"), "{e}");
     }
 }

@@ -15,8 +15,15 @@ use hyper::server::conn::http1;
 use hyper::service::service_fn;
 pub use hyper::Method;
 use hyper::{Request, Response};
-use hyper_util::rt::TokioIo;
+use hyper_util::rt::{TokioIo, TokioTimer};
 use tokio::sync::oneshot;
+
+/// How long a client may take to send a request's headers.
+const HEADER_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
+/// How long a request's body may take to arrive.
+const BODY_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(30);
+/// How long one connection is served at most (a browser opens another).
+const CONNECTION_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(300);
 
 /// One request for the session thread, with the way back to its connection.
 pub struct Call {
@@ -61,6 +68,7 @@ impl Server {
         let addr = listener.local_addr()?;
         let runtime = tokio::runtime::Builder::new_current_thread()
             .enable_io()
+            .enable_time()
             .build()
             .context("cannot start the HTTP runtime")?;
         let (tx, calls) = mpsc::channel();
@@ -90,9 +98,12 @@ async fn accept(listener: std::net::TcpListener, tx: mpsc::Sender<Call>, max_bod
         let tx = tx.clone();
         tokio::task::spawn(async move {
             let service = service_fn(move |req| handle(req, tx.clone(), max_body));
-            let _ = http1::Builder::new()
-                .serve_connection(TokioIo::new(stream), service)
-                .await;
+            // A client that sends its headers too slowly is dropped; so is an idle connection.
+            let conn = http1::Builder::new()
+                .timer(TokioTimer::new())
+                .header_read_timeout(HEADER_TIMEOUT)
+                .serve_connection(TokioIo::new(stream), service);
+            let _ = tokio::time::timeout(CONNECTION_TIMEOUT, conn).await;
         });
     }
 }
@@ -103,10 +114,10 @@ async fn handle(
     max_body: usize,
 ) -> Result<Response<Full<Bytes>>, Infallible> {
     let (parts, body) = req.into_parts();
-    let body = Limited::new(body, max_body)
-        .collect()
+    let body = tokio::time::timeout(BODY_TIMEOUT, Limited::new(body, max_body).collect())
         .await
         .ok()
+        .and_then(|b| b.ok())
         .map(|b| b.to_bytes().to_vec());
     let url = parts
         .uri
@@ -132,6 +143,9 @@ async fn handle(
         .status(reply.code)
         .header("Content-Type", reply.content_type)
         .header("X-Content-Type-Options", "nosniff")
+        // URLs carry the token: nothing is cached or sent on as a referrer.
+        .header("Cache-Control", "no-store")
+        .header("Referrer-Policy", "no-referrer")
         .body(Full::new(Bytes::from(reply.body)))
         .unwrap_or_else(|_| Response::new(Full::new(Bytes::from_static(b"bad response"))));
     Ok(response)
