@@ -73,15 +73,25 @@ pub fn exit_code(outcome: anyhow::Result<()>) -> ExitCode {
         Err(e) => {
             eprintln!("error: {e:#}");
             let interrupted = e.chain().any(|c| {
-                matches!(
-                    c.downcast_ref::<curio_eval::EvalError>(),
-                    Some(curio_eval::EvalError::Interrupted { .. })
-                )
+                c.is::<Interrupted>()
+                    || matches!(
+                        c.downcast_ref::<curio_eval::EvalError>(),
+                        Some(curio_eval::EvalError::Interrupted { .. })
+                    )
+                    || matches!(
+                        c.downcast_ref::<curio_features::FeatureError>(),
+                        Some(curio_features::FeatureError::Stopped(_))
+                    )
             });
             ExitCode::from(if interrupted { 130 } else { 1 })
         }
     }
 }
+
+/// A command stopped by Ctrl-C, with what was kept and how to resume (exit status 130).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct Interrupted(pub String);
 
 /// Run one command with `registry`, weights and features cached under `cache`.
 pub fn run(cmd: Command, cache: &Path, registry: &Registry) -> anyhow::Result<()> {

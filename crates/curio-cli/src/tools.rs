@@ -69,9 +69,19 @@ pub fn extract(
         batch_size: ex.batch_size,
         chunk_size,
         skip_unreadable,
+        stop: Some(crate::evaluate::stop_flag()),
         ..Default::default()
     };
-    let f = curio_features::extract(&ex.job(), out, &opts)?;
+    let f = match curio_features::extract(&ex.job(), out, &opts) {
+        Err(curio_features::FeatureError::Stopped(n)) => {
+            return Err(crate::Interrupted(format!(
+                "extraction interrupted; {n} finished chunks are kept in {}: run the same command again to resume",
+                out.with_extension("partial").display()
+            ))
+            .into())
+        }
+        other => other?,
+    };
     println!(
         "{} rows x {} features -> {}",
         f.features.nrows(),

@@ -54,6 +54,9 @@ pub enum FeatureError {
     /// The extractor failed.
     #[error("feature extraction failed: {0}")]
     Extractor(#[from] curio_core::CurioError),
+    /// Another extraction is writing the same output.
+    #[error("{0}: another extraction is writing this file now (it holds the .lock beside it); wait for it to finish, or choose another output")]
+    Busy(PathBuf),
     /// The data set's index is inconsistent.
     #[error(transparent)]
     Data(#[from] curio_data::DataError),
@@ -237,6 +240,26 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), FeatureError> {
     curio_core::write_atomic(path, bytes).map_err(|e| file_err(path, e))
 }
 
+/// The lock of the extraction into `out` (`OUT.lock`, left in place), held until dropped; an
+/// error when another process holds it.
+fn lock(out: &Path) -> Result<std::fs::File, FeatureError> {
+    let path = out.with_extension("lock");
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
+    }
+    let f = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(|e| file_err(&path, e))?;
+    match f.try_lock() {
+        Ok(()) => Ok(f),
+        Err(std::fs::TryLockError::WouldBlock) => Err(FeatureError::Busy(out.to_path_buf())),
+        Err(std::fs::TryLockError::Error(e)) => Err(file_err(&path, e)),
+    }
+}
+
 /// One chunk's result: kept flags and the features of the kept images.
 struct Chunk {
     kept: Vec<u8>,
@@ -285,6 +308,8 @@ pub fn extract(
 ) -> Result<FeatureFile, FeatureError> {
     let index = job.index;
     index.check_partition()?;
+    // One extraction per output at a time: a second one is refused rather than mixing chunks.
+    let _lock = lock(out)?;
     let dim = job.extractor.dim();
     let n = index.items.len();
     let chunk = opts.chunk_size.max(1);

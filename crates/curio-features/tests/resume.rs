@@ -176,3 +176,28 @@ fn an_image_replaced_at_the_same_path_is_extracted_again() {
         assert_eq!(mode, 0o644, "{}", f.display());
     }
 }
+
+#[test]
+fn a_second_extraction_into_the_same_file_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    tree(&dir.path().join("data"));
+    let index =
+        curio_data::folder::load("toy", &dir.path().join("data"), &Default::default()).unwrap();
+    let net = ColourStats(pre());
+    let job = Job::new(&index, &net, "none");
+    let out = dir.path().join("f.safetensors");
+    // Another extraction holds the lock.
+    let held = std::fs::File::create(out.with_extension("lock")).unwrap();
+    held.try_lock().unwrap();
+    let opts = ExtractOptions {
+        progress: false,
+        ..Default::default()
+    };
+    let e = extract(&job, &out, &opts).unwrap_err();
+    assert!(matches!(e, FeatureError::Busy(_)), "{e}");
+    assert!(
+        e.to_string().contains("f.safetensors") && e.to_string().contains("another extraction")
+    );
+    drop(held);
+    extract(&job, &out, &opts).unwrap();
+}

@@ -388,6 +388,10 @@ impl Plan {
             )));
         }
         let plan: Plan = serde_json::from_value(v).map_err(|e| bad(e.to_string()))?;
+        // A hand-edited plan is checked like the options that wrote it.
+        plan.resources
+            .validate()
+            .map_err(|e| bad(format!("resources: {e}")))?;
         if let Some(&i) = plan.pending.iter().find(|&&i| i >= plan.runs.len()) {
             return Err(bad(format!(
                 "pending run {i} is not among the {} runs",
@@ -404,5 +408,54 @@ impl Plan {
             )));
         }
         Ok(plan)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_hand_edited_plan_is_checked_like_the_options() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = EvalConfig::parse(
+            "name = \"p\"\n[dataset]\nkind = \"mnist\"\nroot = \"r\"\n[backbone]\nkind = \"none\"\n[learner]\nclusterer = { kind = \"agg-var\", threshold = 1.0 }\nrehearsal = { kind = \"gaussian\" }\nclassifier = { kind = \"linear\" }\n[protocol]\nincrements = 2\nseeds = [0]\n[[strategies]]\nkind = \"random\"\n",
+            "p.toml".as_ref(),
+        )
+        .unwrap();
+        let mut plan = Plan {
+            version: PLAN_VERSION,
+            name: "p".into(),
+            dir: dir.path().to_path_buf(),
+            curio: "curio".into(),
+            kinds: Vec::new(),
+            cache: "cache".into(),
+            sweep_keys: None,
+            cells: vec![PlanCell {
+                values: Vec::new(),
+                out: PathBuf::new(),
+                config,
+            }],
+            runs: vec![PlannedRun {
+                cell: 0,
+                strategy: 0,
+                name: "random".into(),
+                seed: 0,
+            }],
+            pending: vec![0],
+            resources: Resources::default(),
+        };
+        let save = |plan: &Plan| {
+            std::fs::write(Plan::path(dir.path()), serde_json::to_string(plan).unwrap()).unwrap()
+        };
+        save(&plan);
+        assert_eq!(Plan::load(dir.path()).unwrap().tasks(), 1);
+        plan.resources.runs_per_task = 0;
+        save(&plan);
+        let e = Plan::load(dir.path()).unwrap_err().to_string();
+        assert!(
+            e.contains("plan.json") && e.contains("runs-per-task = 0"),
+            "{e}"
+        );
     }
 }

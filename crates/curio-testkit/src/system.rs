@@ -14,15 +14,34 @@ pub fn shared_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared")
 }
 
+/// Whether [`SKIP_VAR`]'s value asks for skipping: `1`, `true` or `yes` do; unset, empty, `0`,
+/// `false` or `no` do not; anything else is an error naming the value.
+pub fn skip_requested(value: Option<&std::ffi::OsStr>) -> Result<bool, String> {
+    let Some(v) = value else { return Ok(false) };
+    match v.to_string_lossy().trim().to_ascii_lowercase().as_str() {
+        "1" | "true" | "yes" => Ok(true),
+        "" | "0" | "false" | "no" => Ok(false),
+        _ => Err(format!(
+            "{SKIP_VAR} = {v:?}: expected 1 (skip tests whose ../shared data is absent) or 0"
+        )),
+    }
+}
+
 /// A path under `../shared`. When it is absent the test fails saying what is missing, unless
-/// [`SKIP_VAR`] is set: then it prints that the test was skipped and returns `None`.
+/// [`SKIP_VAR`] asks for skipping ([`skip_requested`]): then it says so on the terminal (past
+/// the test harness's capture, so a skip never passes unseen) and returns `None`.
 pub fn shared(rel: &str) -> Option<PathBuf> {
     let p = shared_dir().join(rel);
     if p.exists() {
         return Some(p);
     }
-    if std::env::var_os(SKIP_VAR).is_some() {
-        eprintln!("skipped: {} is absent ({SKIP_VAR} is set)", p.display());
+    if skip_requested(std::env::var_os(SKIP_VAR).as_deref()).unwrap_or_else(|e| panic!("{e}")) {
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
+            "SKIPPED: {} is absent ({SKIP_VAR} is set): the test using it did not run",
+            p.display()
+        );
         return None;
     }
     panic!(
@@ -173,5 +192,27 @@ impl Daemons {
 impl Drop for Daemons {
     fn drop(&mut self) {
         self.stop();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_an_explicit_yes_skips() {
+        let v = |s: &str| skip_requested(Some(std::ffi::OsStr::new(s)));
+        assert_eq!(skip_requested(None), Ok(false));
+        for no in ["0", "", "false", "no", "NO"] {
+            assert_eq!(v(no), Ok(false), "{no:?}");
+        }
+        for yes in ["1", "true", "yes", "Yes"] {
+            assert_eq!(v(yes), Ok(true), "{yes:?}");
+        }
+        let e = v("sometimes").unwrap_err();
+        assert!(
+            e.contains("CURIO_SKIP_MISSING_DATA") && e.contains("sometimes"),
+            "{e}"
+        );
     }
 }

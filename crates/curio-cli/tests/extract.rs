@@ -1,0 +1,108 @@
+//! `curio extract` on the real ETH-80: Ctrl-C keeps the finished chunks, says how to resume
+//! and exits 130; the resumed file equals an uninterrupted one; a second extraction into the
+//! same file while one runs is refused.
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+mod common;
+
+const CONFIG: &str = r#"
+name = "extract"
+[dataset]
+kind = "eth80"
+root = "ROOT"
+[backbone]
+kind = "efficientnet-lite0"
+input_size = 32
+batch_size = 16
+[learner]
+clusterer = { kind = "agg-var", threshold = 1.0 }
+rehearsal = { kind = "gaussian" }
+classifier = { kind = "linear" }
+[protocol]
+increments = 1
+seeds = [0]
+[[strategies]]
+kind = "random"
+"#;
+
+fn extract(dir: &Path, out: &str) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_curio"));
+    c.arg("--cache-dir")
+        .arg(dir.join("cache"))
+        .args(["extract", "--chunk-size", "64", "--config"])
+        .arg(dir.join("c.toml"))
+        .arg("--out")
+        .arg(dir.join(out));
+    c
+}
+
+#[test]
+fn interrupted_extraction_says_how_to_resume_and_a_second_one_is_refused() {
+    let Some(eth) = curio_testkit::system::shared("data/eth80-128") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(
+        d.join("c.toml"),
+        CONFIG.replace("ROOT", &eth.display().to_string()),
+    )
+    .unwrap();
+    common::cache_with_weights(&d.join("cache"), "efficientnet-lite0");
+
+    let child = extract(d, "a.safetensors")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let partial = d.join("a.partial");
+    let start = Instant::now();
+    // Once a chunk is done: a second extraction into the same file is refused, then Ctrl-C.
+    while std::fs::read_dir(&partial).map_or(0, |r| r.count()) < 2 {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "no chunk was written"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let second = extract(d, "a.safetensors").output().unwrap();
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert!(
+        !second.status.success() && err.contains("another extraction"),
+        "{err}"
+    );
+    let kill = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(130), "{err}");
+    assert!(
+        err.contains("a.partial") && err.contains("run the same command again to resume"),
+        "{err}"
+    );
+    assert!(!d.join("a.safetensors").exists());
+    // Resumed, it equals an extraction that was never interrupted.
+    let run = extract(d, "a.safetensors").output().unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        err.contains("from earlier chunks") && !err.contains("(0 from earlier"),
+        "{err}"
+    );
+    let run = extract(d, "b.safetensors").output().unwrap();
+    assert!(run.status.success());
+    assert_eq!(
+        std::fs::read(d.join("a.safetensors")).unwrap(),
+        std::fs::read(d.join("b.safetensors")).unwrap()
+    );
+}
