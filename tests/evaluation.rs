@@ -428,3 +428,28 @@ fn label_free_strategies_see_no_labels_and_ids_that_say_nothing_of_the_class() {
         "ids predict the class order: {share:.3}"
     );
 }
+
+#[test]
+fn a_bad_component_parameter_names_the_file_and_the_line() {
+    let registry = registry();
+    let bad = CONFIG.replace("threshold = 5.0", "threshhold = 5.0");
+    let cfg = EvalConfig::parse(&bad, "configs/mine.toml".as_ref()).unwrap();
+    let e = cfg.check_components(&registry).unwrap_err().to_string();
+    let line = bad.lines().position(|l| l.contains("threshhold")).unwrap() + 1;
+    assert!(
+        e.contains("configs/mine.toml")
+            && e.contains(&format!("line {line}"))
+            && e.contains("threshhold"),
+        "{e}"
+    );
+    let bad = CONFIG.replace("weight = 0.5", "wieght = 0.5");
+    let cfg = EvalConfig::parse(&bad, "configs/mine.toml".as_ref()).unwrap();
+    let e = cfg.check_components(&registry).unwrap_err().to_string();
+    let line = bad.lines().position(|l| l.contains("wieght")).unwrap() + 1;
+    assert!(
+        e.contains("configs/mine.toml")
+            && e.contains(&format!("line {line}"))
+            && e.contains("strategies[2]"),
+        "{e}"
+    );
+}

@@ -241,9 +241,15 @@ pub fn compare(first: &Path, second: &Path) -> Result<()> {
         first.display(),
         second.display()
     );
+    use curio_core::text::signed;
     let ci = |d: &curio_eval::PairedDifference, p: usize| match d.ci95 {
-        Some([lo, hi]) => format!("{:+.p$} [{lo:+.p$}, {hi:+.p$}]", d.mean),
-        None => format!("{:+.p$}", d.mean),
+        Some([lo, hi]) => format!(
+            "{} [{}, {}]",
+            signed(d.mean, p),
+            signed(lo, p),
+            signed(hi, p)
+        ),
+        None => signed(d.mean, p),
     };
     println!(
         "second ({}) minus first ({}), seed by seed, 95% paired-t CI\n",

@@ -159,6 +159,17 @@ pub fn list(registry: &Registry) -> String {
         .collect()
 }
 
+/// The warning for an image smaller than the network's input on either side: it is upscaled,
+/// and what the backbone makes of it says little.
+fn upscale_warning(path: &Path, w: u32, h: u32, input: usize) -> Option<String> {
+    ((w as usize) < input || (h as usize) < input).then(|| {
+        format!(
+            "warning: {} is {w}x{h}, smaller than the {input}x{input} input: it is upscaled, and the classes below say little about it",
+            path.display()
+        )
+    })
+}
+
 /// `classify`: what the backbone sees (top-5 ImageNet classes).
 pub fn classify(cache: &Path, images: &[PathBuf], input_size: usize) -> Result<()> {
     let kind = BackboneKind::EfficientnetLite0;
@@ -179,6 +190,9 @@ pub fn classify(cache: &Path, images: &[PathBuf], input_size: usize) -> Result<(
         let img = image::open(path)
             .with_context(|| format!("{}: cannot decode image", path.display()))?
             .to_rgb8();
+        if let Some(w) = upscale_warning(path, img.width(), img.height(), input_size) {
+            eprintln!("{w}");
+        }
         let x = net.preprocess(&[img])?;
         let logits = net.imagenet_logits(&net.features_tensor(&x)?)?;
         let p: Vec<f32> = candle_nn::ops::softmax_last_dim(&logits)?
@@ -200,4 +214,15 @@ pub fn classify(cache: &Path, images: &[PathBuf], input_size: usize) -> Result<(
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_small_image_is_warned_of() {
+        let p = std::path::Path::new("dot.png");
+        let w = super::upscale_warning(p, 1, 1, 224).unwrap();
+        assert!(w.contains("dot.png is 1x1") && w.contains("224x224"), "{w}");
+        assert!(super::upscale_warning(p, 224, 300, 224).is_none());
+    }
 }

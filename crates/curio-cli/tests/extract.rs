@@ -106,3 +106,52 @@ fn interrupted_extraction_says_how_to_resume_and_a_second_one_is_refused() {
         std::fs::read(d.join("b.safetensors")).unwrap()
     );
 }
+
+#[test]
+fn files_that_are_not_images_are_named_in_the_report() {
+    let Some(eth) = curio_testkit::system::shared("data/eth80-128") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let root = d.join("eth");
+    for (c, o) in [
+        ("apple", "apple1"),
+        ("apple", "apple2"),
+        ("cup", "cup1"),
+        ("cup", "cup2"),
+    ] {
+        let to = root.join(c).join(o);
+        std::fs::create_dir_all(&to).unwrap();
+        for f in curio_data::image_files(&eth.join(c).join(o)).unwrap() {
+            std::fs::copy(&f, to.join(f.file_name().unwrap())).unwrap();
+        }
+    }
+    std::fs::write(root.join("cup/cup2/notes.txt"), "not an image").unwrap();
+    let cfg = CONFIG
+        .replace("ROOT", &root.display().to_string())
+        .replace("increments = 1", "increments = 3");
+    std::fs::write(d.join("c.toml"), cfg).unwrap();
+    common::cache_with_weights(&d.join("cache"), "efficientnet-lite0");
+    let run = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .arg("--cache-dir")
+        .arg(d.join("cache"))
+        .args(["eval", "--config"])
+        .arg(d.join("c.toml"))
+        .arg("--out")
+        .arg(d.join("out"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "{err}");
+    assert!(
+        err.contains("2 classes") && err.contains("1 file that is not an image was left out"),
+        "{err}"
+    );
+    let report = std::fs::read_to_string(d.join("out/report.md")).unwrap();
+    assert!(
+        report.contains("1 file in an instance folder is not an image and was left out")
+            && report.contains("notes.txt"),
+        "{report}"
+    );
+}

@@ -15,6 +15,7 @@ mod memory;
 mod params;
 mod rng;
 mod roles;
+pub mod text;
 
 pub use apportion::apportion;
 pub use error::{CurioError, ParamError, Result};

@@ -75,13 +75,14 @@ pub struct DatasetIndex {
 impl DatasetIndex {
     /// One line: classes, training instances, images, and any files left out as not images.
     pub fn summary(&self) -> String {
+        use curio_core::text::count;
         let mut s = format!(
-            "{}: {} classes, {} training instances, {} test images, {} images in all",
+            "{}: {}, {}, {}, {} in all",
             self.name,
-            self.classes.len(),
-            self.train.len(),
-            self.test.len(),
-            self.items.len()
+            count(self.classes.len(), "class", "classes"),
+            count(self.train.len(), "training instance", "training instances"),
+            count(self.test.len(), "test image", "test images"),
+            count(self.items.len(), "image", "images")
         );
         if !self.not_images.is_empty() {
             let shown: Vec<String> = self
@@ -91,8 +92,12 @@ impl DatasetIndex {
                 .map(|p| p.display().to_string())
                 .collect();
             s.push_str(&format!(
-                "; {} files that are not images were left out: {}{}",
-                self.not_images.len(),
+                "; {} left out: {}{}",
+                count(
+                    self.not_images.len(),
+                    "file that is not an image was",
+                    "files that are not images were"
+                ),
                 shown.join(", "),
                 if self.not_images.len() > 5 {
                     ", …"

@@ -91,6 +91,71 @@ pub struct EvalConfig {
     /// strategy that reads no labels when absent. Never a diagnostic.
     #[serde(default)]
     pub baseline: Option<String>,
+    /// The file and text it was parsed from, to name them in errors found later.
+    #[serde(skip)]
+    pub origin: Origin,
+}
+
+/// Where a config came from ([`EvalConfig::parse`]); equal for any two, so that configs
+/// compare by content.
+#[derive(Debug, Clone, Default)]
+pub struct Origin {
+    /// The file.
+    pub path: Option<std::path::PathBuf>,
+    /// Its text.
+    pub text: String,
+}
+
+impl PartialEq for Origin {
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
+}
+
+impl Origin {
+    /// An error in the component at `section`, naming the file and, when the message names a
+    /// key (`unknown field `threshhold``), the line that sets it.
+    pub fn locate(&self, section: &str, e: impl std::fmt::Display) -> EvalError {
+        let message = e.to_string();
+        let line = message
+            .split('`')
+            .skip(1)
+            .step_by(2)
+            .find_map(|key| self.line_of(key));
+        let message = match line {
+            Some(n) => format!("line {n}, {section}: {message}"),
+            None => format!("{section}: {message}"),
+        };
+        match &self.path {
+            Some(path) => EvalError::Config {
+                path: path.clone(),
+                message,
+            },
+            None => EvalError::Other(message),
+        }
+    }
+
+    /// The first line (1-based) that sets `key` (`key = ...`, also inside an inline table).
+    fn line_of(&self, key: &str) -> Option<usize> {
+        if key.is_empty()
+            || !key
+                .chars()
+                .all(|c| c.is_alphanumeric() || c == '_' || c == '-')
+        {
+            return None;
+        }
+        self.text
+            .lines()
+            .position(|l| {
+                l.match_indices(key).any(|(at, _)| {
+                    let before = l[..at].chars().next_back();
+                    let after = l[at + key.len()..].trim_start();
+                    before.is_none_or(|c| !(c.is_alphanumeric() || c == '_' || c == '-'))
+                        && after.starts_with('=')
+                })
+            })
+            .map(|i| i + 1)
+    }
 }
 
 impl EvalConfig {
@@ -164,7 +229,7 @@ impl EvalConfig {
         registry
             .learner(&self.learner)
             .map(drop)
-            .map_err(|e| EvalError::Other(format!("[learner]: {e}")))
+            .map_err(|e| self.origin.locate("[learner]", e))
     }
 
     /// Every strategy, built through `registry`; an error names the strategy as written.
@@ -177,7 +242,8 @@ impl EvalConfig {
             .enumerate()
             .map(|(i, s)| {
                 registry.query(&s.component).map_err(|e| {
-                    EvalError::Other(format!("strategies[{i}] (`{}`): {e}", s.display()))
+                    self.origin
+                        .locate(&format!("strategies[{i}] (`{}`)", s.display()), e)
                 })
             })
             .collect()
@@ -226,10 +292,14 @@ impl EvalConfig {
 
     /// Parse TOML text; `origin` names the file in errors.
     pub fn parse(text: &str, origin: &Path) -> Result<Self, EvalError> {
-        let cfg: EvalConfig = toml::from_str(text).map_err(|e| EvalError::Config {
+        let mut cfg: EvalConfig = toml::from_str(text).map_err(|e| EvalError::Config {
             path: origin.to_path_buf(),
             message: e.to_string(),
         })?;
+        cfg.origin = Origin {
+            path: Some(origin.to_path_buf()),
+            text: text.to_string(),
+        };
         cfg.validate(origin)?;
         Ok(cfg)
     }

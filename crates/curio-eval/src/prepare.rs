@@ -154,7 +154,9 @@ impl Extraction {
     pub fn new(cfg: &EvalConfig, cache: &Path, registry: &Registry) -> Result<Self, EvalError> {
         let index = cfg.dataset.load()?;
         let (section, batch_size) = cfg.backbone_section(cache)?;
-        let net = registry.backbone(&section)?;
+        let net = registry
+            .backbone(&section)
+            .map_err(|e| cfg.origin.locate("[backbone]", e))?;
         let fingerprint = net.fingerprint();
         let inputs_sha256 = index.content_sha256();
         Ok(Self {

@@ -1,5 +1,6 @@
 //! The markdown report and the CSV of per-increment results.
 
+use curio_core::text::{fixed, signed};
 use sha2::Digest;
 
 use crate::{PairedDifference, Results};
@@ -32,8 +33,13 @@ pub fn csv(r: &Results) -> String {
 /// `mean [lo, hi]` with `digits` decimals (signed).
 fn diff(p: &PairedDifference, digits: usize) -> String {
     match p.ci95 {
-        Some([lo, hi]) => format!("{:+.digits$} [{lo:+.digits$}, {hi:+.digits$}]", p.mean),
-        None => format!("{:+.digits$} (one pair)", p.mean),
+        Some([lo, hi]) => format!(
+            "{} [{}, {}]",
+            signed(p.mean, digits),
+            signed(lo, digits),
+            signed(hi, digits)
+        ),
+        None => format!("{} (one pair)", signed(p.mean, digits)),
     }
 }
 
@@ -69,19 +75,23 @@ pub fn table(r: &Results) -> String {
     );
     for x in &r.summaries {
         let all = match (x.all_classes_mean, x.all_classes_std) {
-            (Some(m), Some(sd)) => format!("{m:.1} ± {sd:.1}"),
+            (Some(m), Some(sd)) => format!("{} ± {}", fixed(m, 1), fixed(sd, 1)),
             _ => "never".into(),
         };
         let fin = x.accuracy_mean.last().map_or("-".into(), |m| {
-            format!("{:.4} ± {:.4}", m, x.accuracy_std.last().unwrap())
+            format!(
+                "{} ± {}",
+                fixed(*m, 4),
+                fixed(*x.accuracy_std.last().unwrap(), 4)
+            )
         });
         let d = &x.discovery;
         s.push_str(&format!(
-            "| {} | {} | {:.4} ± {:.4} | {} | {}/{} | {} | {} | {}/{} | {} | {} |\n",
+            "| {} | {} | {} ± {} | {} | {}/{} | {} | {} | {}/{} | {} | {} |\n",
             crate::strategy_label(&x.strategy, x.diagnostic),
             x.runs,
-            x.aia_mean,
-            x.aia_std,
+            fixed(x.aia_mean, 4),
+            fixed(x.aia_std, 4),
             all,
             x.all_classes_reached,
             x.runs,
@@ -133,15 +143,32 @@ pub fn markdown(r: &Results) -> String {
         c.learner.classifier.label()
     ));
     if let Some((_, meta)) = &r.features {
+        let listed = |v: &[String]| {
+            v.iter()
+                .map(|p| format!("`{p}`"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
         if !meta.skipped.is_empty() {
             s.push_str(&format!(
-                "{} unreadable images were skipped (--skip-unreadable): {}.\n\n",
-                meta.skipped.len(),
-                meta.skipped
-                    .iter()
-                    .map(|p| format!("`{p}`"))
-                    .collect::<Vec<_>>()
-                    .join(", ")
+                "{} skipped (--skip-unreadable): {}.\n\n",
+                curio_core::text::count(
+                    meta.skipped.len(),
+                    "unreadable image was",
+                    "unreadable images were"
+                ),
+                listed(&meta.skipped)
+            ));
+        }
+        if !meta.not_images.is_empty() {
+            s.push_str(&format!(
+                "{} left out of the data set: {}.\n\n",
+                curio_core::text::count(
+                    meta.not_images.len(),
+                    "file in an instance folder is not an image and was",
+                    "files in instance folders are not images and were"
+                ),
+                listed(&meta.not_images)
             ));
         }
     }

@@ -10,6 +10,7 @@
 //! "protocol.seeds" = [[0, 1, 2]]
 //! ```
 
+use curio_core::text::fixed;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -209,7 +210,11 @@ pub fn table(keys: &[String], rows: &[(Vec<String>, StrategySummary)]) -> (Strin
     let mut csv = format!("{},{sc}diagnostic,runs,aia_mean,aia_std,all_classes_mean,all_classes_std,final_accuracy_mean,final_accuracy_std\n", keys.join(","));
     for (vals, s) in rows {
         let all = s.all_classes_mean.map_or("never".into(), |m| {
-            format!("{m:.1} ± {:.1}", s.all_classes_std.unwrap_or(0.0))
+            format!(
+                "{} ± {}",
+                fixed(m, 1),
+                fixed(s.all_classes_std.unwrap_or(0.0), 1)
+            )
         });
         let (fm, fs) = (
             s.accuracy_mean.last().copied().unwrap_or(f64::NAN),
@@ -231,14 +236,14 @@ pub fn table(keys: &[String], rows: &[(Vec<String>, StrategySummary)]) -> (Strin
             )
         };
         md.push_str(&format!(
-            "| {} |{name} {} | {:.4} ± {:.4} | {} | {:.4} ± {:.4} |\n",
+            "| {} |{name} {} | {} ± {} | {} | {} ± {} |\n",
             vals_md.join(" | "),
             s.runs,
-            s.aia_mean,
-            s.aia_std,
+            fixed(s.aia_mean, 4),
+            fixed(s.aia_std, 4),
             all,
-            fm,
-            fs
+            fixed(fm, 4),
+            fixed(fs, 4)
         ));
         let quoted: Vec<String> = vals
             .iter()

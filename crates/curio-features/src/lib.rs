@@ -101,6 +101,9 @@ pub struct FeatureMeta {
     pub sources: Vec<String>,
     /// Images skipped as unreadable.
     pub skipped: Vec<String>,
+    /// Files in the data set's folders that are not images, left out of the index.
+    #[serde(default)]
+    pub not_images: Vec<String>,
     /// The data set's files when the features were made
     /// ([`curio_data::DatasetIndex::content_sha256`]).
     pub inputs_sha256: String,
@@ -477,6 +480,11 @@ fn assemble(
         sources,
         skipped,
         inputs_sha256: job.inputs_sha256.clone(),
+        not_images: index
+            .not_images
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect(),
     };
     let rows = labels.len();
     let features =

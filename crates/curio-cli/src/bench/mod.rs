@@ -191,6 +191,7 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
             })
             .collect(),
         baseline: None,
+        origin: Default::default(),
     };
     let out = std::env::temp_dir().join(format!("curio-bench-protocol-{}", std::process::id()));
     let t = Instant::now();
