@@ -453,3 +453,44 @@ fn a_bad_component_parameter_names_the_file_and_the_line() {
         "{e}"
     );
 }
+
+#[test]
+fn runs_record_their_kernels_and_mixed_kernels_are_reported() {
+    let Some(prep) = prepared() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = EvalConfig::parse(CONFIG, "k.toml".as_ref()).unwrap();
+    let res = evaluate(
+        &cfg,
+        &prep,
+        dir.path(),
+        &registry(),
+        &EvalOptions::default(),
+    )
+    .unwrap();
+    let here = curio_core::kernels::describe();
+    assert!(res.runs.iter().all(|r| r.kernels == here));
+    assert_eq!(res.kernels, vec![here.clone()]);
+    // One run file as if computed on another machine: reused, and the mix is said.
+    let run = dir.path().join("runs/softmax-seed1.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&run).unwrap()).unwrap();
+    v["kernels"] = "x86_64 avx2 fma (another CPU)".into();
+    std::fs::write(&run, v.to_string()).unwrap();
+    let lines = std::sync::Arc::new(std::sync::Mutex::new(Vec::<String>::new()));
+    let sink = lines.clone();
+    let opts = EvalOptions {
+        log: Some(std::sync::Arc::new(move |l: &str| {
+            sink.lock().unwrap().push(l.to_string())
+        })),
+        ..Default::default()
+    };
+    let res = evaluate(&cfg, &prep, dir.path(), &registry(), &opts).unwrap();
+    assert_eq!(res.kernels.len(), 2);
+    let said = lines.lock().unwrap().join("\n");
+    assert!(
+        said.contains("2 kernel sets") && said.contains("another CPU"),
+        "{said}"
+    );
+    let report = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
+    assert!(report.contains("2 kernel sets"), "{report}");
+}

@@ -116,7 +116,11 @@ fn engine_matches_candle_layers(kind: BackboneKind) {
             .unwrap()
             .to_scalar::<f32>()
             .unwrap();
-        println!("{} {n}x{h}x{w}: max abs diff {max:.2e}", kind.name());
+        println!(
+            "{} {n}x{h}x{w} ({}): max abs diff {max:.2e}",
+            kind.name(),
+            curio_core::kernels::describe()
+        );
         assert!(
             max < 1e-4,
             "{} {n}x{h}x{w}: max abs diff {max}",
@@ -133,4 +137,25 @@ fn efficientnet_lite0_engine_matches_candle_layers() {
 #[test]
 fn mobilenet_v2_engine_matches_candle_layers() {
     engine_matches_candle_layers(BackboneKind::MobilenetV2);
+}
+
+/// The portable kernels (`CURIO_KERNELS=portable`, the scalar depthwise paths) against the
+/// candle layers: this test binary run again in a process of its own with the variable set.
+#[test]
+fn portable_kernels_match_candle_layers() {
+    for name in [
+        "efficientnet_lite0_engine_matches_candle_layers",
+        "mobilenet_v2_engine_matches_candle_layers",
+    ] {
+        let out = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", name, "--nocapture", "--test-threads", "1"])
+            .env(curio_core::kernels::VAR, "portable")
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).into_owned()
+            + &String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{text}");
+        assert!(text.contains("1 passed"), "{text}");
+        assert!(text.contains("curio portable): max abs diff"), "{text}");
+    }
 }

@@ -397,11 +397,14 @@ impl Depthwise {
     }
 }
 
+/// The AVX2 and FMA paths may run: the CPU has both and `CURIO_KERNELS=portable` is not set.
 #[cfg(target_arch = "x86_64")]
 fn fma() -> bool {
     static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *HAS.get_or_init(|| {
-        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        !curio_core::kernels::portable()
+            && std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
     })
 }
 

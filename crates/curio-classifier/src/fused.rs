@@ -34,8 +34,12 @@ pub enum Simd {
 }
 
 impl Simd {
-    /// The widest kernels this CPU runs (checked once per process).
+    /// The widest kernels this CPU runs (checked once per process), or the portable ones under
+    /// `CURIO_KERNELS=portable` ([`curio_core::kernels`]).
     pub fn best() -> Self {
+        if curio_core::kernels::portable() {
+            return Simd::Portable;
+        }
         #[cfg(target_arch = "x86_64")]
         {
             simd::best()

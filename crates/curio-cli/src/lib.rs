@@ -96,6 +96,7 @@ pub struct Interrupted(pub String);
 /// Run one command with `registry`, weights and features cached under `cache`.
 pub fn run(cmd: Command, cache: &Path, registry: &Registry) -> anyhow::Result<()> {
     use cli::SlurmCmd;
+    curio_core::kernels::setting().map_err(anyhow::Error::msg)?;
     match cmd {
         Command::Eval { out, inputs } => evaluate::eval(cache, &inputs, &out, registry),
         Command::Sweep { out, inputs } => evaluate::sweep(cache, &inputs, &out, registry),

@@ -155,3 +155,23 @@ fn files_that_are_not_images_are_named_in_the_report() {
         "{report}"
     );
 }
+
+#[test]
+fn an_unknown_kernel_setting_is_refused_before_any_work() {
+    let out = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .arg("list")
+        .env("CURIO_KERNELS", "fastest")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("CURIO_KERNELS = \"fastest\""),
+        "{err}"
+    );
+    let out = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .arg("list")
+        .env("CURIO_KERNELS", "portable")
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+}

@@ -11,6 +11,7 @@
 mod apportion;
 mod error;
 pub mod fsio;
+pub mod kernels;
 mod memory;
 mod params;
 mod rng;

@@ -128,6 +128,10 @@ pub struct Results {
     /// Every strategy against the baseline, seed by seed (paired t, 95%).
     #[serde(default)]
     pub comparisons: Vec<Comparison>,
+    /// The kernels the runs were computed with, each once, in run order (more than one when
+    /// runs came from other CPUs or settings: then they are not bit-identical to a local run).
+    #[serde(default)]
+    pub kernels: Vec<String>,
 }
 
 /// Options of [`evaluate`].
@@ -397,7 +401,21 @@ pub fn evaluate_selected(
         cfg.protocol.report_first,
         cfg.protocol.increments,
     );
+    let mut kernels: Vec<String> = Vec::new();
+    for r in &runs {
+        if !kernels.contains(&r.kernels) {
+            kernels.push(r.kernels.clone());
+        }
+    }
+    if kernels.len() > 1 {
+        opts.say(&format!(
+            "warning: the runs were computed with {} kernel sets ({}); each is exact, but together they are not bit-identical to a run on one machine",
+            kernels.len(),
+            kernels.join("; ")
+        ));
+    }
     let res = Results {
+        kernels,
         config: cfg,
         curio_version: env!("CARGO_PKG_VERSION").into(),
         features: prep.features.clone(),

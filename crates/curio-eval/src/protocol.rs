@@ -57,6 +57,10 @@ pub struct RunRecord {
     pub fallback_increments: usize,
     /// Wall time of the run.
     pub seconds: f64,
+    /// The kernels that computed it ([`curio_core::kernels::describe`]): runs are bit-identical
+    /// only between equal kernels.
+    #[serde(default)]
+    pub kernels: String,
 }
 
 /// Run the protocol once. Candidates carry their true labels only when the strategy
@@ -161,5 +165,6 @@ pub fn run_protocol(
         average_incremental_accuracy: aia,
         all_classes_at: all_at,
         seconds: start.elapsed().as_secs_f64(),
+        kernels: curio_core::kernels::describe(),
     })
 }

@@ -179,6 +179,15 @@ pub fn markdown(r: &Results) -> String {
             c.protocol.increments
         ));
     }
+    match r.kernels.as_slice() {
+        [] => {}
+        [one] => s.push_str(&format!("Kernels: {one}.\n\n")),
+        many => s.push_str(&format!(
+            "Kernels: the runs come from {} kernel sets ({}): each run is exact, but the set is not bit-identical to one machine's.\n\n",
+            many.len(),
+            many.join("; ")
+        )),
+    }
     if let Some((d, ratio)) = r.calibration {
         s.push_str(&format!("Agg-Var threshold calibrated to D = {d:.4} (memory ratio {ratio:.3} on the calibration instances).\n\n"));
     }

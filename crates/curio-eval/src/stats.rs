@@ -229,6 +229,7 @@ mod tests {
             all_classes_at: all,
             fallback_increments: 0,
             seconds: 0.0,
+            kernels: String::new(),
         }
     }
 
