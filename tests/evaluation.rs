@@ -36,6 +36,19 @@ fn prepared() -> Option<Prepared> {
     curio_tests::mnist_instances(10)
 }
 
+/// Options whose progress lines and warnings are collected, and the collection.
+fn collecting() -> (EvalOptions, std::sync::Arc<std::sync::Mutex<Vec<String>>>) {
+    let lines = std::sync::Arc::new(std::sync::Mutex::new(Vec::<String>::new()));
+    let sink = lines.clone();
+    let opts = EvalOptions {
+        log: Some(std::sync::Arc::new(move |l: &str| {
+            sink.lock().unwrap().push(l.to_string())
+        })),
+        ..Default::default()
+    };
+    (opts, lines)
+}
+
 fn registry() -> curio_registry::Registry {
     let mut r = curio_registry::Registry::with_builtins();
     curio_query_diverse::register(&mut r);
@@ -253,14 +266,7 @@ fn progress_lines_warnings_and_resume_are_reported() {
     let text = format!("{}\n", &text[..text.find("[[strategies]]").unwrap()])
         + "[[strategies]]\nkind = \"random\"\n";
     let cfg = EvalConfig::parse(&text, "p.toml".as_ref()).unwrap();
-    let lines = std::sync::Arc::new(std::sync::Mutex::new(Vec::<String>::new()));
-    let sink = lines.clone();
-    let opts = EvalOptions {
-        log: Some(std::sync::Arc::new(move |l: &str| {
-            sink.lock().unwrap().push(l.to_string())
-        })),
-        ..Default::default()
-    };
+    let (opts, lines) = collecting();
     let res = evaluate(&cfg, &prep, dir.path(), &registry(), &opts).unwrap();
     assert_eq!(res.runs[0].increments.len(), 100);
     let said = lines.lock().unwrap().join("\n");
@@ -357,7 +363,10 @@ fn a_diagnostic_is_never_the_baseline() {
 
 /// Records what a label-free strategy is shown: each candidate's id, label and first feature row.
 #[derive(Debug, Default)]
-struct Recorder(std::sync::Arc<std::sync::Mutex<Vec<(usize, Option<usize>, Vec<f32>)>>>);
+struct Recorder(Shown);
+
+/// Each candidate shown: its id, its label, its first feature row.
+type Shown = std::sync::Arc<std::sync::Mutex<Vec<(usize, Option<usize>, Vec<f32>)>>>;
 
 impl curio_core::QueryStrategy for Recorder {
     fn name(&self) -> &str {
@@ -476,14 +485,7 @@ fn runs_record_their_kernels_and_mixed_kernels_are_reported() {
         serde_json::from_str(&std::fs::read_to_string(&run).unwrap()).unwrap();
     v["kernels"] = "x86_64 avx2 fma (another CPU)".into();
     std::fs::write(&run, v.to_string()).unwrap();
-    let lines = std::sync::Arc::new(std::sync::Mutex::new(Vec::<String>::new()));
-    let sink = lines.clone();
-    let opts = EvalOptions {
-        log: Some(std::sync::Arc::new(move |l: &str| {
-            sink.lock().unwrap().push(l.to_string())
-        })),
-        ..Default::default()
-    };
+    let (opts, lines) = collecting();
     let res = evaluate(&cfg, &prep, dir.path(), &registry(), &opts).unwrap();
     assert_eq!(res.kernels.len(), 2);
     let said = lines.lock().unwrap().join("\n");

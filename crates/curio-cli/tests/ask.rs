@@ -2,7 +2,6 @@
 //! saved state) equal the same learning done in one program, and a saved state predicts the same.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use curio_core::seeded_rng;
 use curio_registry::{LearnerState, Registry};
@@ -43,22 +42,8 @@ fn config(dir: &Path, text: &str) -> Option<PathBuf> {
 /// `curio extract` with a cache of the test's own in `dir/cache`.
 fn features(dir: &Path) -> Option<PathBuf> {
     let cfg = config(dir, CONFIG)?;
-    common::cache_with_weights(&dir.join("cache"), "efficientnet-lite0");
     let out = dir.join("mnist.safetensors");
-    let run = Command::new(env!("CARGO_BIN_EXE_curio"))
-        .arg("--cache-dir")
-        .arg(dir.join("cache"))
-        .args(["extract", "--config"])
-        .arg(&cfg)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    common::extract_features(dir, &cfg, &out);
     Some(out)
 }
 
@@ -79,9 +64,7 @@ fn ask_with(
     let cfg = config(dir, config_text).unwrap();
     let ans = dir.join("answers.txt");
     std::fs::write(&ans, answers).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_curio"))
-        .arg("--cache-dir")
-        .arg(dir.join("cache"))
+    let out = common::curio(dir)
         .args(["ask", "--seed", "7", "--rounds", &rounds.to_string()])
         .arg("--config")
         .arg(&cfg)

@@ -29,10 +29,8 @@ kind = "random"
 "#;
 
 fn extract(dir: &Path, out: &str) -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_curio"));
-    c.arg("--cache-dir")
-        .arg(dir.join("cache"))
-        .args(["extract", "--chunk-size", "64", "--config"])
+    let mut c = common::curio(dir);
+    c.args(["extract", "--chunk-size", "64", "--config"])
         .arg(dir.join("c.toml"))
         .arg("--out")
         .arg(dir.join(out));
@@ -133,9 +131,7 @@ fn files_that_are_not_images_are_named_in_the_report() {
         .replace("increments = 1", "increments = 3");
     std::fs::write(d.join("c.toml"), cfg).unwrap();
     common::cache_with_weights(&d.join("cache"), "efficientnet-lite0");
-    let run = Command::new(env!("CARGO_BIN_EXE_curio"))
-        .arg("--cache-dir")
-        .arg(d.join("cache"))
+    let run = common::curio(d)
         .args(["eval", "--config"])
         .arg(d.join("c.toml"))
         .arg("--out")
@@ -174,4 +170,60 @@ fn an_unknown_kernel_setting_is_refused_before_any_work() {
         .output()
         .unwrap();
     assert!(out.status.success());
+}
+
+#[test]
+fn an_interrupted_evaluation_keeps_its_runs_and_exits_130() {
+    let Some(eth) = curio_testkit::system::shared("data/eth80-128") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let cfg = CONFIG
+        .replace("ROOT", &eth.display().to_string())
+        .replace("increments = 1", "increments = 40")
+        .replace(
+            "seeds = [0]",
+            "seeds = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11]",
+        );
+    std::fs::write(d.join("c.toml"), cfg).unwrap();
+    common::cache_with_weights(&d.join("cache"), "efficientnet-lite0");
+    let eval = || {
+        let mut c = common::curio(d);
+        c.args(["eval", "--config"])
+            .arg(d.join("c.toml"))
+            .arg("--out")
+            .arg(d.join("out"));
+        c
+    };
+    let child = eval()
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let runs = d.join("out/runs");
+    let start = Instant::now();
+    while std::fs::read_dir(&runs).map_or(0, |r| r.count()) < 1 {
+        assert!(
+            start.elapsed() < Duration::from_secs(180),
+            "no run finished"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(130), "{err}");
+    let kept = std::fs::read_dir(&runs).unwrap().count();
+    assert!((1..12).contains(&kept), "{kept} runs kept\n{err}");
+    let again = eval().output().unwrap();
+    let err = String::from_utf8_lossy(&again.stderr);
+    assert!(again.status.success(), "{err}");
+    assert!(
+        err.contains(&format!("reusing {kept} finished runs")),
+        "{err}"
+    );
 }

@@ -416,5 +416,5 @@ fn a_third_party_strategy_runs_through_every_command() {
         .lines()
         .find(|l| l.starts_with("| nearest-mean(quantile=0.5) |"))
         .unwrap_or_else(|| panic!("{cmp}"));
-    assert!(row.contains("| 2 | +0.0000 [+0.0000, +0.0000] |"), "{cmp}");
+    assert!(row.contains("| 2 | 0.0000 [0.0000, 0.0000] |"), "{cmp}");
 }

@@ -40,30 +40,14 @@ kind = "hybrid"
 fn setup(dir: &Path, root: &Path) -> (PathBuf, PathBuf) {
     let cfg = dir.join("ask.toml");
     std::fs::write(&cfg, CONFIG.replace("ROOT", &root.display().to_string())).unwrap();
-    common::cache_with_weights(&dir.join("cache"), "efficientnet-lite0");
     let feats = dir.join("features.safetensors");
-    let run = Command::new(env!("CARGO_BIN_EXE_curio"))
-        .arg("--cache-dir")
-        .arg(dir.join("cache"))
-        .args(["extract", "--config"])
-        .arg(&cfg)
-        .arg("--out")
-        .arg(&feats)
-        .output()
-        .unwrap();
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    common::extract_features(dir, &cfg, &feats);
     (cfg, feats)
 }
 
 /// `curio ask --web` on port 0; the child and the URL it prints.
 fn start(cfg: &Path, feats: &Path, state: &Path) -> (Child, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_curio"))
-        .arg("--cache-dir")
-        .arg(cfg.with_file_name("cache"))
+    let mut child = common::curio(cfg.parent().unwrap())
         .args(["ask", "--web", "--port", "0", "--config"])
         .arg(cfg)
         .arg("--features")

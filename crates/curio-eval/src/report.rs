@@ -143,33 +143,29 @@ pub fn markdown(r: &Results) -> String {
         c.learner.classifier.label()
     ));
     if let Some((_, meta)) = &r.features {
-        let listed = |v: &[String]| {
-            v.iter()
-                .map(|p| format!("`{p}`"))
-                .collect::<Vec<_>>()
-                .join(", ")
-        };
-        if !meta.skipped.is_empty() {
-            s.push_str(&format!(
-                "{} skipped (--skip-unreadable): {}.\n\n",
-                curio_core::text::count(
-                    meta.skipped.len(),
-                    "unreadable image was",
-                    "unreadable images were"
-                ),
-                listed(&meta.skipped)
-            ));
-        }
-        if !meta.not_images.is_empty() {
-            s.push_str(&format!(
-                "{} left out of the data set: {}.\n\n",
-                curio_core::text::count(
-                    meta.not_images.len(),
-                    "file in an instance folder is not an image and was",
-                    "files in instance folders are not images and were"
-                ),
-                listed(&meta.not_images)
-            ));
+        // Files the features leave out: (list, one, many, what happened).
+        for (files, one, many, why) in [
+            (
+                &meta.skipped,
+                "unreadable image was",
+                "unreadable images were",
+                "skipped (--skip-unreadable)",
+            ),
+            (
+                &meta.not_images,
+                "file in an instance folder is not an image and was",
+                "files in instance folders are not images and were",
+                "left out of the data set",
+            ),
+        ] {
+            if !files.is_empty() {
+                let names: Vec<String> = files.iter().map(|p| format!("`{p}`")).collect();
+                s.push_str(&format!(
+                    "{} {why}: {}.\n\n",
+                    curio_core::text::count(files.len(), one, many),
+                    names.join(", ")
+                ));
+            }
         }
     }
     let ran = r.runs.iter().map(|x| x.increments.len()).min().unwrap_or(0);

@@ -27,6 +27,7 @@ fn small() -> FeatureFile {
             sources: vec!["x0".into(), "x1".into()],
             skipped: vec![],
             inputs_sha256: "none".into(),
+            not_images: Vec::new(),
         },
         features: ndarray::array![[1.0f32, 2.0, 3.0], [4.0, 5.0, 6.0]],
         labels: vec![0, 1],

@@ -49,6 +49,12 @@ fn tree(dir: &std::path::Path) {
     }
 }
 
+/// The toy tree under `dir/data`, indexed.
+fn toy(dir: &std::path::Path) -> curio_data::DatasetIndex {
+    tree(&dir.join("data"));
+    curio_data::folder::load("toy", &dir.join("data"), &Default::default()).unwrap()
+}
+
 fn pre() -> Preprocessing {
     Preprocessing {
         input_size: 6,
@@ -62,9 +68,7 @@ fn pre() -> Preprocessing {
 #[test]
 fn interrupted_extraction_resumes_to_identical_bytes() {
     let dir = tempfile::tempdir().unwrap();
-    tree(&dir.path().join("data"));
-    let index =
-        curio_data::folder::load("toy", &dir.path().join("data"), &Default::default()).unwrap();
+    let index = toy(dir.path());
     let net = ColourStats(pre());
     let job = Job::new(&index, &net, "none");
     let opts = ExtractOptions {
@@ -180,9 +184,7 @@ fn an_image_replaced_at_the_same_path_is_extracted_again() {
 #[test]
 fn a_second_extraction_into_the_same_file_is_refused() {
     let dir = tempfile::tempdir().unwrap();
-    tree(&dir.path().join("data"));
-    let index =
-        curio_data::folder::load("toy", &dir.path().join("data"), &Default::default()).unwrap();
+    let index = toy(dir.path());
     let net = ColourStats(pre());
     let job = Job::new(&index, &net, "none");
     let out = dir.path().join("f.safetensors");

@@ -2,6 +2,7 @@
 #![allow(dead_code)] // each test binary uses part of it
 
 use std::path::{Path, PathBuf};
+use std::process::Command;
 
 /// The repository's root.
 pub fn repo() -> PathBuf {
@@ -20,4 +21,29 @@ pub fn cache_with_weights(cache: &Path, backbone: &str) {
     let into = curio_weights::weights_path(cache, backbone);
     std::fs::create_dir_all(into.parent().unwrap()).unwrap();
     std::fs::copy(&w, &into).unwrap();
+}
+
+/// The `curio` binary with the test's own cache, `dir/cache`.
+pub fn curio(dir: &Path) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_curio"));
+    c.arg("--cache-dir").arg(dir.join("cache"));
+    c
+}
+
+/// The features of config `cfg` made by `curio extract` into `out`, with EfficientNet-Lite0's
+/// weights put into `dir/cache` first.
+pub fn extract_features(dir: &Path, cfg: &Path, out: &Path) {
+    cache_with_weights(&dir.join("cache"), "efficientnet-lite0");
+    let run = curio(dir)
+        .args(["extract", "--config"])
+        .arg(cfg)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
 }
