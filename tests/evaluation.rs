@@ -334,7 +334,7 @@ fn a_diagnostic_is_never_the_baseline() {
     let cfg = EvalConfig::parse(&named, "b.toml".as_ref()).unwrap();
     let e = cfg.check_components(&registry()).unwrap_err().to_string();
     assert!(
-        e.contains("baseline = \"oracle\"") && e.contains("diagnostic"),
+        e.contains("b.toml") && e.contains("baseline = \"oracle\"") && e.contains("diagnostic"),
         "{e}"
     );
     // Listed first with no baseline given: the first label-free strategy is the baseline.

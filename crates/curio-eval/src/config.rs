@@ -122,10 +122,14 @@ impl Origin {
             .skip(1)
             .step_by(2)
             .find_map(|key| self.line_of(key));
-        let message = match line {
+        self.error(match line {
             Some(n) => format!("line {n}, {section}: {message}"),
             None => format!("{section}: {message}"),
-        };
+        })
+    }
+
+    /// An error about the config, naming its file when it came from one.
+    pub fn error(&self, message: String) -> EvalError {
         match &self.path {
             Some(path) => EvalError::Config {
                 path: path.clone(),
@@ -177,9 +181,9 @@ impl EvalConfig {
             Some(b) => {
                 let i = (0..self.strategies.len())
                     .find(|&i| &named(i) == b)
-                    .ok_or_else(|| EvalError::Other(format!("baseline = {b:?} names no strategy")))?;
+                    .ok_or_else(|| self.origin.error(format!("baseline = {b:?} names no strategy")))?;
                 if built[i].reads_labels() {
-                    return Err(EvalError::Other(format!(
+                    return Err(self.origin.error(format!(
                         "baseline = {b:?} is a diagnostic (`{}` reads the candidates' true labels): compare with a strategy that does not",
                         self.strategies[i].component.kind
                     )));
@@ -190,7 +194,7 @@ impl EvalConfig {
                 .find(|&i| !built[i].reads_labels())
                 .map(named)
                 .ok_or_else(|| {
-                    EvalError::Other(
+                    self.origin.error(
                         "every strategy is a diagnostic that reads the true labels; add one that does not, to be the baseline".into(),
                     )
                 }),
