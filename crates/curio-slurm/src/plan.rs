@@ -240,7 +240,6 @@ impl Plan {
             // Every component is built here, and the data set indexed by `refresh` below
             // (once per data set and backbone), before anything is submitted.
             cfg.check_components(registry)?;
-            cfg.check_learner(registry)?;
             let root = absolute(cfg.dataset.root())?;
             cfg.dataset.set_root(root);
             for (s, sc) in cfg.strategies.iter().enumerate() {
