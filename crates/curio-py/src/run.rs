@@ -136,6 +136,13 @@ pub fn extract<'py>(
     feature_dict(py, file, &path)
 }
 
+/// [`code_digest.py`](py/code_digest.py) on `obj`.
+fn code_digest(py: Python<'_>, obj: &Bound<'_, PyAny>) -> PyResult<Option<String>> {
+    let code = std::ffi::CString::new(include_str!("py/code_digest.py")).expect("no NUL");
+    let module = PyModule::from_code(py, &code, c"code_digest.py", c"_curio_code_digest")?;
+    module.getattr("code_digest")?.call1((obj,))?.extract()
+}
+
 /// evaluate(config, *, out, root=None, features=None, strategies=None, cache_dir=None,
 /// skip_unreadable=False, progress=True) -> dict: the evaluation `curio eval` runs (the same run
 /// files, results.json, report.md and figures in `out`, resumed from finished runs), returning
@@ -146,7 +153,8 @@ pub fn extract<'py>(
 /// inside the protocol, see only the learner (read-only) and the candidates' features, and are
 /// reported and compared seed by seed like any other. An exception in one stops the evaluation
 /// and is raised with its traceback; finished runs stay on disk. Python strategies' code is not
-/// part of a run's fingerprint: after changing one, use a fresh `out`.
+/// part of a run's fingerprint: its class's source and plain attributes are (a class whose source
+/// cannot be read is run afresh every time).
 #[pyfunction]
 #[pyo3(signature = (config, *, out, root=None, features=None, strategies=None, cache_dir=None, skip_unreadable=false, progress=true))]
 #[allow(clippy::too_many_arguments)]
@@ -171,6 +179,18 @@ pub fn evaluate<'py>(
             })?;
             let strat = PyStrategy::new(&name, &obj)?;
             let kind = format!("python:{name}");
+            // The code goes into the runs' fingerprints (a component parameter), so runs of a
+            // changed strategy are not reused.
+            let digest = match code_digest(py, &obj)? {
+                Some(d) => d,
+                None => {
+                    eprintln!(
+                        "strategy {name:?}: the source of its class cannot be read, so its runs are computed afresh every time"
+                    );
+                    let nonce: [u8; 16] = rand::random();
+                    nonce.iter().map(|b| format!("{b:02x}")).collect()
+                }
+            };
             let shared = strat.clone();
             registry.register_query(
                 &kind,
@@ -180,7 +200,7 @@ pub fn evaluate<'py>(
             );
             cfg.strategies.push(StrategyConfig {
                 name: Some(name),
-                component: Component::kind(&kind),
+                component: Component::kind(&kind).with("code_sha256", digest),
             });
             python.push(strat);
         }

@@ -49,6 +49,17 @@ class PythonMargin:
         return self.margin.scores(learner, candidates)
 
 
+class ReversedMargin:
+    """Margin's scores negated: other code under the same strategy name."""
+
+    def __init__(self):
+        self.margin = curio.strategy("margin")
+
+    def scores(self, learner, candidates):
+        s = self.margin.scores(learner, candidates)
+        return None if s is None else [-x for x in s]
+
+
 def records(results, strategy):
     return [
         (r["seed"], r["increments"])
@@ -247,3 +258,22 @@ def test_ctrl_c_stops_evaluate_and_keeps_the_finished_runs(tmp_path):
     res = curio.evaluate(str(config), out=out, cache_dir=CACHE, progress=False,
                          strategies={"slow": curio.strategy("random")})
     assert len(res["runs"]) == 12
+
+
+def test_runs_of_a_changed_python_strategy_are_not_reused(tmp_path):
+    config = tmp_path / "eval.toml"
+    config.write_text(CONFIG.replace("seeds = [0, 1]", "seeds = [0]"))
+    out = tmp_path / "out"
+
+    def run(strategy):
+        res = curio.evaluate(str(config), out=out, cache_dir=CACHE,
+                             strategies={"mine": strategy}, progress=False)
+        return [r["fingerprint"] for r in res["runs"] if r["strategy"] == "mine"]
+
+    first = run(PythonMargin())
+    assert run(PythonMargin()) == first  # the same code: reused
+    changed = run(ReversedMargin())  # the same name, other code: computed anew
+    assert changed != first
+    assert [r["fingerprint"] for r in json.loads((out / "results.json").read_text())["runs"]
+            if r["strategy"] == "mine"] == changed
+
