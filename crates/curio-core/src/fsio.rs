@@ -14,7 +14,8 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 }
 
 /// [`write_atomic`] for writers that want a path: `write` fills the temporary file at the path
-/// it is given (any API that writes a path), then it is made durable and renamed to `path`.
+/// it is given (any API that writes a path; it ends in `path`'s extension, for writers that
+/// choose the format by it), then it is made durable and renamed to `path`.
 pub fn write_atomic_with(
     path: &Path,
     write: impl FnOnce(&Path) -> std::io::Result<()>,
@@ -24,7 +25,14 @@ pub fn write_atomic_with(
         .filter(|p| !p.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir)?;
-    let tmp = tempfile::Builder::new().prefix(".tmp").tempfile_in(dir)?;
+    let suffix = path
+        .extension()
+        .map(|e| format!(".{}", e.to_string_lossy()))
+        .unwrap_or_default();
+    let tmp = tempfile::Builder::new()
+        .prefix(".tmp")
+        .suffix(&suffix)
+        .tempfile_in(dir)?;
     write(tmp.path())?;
     tmp.as_file().sync_all()?;
     #[cfg(unix)]
@@ -57,9 +65,16 @@ mod tests {
             let mode = std::fs::metadata(&p).unwrap().permissions().mode();
             assert_eq!(mode & 0o777, 0o644);
         }
+        // The temporary file keeps the extension, for writers that choose a format by it.
+        write_atomic_with(&p, |tmp| {
+            assert_eq!(tmp.extension().unwrap(), "json");
+            std::fs::write(tmp, b"third")
+        })
+        .unwrap();
+        assert_eq!(std::fs::read(&p).unwrap(), b"third");
         let failed = write_atomic_with(&p, |_| Err(std::io::Error::other("writer failed")));
         assert!(failed.is_err());
-        assert_eq!(std::fs::read(&p).unwrap(), b"second");
+        assert_eq!(std::fs::read(&p).unwrap(), b"third");
         let left: Vec<_> = std::fs::read_dir(p.parent().unwrap()).unwrap().collect();
         assert_eq!(left.len(), 1, "no temporary file left behind");
     }

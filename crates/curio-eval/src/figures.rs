@@ -270,6 +270,17 @@ where
     Ok(())
 }
 
+/// Draw into `path` through [`curio_core::write_atomic_with`].
+fn written(path: &Path, draw: impl FnOnce(&Path) -> DrawResult) -> Result<(), EvalError> {
+    curio_core::write_atomic_with(path, |tmp| {
+        draw(tmp).map_err(|e| std::io::Error::other(e.to_string()))
+    })
+    .map_err(|e| EvalError::Write {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
+}
+
 /// Write `STEM.png` and `STEM.svg`: accuracy and classes learned per increment, mean with a
 /// standard-deviation band, one colour per strategy, average incremental accuracy in the legend;
 /// and, when there are comparisons, each strategy's paired accuracy difference from the baseline
@@ -278,16 +289,12 @@ pub fn figure3(r: &Results, stem: &Path) -> Result<(), EvalError> {
     ensure_font();
     let png = stem.with_extension("png");
     let svg = stem.with_extension("svg");
-    let err = |p: &Path, e: Box<dyn std::error::Error>| EvalError::Write {
-        path: p.to_path_buf(),
-        message: e.to_string(),
-    };
-    let tmp_png = stem.with_extension("tmp.png");
-    draw(BitMapBackend::new(&tmp_png, size(r)).into_drawing_area(), r).map_err(|e| err(&png, e))?;
-    std::fs::rename(&tmp_png, &png).map_err(|e| err(&png, Box::new(e)))?;
-    let tmp_svg = stem.with_extension("tmp.svg");
-    draw(SVGBackend::new(&tmp_svg, size(r)).into_drawing_area(), r).map_err(|e| err(&svg, e))?;
-    std::fs::rename(&tmp_svg, &svg).map_err(|e| err(&svg, Box::new(e)))?;
+    written(&png, |tmp| {
+        draw(BitMapBackend::new(tmp, size(r)).into_drawing_area(), r)
+    })?;
+    written(&svg, |tmp| {
+        draw(SVGBackend::new(tmp, size(r)).into_drawing_area(), r)
+    })?;
     Ok(())
 }
 
@@ -367,27 +374,13 @@ pub fn scatter_pair(
     }
     let pad = 0.05 * ((x1 - x0).max(y1 - y0)).max(1e-9);
     let range = (x0 - pad, x1 + pad, y0 - pad, y1 + pad);
-    let err = |p: &Path, e: Box<dyn std::error::Error>| EvalError::Write {
-        path: p.to_path_buf(),
-        message: e.to_string(),
-    };
-    let png = stem.with_extension("png");
-    draw_pair(
-        BitMapBackend::new(&png, (1200, 560)).into_drawing_area(),
-        [left, right],
-        range,
-        axes,
-        classes,
-    )
-    .map_err(|e| err(&png, e))?;
-    let svg = stem.with_extension("svg");
-    draw_pair(
-        SVGBackend::new(&svg, (1200, 560)).into_drawing_area(),
-        [left, right],
-        range,
-        axes,
-        classes,
-    )
-    .map_err(|e| err(&svg, e))?;
+    written(&stem.with_extension("png"), |tmp| {
+        let area = BitMapBackend::new(tmp, (1200, 560)).into_drawing_area();
+        draw_pair(area, [left, right], range, axes, classes)
+    })?;
+    written(&stem.with_extension("svg"), |tmp| {
+        let area = SVGBackend::new(tmp, (1200, 560)).into_drawing_area();
+        draw_pair(area, [left, right], range, axes, classes)
+    })?;
     Ok(())
 }
