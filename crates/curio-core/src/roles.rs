@@ -168,7 +168,8 @@ pub trait LearnerView {
 /// One unlabeled instance offered to a query strategy: all of its images' features.
 #[derive(Debug, Clone, Copy)]
 pub struct Candidate<'a> {
-    /// The caller's id of the instance.
+    /// The caller's id of the instance: the same for the whole run, and in the evaluation a
+    /// seeded permutation of the data set's order, so it carries no information on the class.
     pub id: usize,
     /// One row per image.
     pub features: ArrayView2<'a, f32>,
