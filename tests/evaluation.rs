@@ -441,26 +441,23 @@ fn label_free_strategies_see_no_labels_and_ids_that_say_nothing_of_the_class() {
 #[test]
 fn a_bad_component_parameter_names_the_file_and_the_line() {
     let registry = registry();
-    let bad = CONFIG.replace("threshold = 5.0", "threshhold = 5.0");
-    let cfg = EvalConfig::parse(&bad, "configs/mine.toml".as_ref()).unwrap();
-    let e = cfg.check_components(&registry).unwrap_err().to_string();
-    let line = bad.lines().position(|l| l.contains("threshhold")).unwrap() + 1;
-    assert!(
-        e.contains("configs/mine.toml")
-            && e.contains(&format!("line {line}"))
-            && e.contains("threshhold"),
-        "{e}"
-    );
-    let bad = CONFIG.replace("weight = 0.5", "wieght = 0.5");
-    let cfg = EvalConfig::parse(&bad, "configs/mine.toml".as_ref()).unwrap();
-    let e = cfg.check_components(&registry).unwrap_err().to_string();
-    let line = bad.lines().position(|l| l.contains("wieght")).unwrap() + 1;
-    assert!(
-        e.contains("configs/mine.toml")
-            && e.contains(&format!("line {line}"))
-            && e.contains("strategies[2]"),
-        "{e}"
-    );
+    // (the key as written, a typo of it, what else the message names)
+    for (key, typo, section) in [
+        ("threshold = 5.0", "threshhold", "[learner]"),
+        ("weight = 0.5", "wieght", "strategies[2]"),
+    ] {
+        let bad = CONFIG.replace(key, &key.replacen(&key[..key.find(' ').unwrap()], typo, 1));
+        let cfg = EvalConfig::parse(&bad, "configs/mine.toml".as_ref()).unwrap();
+        let e = cfg.check_components(&registry).unwrap_err().to_string();
+        let line = bad.lines().position(|l| l.contains(typo)).unwrap() + 1;
+        assert!(
+            e.contains("configs/mine.toml")
+                && e.contains(&format!("line {line}"))
+                && e.contains(typo)
+                && e.contains(section),
+            "{e}"
+        );
+    }
 }
 
 #[test]
