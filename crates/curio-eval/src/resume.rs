@@ -9,8 +9,9 @@ use sha2::{Digest, Sha256};
 use crate::{EvalConfig, RunRecord};
 
 /// Bumped whenever a run record gains information or the computation changes its rounding (3:
-/// the fused head step), so that older run files are recomputed.
-const RECORD_VERSION: u32 = 3;
+/// the fused head step; 4: the record names its kernels), so that older run files are
+/// recomputed.
+const RECORD_VERSION: u32 = 4;
 
 /// A hash of everything that determines one run: Curio's version, the record format, the
 /// learner, the protocol (including the reported window), the strategy, the seed and the
