@@ -49,6 +49,11 @@ fn collecting() -> (EvalOptions, std::sync::Arc<std::sync::Mutex<Vec<String>>>) 
     (opts, lines)
 }
 
+/// `evaluate` with the registry and default options, which must succeed.
+fn evaluated(cfg: &EvalConfig, prep: &Prepared, out: &std::path::Path) -> curio_eval::Results {
+    evaluate(cfg, prep, out, &registry(), &EvalOptions::default()).unwrap()
+}
+
 fn registry() -> curio_registry::Registry {
     let mut r = curio_registry::Registry::with_builtins();
     curio_query_diverse::register(&mut r);
@@ -60,14 +65,7 @@ fn interrupted_evaluation_resumes_to_identical_results() {
     let Some(prep) = prepared() else { return };
     let cfg = EvalConfig::parse(CONFIG, "inline.toml".as_ref()).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let whole = evaluate(
-        &cfg,
-        &prep,
-        &dir.path().join("a"),
-        &registry(),
-        &EvalOptions::default(),
-    )
-    .unwrap();
+    let whole = evaluated(&cfg, &prep, &dir.path().join("a"));
     let out = dir.path().join("b");
     let stop = EvalOptions {
         stop_after_runs: Some(2),
@@ -88,7 +86,7 @@ fn interrupted_evaluation_resumes_to_identical_results() {
         "interrupted: 2 of 6 runs finished; run the same command to resume"
     );
     assert_eq!(std::fs::read_dir(out.join("runs")).unwrap().count(), 2);
-    let resumed = evaluate(&cfg, &prep, &out, &registry(), &EvalOptions::default()).unwrap();
+    let resumed = evaluated(&cfg, &prep, &out);
     let strip = |r: &curio_eval::Results| {
         r.runs
             .iter()
@@ -227,14 +225,7 @@ fn another_report_window_is_not_reused() {
     let run = |extra: &str| {
         let text = CONFIG.replace("seeds = [0, 1]", &format!("seeds = [0]{extra}"));
         let cfg = EvalConfig::parse(&text, "w.toml".as_ref()).unwrap();
-        evaluate(
-            &cfg,
-            &prep,
-            dir.path(),
-            &registry(),
-            &EvalOptions::default(),
-        )
-        .unwrap()
+        evaluated(&cfg, &prep, dir.path())
     };
     let all = run("");
     let first = run("\nreport_first = 4");
@@ -299,9 +290,7 @@ fn runs_on_other_features_are_not_reused() {
     let dir = tempfile::tempdir().unwrap();
     let text = CONFIG.replace("seeds = [0, 1]", "seeds = [0]");
     let cfg = EvalConfig::parse(&text, "f.toml".as_ref()).unwrap();
-    let run = |prep: &Prepared| {
-        evaluate(&cfg, prep, dir.path(), &registry(), &EvalOptions::default()).unwrap()
-    };
+    let run = |prep: &Prepared| evaluated(&cfg, prep, dir.path());
     let first = run(&prep);
     // The same instances, names and sources; one feature value changed (an image replaced).
     prep.instances[3][[0, 400]] += 0.5;
@@ -342,14 +331,7 @@ fn a_diagnostic_is_never_the_baseline() {
     let text = first.replace("seeds = [0, 1]", "seeds = [0, 1, 2]");
     let cfg = EvalConfig::parse(&text, "b.toml".as_ref()).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let res = evaluate(
-        &cfg,
-        &prep,
-        dir.path(),
-        &registry(),
-        &EvalOptions::default(),
-    )
-    .unwrap();
+    let res = evaluated(&cfg, &prep, dir.path());
     assert!(res.comparisons.iter().all(|c| c.baseline == "curiosity"));
     let oracle = res
         .comparisons
@@ -465,14 +447,7 @@ fn runs_record_their_kernels_and_mixed_kernels_are_reported() {
     let Some(prep) = prepared() else { return };
     let dir = tempfile::tempdir().unwrap();
     let cfg = EvalConfig::parse(CONFIG, "k.toml".as_ref()).unwrap();
-    let res = evaluate(
-        &cfg,
-        &prep,
-        dir.path(),
-        &registry(),
-        &EvalOptions::default(),
-    )
-    .unwrap();
+    let res = evaluated(&cfg, &prep, dir.path());
     let here = curio_core::kernels::describe();
     assert!(res.runs.iter().all(|r| r.kernels == here));
     assert_eq!(res.kernels, vec![here.clone()]);

@@ -101,7 +101,7 @@ fn show(
     std::fs::create_dir_all(folder)?;
     let mut out = Vec::new();
     for k in 0..n {
-        if let Some((bytes, ext)) = session.open_image(k, root) {
+        if let Some((bytes, ext)) = session.open_image(id, k, root) {
             let p = folder.join(format!("question-{id}-{}.{ext}", k + 1));
             std::fs::write(&p, bytes)?;
             out.push(p);

@@ -125,38 +125,7 @@ pub enum Command {
     /// The robot scenario: show the most curious unlabeled instance, take a person's answer (a
     /// class name; a new name is a new class; empty or `skip` passes), learn it, save the state,
     /// and go on.
-    Ask {
-        /// An evaluation config: its learner, its first strategy and `protocol.candidates`.
-        #[arg(long)]
-        config: PathBuf,
-        /// Override the data set root (when features are extracted).
-        #[arg(long)]
-        root: Option<PathBuf>,
-        /// Use this feature file instead of extracting the config's data set.
-        #[arg(long)]
-        features: Option<PathBuf>,
-        /// The learner state file, created if absent and rewritten after every answer.
-        #[arg(long)]
-        state: PathBuf,
-        /// Read answers from this file instead of the terminal.
-        #[arg(long)]
-        answers: Option<PathBuf>,
-        /// Stop after this many questions.
-        #[arg(long)]
-        rounds: Option<usize>,
-        /// Seed of a new state (candidate sampling and learning draws).
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Ask in a local web page instead of the terminal.
-        #[arg(long)]
-        web: bool,
-        /// Port of the web page (0: any free port).
-        #[arg(long, default_value_t = 8080)]
-        port: u16,
-        /// Address the web page listens on.
-        #[arg(long, default_value = "127.0.0.1")]
-        bind: String,
-    },
+    Ask(AskArgs),
     /// The jobs of a Slurm plan (written by `eval|sweep --slurm DIR`).
     Slurm {
         /// Which job.
@@ -266,4 +235,39 @@ pub struct SlurmArgs {
     /// knows every kind the plan names).
     #[arg(long, requires = "slurm")]
     pub curio: Option<PathBuf>,
+}
+
+/// `curio ask …`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct AskArgs {
+    /// An evaluation config: its learner, its first strategy and `protocol.candidates`.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Override the data set root (when features are extracted).
+    #[arg(long)]
+    pub root: Option<PathBuf>,
+    /// Use this feature file instead of extracting the config's data set.
+    #[arg(long)]
+    pub features: Option<PathBuf>,
+    /// The learner state file, created if absent and rewritten after every answer.
+    #[arg(long)]
+    pub state: PathBuf,
+    /// Read answers from this file instead of the terminal.
+    #[arg(long)]
+    pub answers: Option<PathBuf>,
+    /// Stop after this many questions.
+    #[arg(long)]
+    pub rounds: Option<usize>,
+    /// Seed of a new state (candidate sampling and learning draws).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Ask in a local web page instead of the terminal.
+    #[arg(long)]
+    pub web: bool,
+    /// Port of the web page (0: any free port).
+    #[arg(long, default_value_t = 8080)]
+    pub port: u16,
+    /// Address the web page listens on.
+    #[arg(long, default_value = "127.0.0.1")]
+    pub bind: String,
 }

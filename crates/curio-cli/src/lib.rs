@@ -134,35 +134,7 @@ pub fn run(cmd: Command, cache: &Path, registry: &Registry) -> anyhow::Result<()
             println!("{}", curio_data::fetch::fashion_mnist(cache)?.display());
             Ok(())
         }
-        Command::Ask {
-            config,
-            root,
-            features,
-            state,
-            answers,
-            rounds,
-            seed,
-            web,
-            port,
-            bind,
-        } => tools::ask(
-            cache,
-            tools::AskArgs {
-                config,
-                root,
-                features,
-                state,
-                answers,
-                rounds,
-                seed,
-                web: web.then(|| web::WebOptions {
-                    bind,
-                    port,
-                    root: Default::default(),
-                }),
-            },
-            registry,
-        ),
+        Command::Ask(a) => tools::ask(cache, a, registry),
         Command::Slurm { cmd } => match cmd {
             SlurmCmd::Extract { dir } => {
                 for f in curio_slurm::extract(&dir, registry)? {

@@ -66,6 +66,8 @@ pub struct Session<'a> {
     open: Option<Question>,
     /// Candidates drawn per question (`protocol.candidates`).
     candidates: usize,
+    /// The ids the strategy sees (fixed by the seed for the whole session).
+    ids: curio_eval::CandidateIds,
     /// IDX files read for [`Session::open_image`].
     idx: curio_data::IdxCache,
 }
@@ -98,19 +100,30 @@ impl<'a> Session<'a> {
         state_path: &Path,
         registry: &Registry,
     ) -> Result<()> {
+        Self::strategy(cfg, registry)?;
+        if state_path.exists() {
+            Self::check_learner(&LearnerState::load(state_path)?, cfg, state_path)?;
+        }
+        Ok(())
+    }
+
+    /// The config's first strategy, built; a diagnostic (it reads the true labels, which
+    /// `curio ask` asks a person for) is refused.
+    fn strategy(
+        cfg: &curio_eval::EvalConfig,
+        registry: &Registry,
+    ) -> Result<Box<dyn QueryStrategy>> {
         let Some(first) = cfg.strategies.first() else {
             bail!("the config has no [[strategies]]")
         };
-        if registry.query(&first.component)?.reads_labels() {
+        let strategy = registry.query(&first.component)?;
+        if strategy.reads_labels() {
             bail!(
                 "strategies[0] (`{}`) is a diagnostic that reads the candidates' true labels; `curio ask` asks a person for them: put a label-free strategy first",
                 first.display()
             );
         }
-        if state_path.exists() {
-            Self::check_learner(&LearnerState::load(state_path)?, cfg, state_path)?;
-        }
-        Ok(())
+        Ok(strategy)
     }
 
     /// Refuse a state made with a learner config other than `cfg`'s, naming both.
@@ -174,8 +187,7 @@ impl<'a> Session<'a> {
             .get("asked")
             .and_then(|a| serde_json::from_value(a.clone()).ok())
             .unwrap_or_default();
-        Self::check_before_features(cfg, Path::new(""), registry)?;
-        let strategy = registry.query(&cfg.strategies[0].component)?;
+        let strategy = Self::strategy(cfg, registry)?;
         Ok(Self {
             prep,
             path: state_path.to_path_buf(),
@@ -187,6 +199,7 @@ impl<'a> Session<'a> {
             asked,
             open: None,
             candidates: cfg.protocol.candidates,
+            ids: curio_eval::CandidateIds::new(prep.instances.len(), seed),
             idx: Default::default(),
         })
     }
@@ -204,12 +217,11 @@ impl<'a> Session<'a> {
         if pool.is_empty() {
             return Ok(None);
         }
-        let ids = curio_eval::CandidateIds::new(prep.instances.len(), self.seed);
         let (drawn, cands) = curio_eval::draw_candidates(
             prep,
             &pool,
             self.candidates,
-            &ids,
+            &self.ids,
             &mut seeded_rng(self.seed, POOL_STREAM + self.round),
         );
         let sel = self.strategy.select(
@@ -297,11 +309,12 @@ impl<'a> Session<'a> {
         Ok(new)
     }
 
-    /// Image `k` of the open question, as the person is shown it: encoded bytes and a file
-    /// extension, never a name (paths carry the class). Only files under `root` are read
-    /// (symlinks resolved); an IDX image (`file#index`) is decoded and given as PNG.
-    pub fn open_image(&self, k: usize, root: &Path) -> Option<(Vec<u8>, &'static str)> {
-        let src = self.open.as_ref()?.images.get(k)?;
+    /// Image `k` of question `id` while it is the open one, as the person is shown it: encoded
+    /// bytes and a file extension, never a name (paths carry the class). Only files under
+    /// `root` are read (symlinks resolved); an IDX image (`file#index`) is decoded and given as
+    /// PNG.
+    pub fn open_image(&self, id: u64, k: usize, root: &Path) -> Option<(Vec<u8>, &'static str)> {
+        let src = self.open.as_ref().filter(|q| q.id == id)?.images.get(k)?;
         let under = |p: &Path| {
             let real = std::fs::canonicalize(p).ok()?;
             (real.starts_with(root) && real.is_file()).then_some(real)
@@ -457,16 +470,16 @@ mod image_tests {
         let registry = Registry::with_builtins();
         let mut s =
             Session::open(&mut cfg, &prep, &dir.path().join("s.json"), 1, &registry).unwrap();
-        assert!(s.open_image(0, &root).is_none(), "no open question yet");
-        s.question().unwrap().unwrap();
+        assert!(s.open_image(1, 0, &root).is_none(), "no open question yet");
+        let id = s.question().unwrap().unwrap().id;
         let root = std::fs::canonicalize(&root).unwrap();
-        let (bytes, ext) = s.open_image(0, &root).unwrap();
+        let (bytes, ext) = s.open_image(id, 0, &root).unwrap();
         assert_eq!(
             (bytes, ext),
             (std::fs::read(root.join("in.png")).unwrap(), "png")
         );
         for k in 1..5 {
-            assert!(s.open_image(k, &root).is_none(), "image {k}");
+            assert!(s.open_image(id, k, &root).is_none(), "image {k}");
         }
     }
 }

@@ -97,37 +97,17 @@ pub fn extract(
     Ok(())
 }
 
-/// What `ask` is given on the command line.
-pub struct AskArgs {
-    /// The config file.
-    pub config: PathBuf,
-    /// Data set root override.
-    pub root: Option<PathBuf>,
-    /// A feature file instead of extraction.
-    pub features: Option<PathBuf>,
-    /// The state file.
-    pub state: PathBuf,
-    /// Answers from a file instead of the terminal.
-    pub answers: Option<PathBuf>,
-    /// Question limit.
-    pub rounds: Option<usize>,
-    /// Seed of a new state.
-    pub seed: u64,
-    /// Serve a web page instead of the terminal.
-    pub web: Option<crate::web::WebOptions>,
-}
-
 /// `ask`: in the terminal or a web page, with the learner and first strategy of the config,
 /// both built through `registry` before any feature is prepared or read.
-pub fn ask(cache: &Path, a: AskArgs, registry: &Registry) -> Result<()> {
+pub fn ask(cache: &Path, a: crate::cli::AskArgs, registry: &Registry) -> Result<()> {
     let mut cfg = curio_eval::EvalConfig::load(&a.config)?;
     if let Some(r) = a.root {
         cfg.dataset.set_root(r);
     }
     // Everything that can be refused without the features is, before they are prepared: the
     // components, a diagnostic as the strategy, a state file made with another learner.
+    // (`prepare_with` builds every component first.)
     crate::session::Session::check_before_features(&cfg, &a.state, registry)?;
-    cfg.check_components(registry)?;
     // A feature file is checked against the config exactly as `eval --features` checks it.
     let opts = curio_eval::PrepareOptions {
         progress: true,
@@ -135,10 +115,14 @@ pub fn ask(cache: &Path, a: AskArgs, registry: &Registry) -> Result<()> {
         ..Default::default()
     };
     let prep = curio_eval::prepare_with(&cfg, cache, registry, &opts)?;
-    if let Some(mut opts) = a.web {
+    if a.web {
         let mut session =
             crate::session::Session::open(&mut cfg, &prep, &a.state, a.seed, registry)?;
-        opts.root = cfg.dataset.root().to_path_buf();
+        let opts = crate::web::WebOptions {
+            bind: a.bind,
+            port: a.port,
+            root: cfg.dataset.root().to_path_buf(),
+        };
         return crate::web::serve(&mut session, &opts);
     }
     let input: Box<dyn std::io::BufRead> = match a.answers {

@@ -104,10 +104,9 @@ pub fn serve(session: &mut Session<'_>, opts: &WebOptions) -> Result<()> {
             (Method::GET, p) if p.starts_with("/image/") => {
                 // Only the open question's images, by question id: nothing else is browsable.
                 let parts: Vec<&str> = p["/image/".len()..].split('/').collect();
-                let open = session.question().ok().flatten().map(|q| q.id);
                 let image = match parts.as_slice() {
                     [q, k] => match (q.parse::<u64>(), k.parse::<usize>()) {
-                        (Ok(q), Ok(k)) if Some(q) == open => session.open_image(k, &root),
+                        (Ok(q), Ok(k)) => session.open_image(q, k, &root),
                         _ => None,
                     },
                     _ => None,
