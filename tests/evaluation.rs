@@ -328,7 +328,9 @@ fn a_diagnostic_is_never_the_baseline() {
     );
     // Listed first with no baseline given: the first label-free strategy is the baseline.
     let Some(prep) = prepared() else { return };
-    let text = first.replace("seeds = [0, 1]", "seeds = [0, 1, 2]");
+    let text = first
+        .replace("seeds = [0, 1]", "seeds = [0, 1, 2]")
+        .replace("increments = 12", "increments = 40");
     let cfg = EvalConfig::parse(&text, "b.toml".as_ref()).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let res = evaluated(&cfg, &prep, dir.path());
@@ -341,6 +343,25 @@ fn a_diagnostic_is_never_the_baseline() {
     assert!(oracle.diagnostic);
     let report = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
     assert!(report.contains("oracle (diagnostic)"), "{report}");
+    // The gap closed: 0% for the baseline, 100% for the bound, the ratio of means in between.
+    let at = |name: &str| {
+        let s = res.summaries.iter().find(|s| s.strategy == name).unwrap();
+        let v: Vec<f64> = res
+            .runs
+            .iter()
+            .filter(|r| r.strategy == name)
+            .map(|r| r.all_classes_at.unwrap_or(41) as f64)
+            .collect();
+        (v.iter().sum::<f64>() / v.len() as f64, s.gap_closed)
+    };
+    let ((b, gb), (o, go), (x, gx)) = (at("curiosity"), at("oracle"), at("softmax"));
+    assert!(o < b, "the oracle finds every class sooner: {o} vs {b}");
+    assert_eq!(gb, Some(0.0));
+    assert_eq!(go, Some(1.0));
+    assert!((gx.unwrap() - (b - x) / (b - o)).abs() < 1e-12);
+    assert!(report.contains("| gap closed |"), "{report}");
+    let json = std::fs::read_to_string(dir.path().join("results.json")).unwrap();
+    assert!(json.contains("\"gap_closed\""));
 }
 
 /// Records what a label-free strategy is shown: each candidate's id, label and first feature row.
@@ -467,4 +488,48 @@ fn runs_record_their_kernels_and_mixed_kernels_are_reported() {
     );
     let report = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
     assert!(report.contains("2 kernel sets"), "{report}");
+}
+
+#[test]
+fn calibration_samples_the_pool_not_the_first_classes() {
+    let Some(prep) = prepared() else { return };
+    // The index is ordered by class: its first 10 instances are one class.
+    assert!(prep.labels[..10].iter().all(|&l| l == prep.labels[0]));
+    let text = CONFIG.replace(
+        "[protocol]",
+        "[calibrate]\nmemory_ratio = 0.3\ninstances = 10\n[protocol]",
+    );
+    let cfg = EvalConfig::parse(&text, "cal.toml".as_ref()).unwrap();
+    let mut first = cfg.clone();
+    let c = curio_eval::calibrate(&mut first, &prep).unwrap().unwrap();
+    assert_eq!(c.instances.len(), 10);
+    assert_eq!(c.per_class.iter().sum::<usize>(), 10);
+    let drawn = c.per_class.iter().filter(|&&n| n > 0).count();
+    assert!(drawn >= 3, "the sample came from {drawn} classes: {c:?}");
+    // Seeded: the same seed gives the same sample and D, another seed another sample.
+    let mut again = cfg.clone();
+    assert_eq!(
+        curio_eval::calibrate(&mut again, &prep).unwrap(),
+        Some(c.clone())
+    );
+    let mut other = EvalConfig::parse(
+        &text.replace("instances = 10", "instances = 10\nseed = 1"),
+        "cal.toml".as_ref(),
+    )
+    .unwrap();
+    let o = curio_eval::calibrate(&mut other, &prep).unwrap().unwrap();
+    assert_ne!(o.instances, c.instances);
+    // The report says which classes the sample came from and the D found.
+    let dir = tempfile::tempdir().unwrap();
+    let mut short = cfg.clone();
+    short.strategies.truncate(1);
+    short.protocol.seeds = vec![0];
+    evaluated(&short, &prep, dir.path());
+    let report = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
+    let line = report
+        .lines()
+        .find(|l| l.contains("calibrated to D"))
+        .unwrap();
+    assert!(line.contains(&format!("D = {:.4}", c.threshold)), "{line}");
+    assert!(line.contains(&format!("from {drawn} classes")), "{line}");
 }

@@ -58,9 +58,13 @@ impl StrategyConfig {
 pub struct CalibrationConfig {
     /// Target clusters / vectors.
     pub memory_ratio: f64,
-    /// Training instances used to calibrate (the first N of the pool, in index order).
+    /// Training instances used to calibrate: a seeded random sample of the pool, drawn without
+    /// labels (default 40).
     #[serde(default = "default_cal")]
     pub instances: usize,
+    /// Seed of that sample (default 0); one D serves every run of the evaluation.
+    #[serde(default)]
+    pub seed: u64,
 }
 
 fn default_cal() -> usize {

@@ -26,7 +26,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-pub use calibration::calibrate;
+pub use calibration::{calibrate, calibration_sample, Calibration};
 pub use config::{EvalConfig, ProtocolConfig, StrategyConfig};
 pub use prepare::{
     draw_candidates, features_file, prepare, prepare_cached, prepare_with, CandidateIds,
@@ -119,8 +119,9 @@ pub struct Results {
     pub curio_version: String,
     /// Feature file and its metadata.
     pub features: Option<(PathBuf, curio_features::FeatureMeta)>,
-    /// The calibrated threshold and the memory ratio it gave, if calibration ran.
-    pub calibration: Option<(f64, f64)>,
+    /// The calibrated threshold, the memory ratio it gave and the sample it used, if
+    /// calibration ran.
+    pub calibration: Option<Calibration>,
     /// Every run.
     pub runs: Vec<RunRecord>,
     /// Per strategy.
@@ -258,11 +259,11 @@ pub fn evaluate_selected(
     cfg.check_learner(registry)?;
     let mut cfg = cfg.clone();
     let calibration = calibrate(&mut cfg, prep)?;
-    if let (Some((d, reached)), Some(cal)) = (calibration, &cfg.calibrate) {
-        if (reached - cal.memory_ratio).abs() > 0.05 * cal.memory_ratio {
+    if let (Some(found), Some(cal)) = (&calibration, &cfg.calibrate) {
+        if (found.memory_ratio - cal.memory_ratio).abs() > 0.05 * cal.memory_ratio {
             opts.say(&format!(
-                "warning: calibration could not reach calibrate.memory_ratio = {}: D = {d:.4} gives {reached:.3} clusters per image",
-                cal.memory_ratio
+                "warning: calibration could not reach calibrate.memory_ratio = {}: D = {:.4} gives {:.3} clusters per image",
+                cal.memory_ratio, found.threshold, found.memory_ratio
             ));
         }
     }
@@ -393,7 +394,8 @@ pub fn evaluate_selected(
         }
     }
     let order: Vec<String> = strategies.iter().map(|s| s.0.clone()).collect();
-    let summaries = summarise(&runs, &order, cfg.protocol.report_first);
+    let mut summaries = summarise(&runs, &order, cfg.protocol.report_first);
+    summary::close_gaps(&mut summaries, &runs, &baseline, cfg.protocol.increments);
     let comparisons = stats::compare(
         &runs,
         &order,

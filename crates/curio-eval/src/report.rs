@@ -71,7 +71,7 @@ fn pct(v: Option<f64>) -> String {
 /// The summary table as markdown.
 pub fn table(r: &Results) -> String {
     let mut s = String::from(
-        "| strategy | runs | average incremental accuracy | all classes learned at (increment) | runs that learned all | final accuracy | random fallbacks | new-class picks | gate precision | gate recall |\n|---|---|---|---|---|---|---|---|---|---|\n",
+        "| strategy | runs | average incremental accuracy | all classes learned at (increment) | runs that learned all | final accuracy | random fallbacks | new-class picks | gate precision | gate recall | gap closed |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for x in &r.summaries {
         let all = match (x.all_classes_mean, x.all_classes_std) {
@@ -87,7 +87,7 @@ pub fn table(r: &Results) -> String {
         });
         let d = &x.discovery;
         s.push_str(&format!(
-            "| {} | {} | {} ± {} | {} | {}/{} | {} | {} | {}/{} | {} | {} |\n",
+            "| {} | {} | {} ± {} | {} | {}/{} | {} | {} | {}/{} | {} | {} | {} |\n",
             crate::strategy_label(&x.strategy, x.diagnostic),
             x.runs,
             fixed(x.aia_mean, 4),
@@ -100,7 +100,8 @@ pub fn table(r: &Results) -> String {
             d.novel_asked,
             d.novel_offered,
             pct(d.gate_precision),
-            pct(d.gate_recall)
+            pct(d.gate_recall),
+            pct(x.gap_closed)
         ));
     }
     s
@@ -184,8 +185,8 @@ pub fn markdown(r: &Results) -> String {
             many.join("; ")
         )),
     }
-    if let Some((d, ratio)) = r.calibration {
-        s.push_str(&format!("Agg-Var threshold calibrated to D = {d:.4} (memory ratio {ratio:.3} on the calibration instances).\n\n"));
+    if let Some(c) = &r.calibration {
+        s.push_str(&calibration_line(r, c));
     }
     s.push_str(&table(r));
     s.push_str(COLUMNS);
@@ -210,8 +211,11 @@ or, for classifier scores, one class learned) and chose at random. *New-class pi
 in which a candidate of a class not yet learned was asked about, out of those in which one was
 shown. *Gate precision*: of the increments in which a gated strategy's gate fired, the share whose
 pick really was of a new class; *gate recall*: of the increments in which a new-class candidate
-was shown, the share in which the gate fired and asked about one. Strategies marked
-*(diagnostic)* read the candidates' true labels: they are bounds, not strategies.
+was shown, the share in which the gate fired and asked about one. *Gap closed*: how much of the
+gap in *all classes learned at* between the baseline and the first diagnostic (the oracle-gated
+bound) a strategy closes, `(baseline - strategy) / (baseline - bound)` of the means over all runs
+(a run that never learned every class counts as `increments + 1`); 100% is the bound, 0% the
+baseline. Strategies marked *(diagnostic)* read the candidates' true labels: they are bounds, not strategies.
 ";
 
 const PAIRED: &str = "
@@ -221,3 +225,26 @@ confidence interval, `mean ± t(0.975, n-1) · sd / sqrt(n)`. For the all-classe
 negative is better (sooner); a run that never learned every class counts as `increments + 1`.
 An interval that excludes 0 is a difference the seeds support.
 ";
+
+/// Which D calibration chose, on how many instances, and the classes they happened to be.
+fn calibration_line(r: &Results, c: &crate::Calibration) -> String {
+    let names = r.features.as_ref().map(|(_, m)| &m.classes);
+    let classes: Vec<String> = c
+        .per_class
+        .iter()
+        .enumerate()
+        .filter(|(_, &n)| n > 0)
+        .map(|(k, n)| match names.and_then(|v| v.get(k)) {
+            Some(name) => format!("{name} {n}"),
+            None => format!("class {k} {n}"),
+        })
+        .collect();
+    format!(
+        "Agg-Var threshold calibrated to D = {:.4} (memory ratio {:.3}) on {} drawn at random from the pool, from {}: {}.\n\n",
+        c.threshold,
+        c.memory_ratio,
+        curio_core::text::count(c.instances.len(), "instance", "instances"),
+        curio_core::text::count(classes.len(), "class", "classes"),
+        classes.join(", ")
+    )
+}

@@ -89,6 +89,42 @@ pub struct StrategySummary {
     /// New-class picks and the gate's record.
     #[serde(default)]
     pub discovery: Discovery,
+    /// The share of the class-discovery gap between the baseline and the first diagnostic (the
+    /// oracle-gated bound) that this strategy closes: `(b - s) / (b - o)` of the mean "all
+    /// classes learned at" increments, a run that never learned every class counting as
+    /// `increments + 1` (as in the paired comparison); `None` without both, or when the bound
+    /// is not sooner.
+    #[serde(default)]
+    pub gap_closed: Option<f64>,
+}
+
+/// Fill in every summary's [`StrategySummary::gap_closed`] against `baseline` and the first
+/// diagnostic strategy, from `runs` of `increments` increments.
+pub fn close_gaps(
+    summaries: &mut [StrategySummary],
+    runs: &[RunRecord],
+    baseline: &str,
+    increments: usize,
+) {
+    let at = |name: &str| {
+        let v: Vec<f64> = runs
+            .iter()
+            .filter(|r| r.strategy == name)
+            .map(|r| r.all_classes_at.unwrap_or(increments + 1) as f64)
+            .collect();
+        (!v.is_empty()).then(|| mean_std(&v).0)
+    };
+    let b = at(baseline);
+    let o = summaries
+        .iter()
+        .find(|s| s.diagnostic)
+        .and_then(|s| at(&s.strategy));
+    for s in summaries.iter_mut() {
+        s.gap_closed = match (b, o, at(&s.strategy)) {
+            (Some(b), Some(o), Some(x)) if b > o => Some((b - x) / (b - o)),
+            _ => None,
+        };
+    }
 }
 
 pub(crate) fn mean_std(v: &[f64]) -> (f64, f64) {
@@ -144,6 +180,7 @@ pub fn summarise(
                 all_classes_reached: reached.len(),
                 fallback_increments: rs.iter().map(|r| r.fallback_increments).sum(),
                 discovery: Discovery::of(&rs),
+                gap_closed: None,
             }
         })
         .collect()

@@ -304,6 +304,7 @@ mod tests {
             all_classes_reached: 0,
             fallback_increments: 0,
             discovery: Default::default(),
+            gap_closed: None,
         }
     }
 
