@@ -19,11 +19,12 @@ mod model;
 mod strategy;
 
 pub use model::{
-    Aggregate, Covariance, Exclude, NoveltyModel, NoveltyParams, Point, Reference, References,
-    Score,
+    answers, Aggregate, Answer, Covariance, Exclude, NoveltyModel, NoveltyParams, Point, Reference,
+    References, Score,
 };
 pub use strategy::{
-    candidate_scores, equal_error, quantile, GateParams, GateRule, Hybrid, HybridParams, Novelty,
+    candidate_scores, equal_error, learned_threshold, quantile, GateParams, GateRule, Hybrid,
+    HybridParams, Novelty,
 };
 
 #[cfg(test)]
@@ -379,5 +380,105 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(e.contains("gate.quantile") && e.contains("1.5"), "{e}");
+    }
+
+    fn answer(increment: u64, score: f64, new: bool) -> Answer {
+        Answer {
+            increment,
+            score,
+            new,
+        }
+    }
+
+    #[test]
+    fn the_threshold_moves_only_as_far_as_the_answers_demand() {
+        // Nothing against the prior: it stands.
+        let agree = [answer(2, 3.0, true), answer(3, 0.5, false)];
+        assert_eq!(learned_threshold(1.0, &agree, 1.0), 1.0);
+        assert_eq!(learned_threshold(1.0, &[], 1.0), 1.0);
+        // Its last five firings were all answered with known classes: raised past them, still
+        // below the new classes.
+        let mut h = agree.to_vec();
+        for (t, s) in [(4, 1.2), (5, 1.3), (6, 1.5), (7, 1.4), (8, 1.6)] {
+            h.push(answer(t, s, false));
+        }
+        let t = learned_threshold(1.0, &h, 1.0);
+        assert!((1.6..3.0).contains(&t), "{t}");
+        // A new class below the prior lowers it, to between the known and the new answer.
+        let low = [answer(2, 0.8, true), answer(3, 0.5, false)];
+        let t = learned_threshold(1.0, &low, 1.0);
+        assert!((0.5..0.8).contains(&t), "{t}");
+    }
+
+    #[test]
+    fn a_gate_that_learns_from_its_answers_raises_its_threshold_but_asks_about_the_far() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        // Class 0 was learned at increment 1 (mode x = 0); class 1 (x = 80) was new at 2; then
+        // six instances of class 0 ever farther from what it held (y = 3, 7, ..., 47): the last five
+        // fired the gate when asked about, and each was answered with a known class.
+        let modes: Vec<(f32, f32)> = [0.0, 3.0, 7.0, 13.0, 21.0, 32.0, 47.0]
+            .iter()
+            .map(|&y| (0.0, y))
+            .collect();
+        let mut mem = memory_at(&mut rng, 4, &[&modes, &[(80.0, 0.0)]]);
+        for (c, o) in mem.classes[0]
+            .clusters
+            .iter_mut()
+            .zip([1, 3, 4, 5, 6, 7, 8])
+        {
+            c.origin = Some(o);
+        }
+        mem.classes[1].clusters[0].origin = Some(2);
+        let view = View(mem);
+        let plain = || HybridParams::default();
+        let mut learning = plain();
+        learning.gate.learn = true;
+        let margin =
+            || Box::new(Uncertainty::new(UncertaintyKind::Margin)) as Box<dyn QueryStrategy>;
+        let (fixed, learned) = (
+            plain().build(margin()).unwrap(),
+            learning.build(margin()).unwrap(),
+        );
+        let model = NoveltyModel::fit(view.memory(), &NoveltyParams::default()).unwrap();
+        let history = learned.answers(view.memory(), &NoveltyParams::default());
+        assert_eq!(
+            history
+                .iter()
+                .map(|a| (a.increment, a.new))
+                .collect::<Vec<_>>(),
+            vec![(4, false), (5, false), (6, false), (7, false), (8, false)],
+            "before increment 4 no class had two instances to set a threshold from"
+        );
+        // Every one of those five would have fired the gate then (scores over its threshold).
+        assert!(history.iter().all(|a| a.score > 1.0), "{history:?}");
+        let prior = plain()
+            .gate
+            .threshold(&model.references(Reference::Instances, 64))
+            .unwrap();
+        let t = prior * learned_threshold(1.0, &history, 1.0);
+        assert!(t > prior, "{t} vs {prior}");
+        // A candidate whose novelty lies between the two thresholds: the fixed gate fires on
+        // it, the learning gate defers to margin.
+        let at = |z: f32| instance(&mut ChaCha8Rng::seed_from_u64(1), &[0.0, 20.0, z, 0.0]);
+        let score =
+            |x: &ndarray::Array2<f32>| candidate_scores(&model, &[Candidate::new(0, x.view())])[0];
+        let between = (0..2000)
+            .map(|i| at(i as f32 * 0.05))
+            .find(|x| (prior..t).contains(&score(x)) && score(x) > prior * 1.01)
+            .expect("a candidate between the thresholds");
+        let near = instance(&mut rng, &[0.0, 0.0, 0.0, 0.0]);
+        let cands = [
+            Candidate::new(0, near.view()),
+            Candidate::new(1, between.view()),
+        ];
+        let sel = fixed.select(&view, &cands, 1, &mut rng).unwrap();
+        assert_eq!((sel.chosen.clone(), sel.gate), (vec![1], Some(true)));
+        let sel = learned.select(&view, &cands, 1, &mut rng).unwrap();
+        assert_eq!(sel.gate, Some(false), "{sel:?}");
+        // A far candidate is still asked about.
+        let far = instance(&mut rng, &[40.0, 0.0, 300.0, 0.0]);
+        let cands = [cands[0], cands[1], Candidate::new(2, far.view())];
+        let sel = learned.select(&view, &cands, 1, &mut rng).unwrap();
+        assert_eq!((sel.chosen.clone(), sel.gate), (vec![2], Some(true)));
     }
 }

@@ -1,6 +1,6 @@
 //! Novelty scores from cluster statistics (docs/strategies.md gives every formula).
 
-use curio_core::{check_positive, check_range, ClusterMemory, ParamError};
+use curio_core::{check_positive, check_range, ClassClusters, Cluster, ClusterMemory, ParamError};
 use linfa_linalg::cholesky::CholeskyInplace;
 use linfa_linalg::triangular::{SolveTriangularInplace, UPLO};
 use ndarray::Array2;
@@ -607,6 +607,98 @@ impl NoveltyModel {
         }
         References { known, unseen }
     }
+}
+
+/// One answer the learner received, as its memory records it: the instance learned at
+/// `increment`, its novelty then, and whether the person named a class not yet known.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Answer {
+    /// The increment (1-based) that learned the instance.
+    pub increment: u64,
+    /// Its novelty against the memory as it was before that increment, over the gate's
+    /// threshold then (the `scale` of [`answers`]): above 1 means that gate would have fired.
+    pub score: f64,
+    /// Its class had no cluster from an earlier increment: the answer was a new class.
+    pub new: bool,
+}
+
+/// The answers read back from `memory`, oldest first. An increment's instance is the clusters
+/// it created (`Cluster::origin`; one whose every view joined older clusters leaves no trace);
+/// it is scored, as a candidate would have been, by a model fitted to the clusters created
+/// before it (untagged clusters count as older), and divided by `scale` of that model (a gate's
+/// threshold then), so that answers from a small early memory and a large later one compare.
+/// Those clusters hold the points later instances added to them too, so the memory "before"
+/// is approximate. Increments whose model gives no scale are left out.
+pub fn answers(
+    memory: &ClusterMemory,
+    params: &NoveltyParams,
+    scale: &dyn Fn(&NoveltyModel) -> Option<f64>,
+) -> Vec<Answer> {
+    let mut times: Vec<u64> = memory
+        .iter_clusters()
+        .filter_map(|(_, c)| c.origin)
+        .collect();
+    times.sort_unstable();
+    times.dedup();
+    let before = |t: u64| ClusterMemory {
+        dim: memory.dim,
+        classes: memory
+            .classes
+            .iter()
+            .map(|class| ClassClusters {
+                label: class.label,
+                clusters: class
+                    .clusters
+                    .iter()
+                    .filter(|c| c.origin.is_none_or(|o| o < t))
+                    .cloned()
+                    .collect(),
+            })
+            .filter(|class| !class.clusters.is_empty())
+            .collect(),
+    };
+    let mut out = Vec::new();
+    for t in times {
+        let Some(model) = NoveltyModel::fit(&before(t), params) else {
+            continue;
+        };
+        let Some(unit_scale) = scale(&model).filter(|s| *s > 0.0 && s.is_finite()) else {
+            continue;
+        };
+        for class in &memory.classes {
+            let unit: Vec<&Cluster> = class
+                .clusters
+                .iter()
+                .filter(|c| c.origin == Some(t))
+                .collect();
+            if unit.is_empty() {
+                continue;
+            }
+            let new = class
+                .clusters
+                .iter()
+                .all(|c| c.origin.is_some_and(|o| o >= t));
+            let score_of = |cs: &[&Cluster]| {
+                let n: f64 = cs.iter().map(|c| c.count as f64).sum();
+                let mean: Vec<f64> = (0..memory.dim)
+                    .map(|k| cs.iter().map(|c| c.count as f64 * c.mean[k]).sum::<f64>() / n)
+                    .collect();
+                model.score(&model.point(&mean), Exclude::Nothing)
+            };
+            let score = match params.aggregate {
+                Aggregate::MeanVector => score_of(&unit),
+                Aggregate::Min => unit.iter().filter_map(|c| score_of(&[c])).reduce(f64::min),
+            };
+            if let Some(score) = score {
+                out.push(Answer {
+                    increment: t,
+                    score: score / unit_scale,
+                    new,
+                });
+            }
+        }
+    }
+    out
 }
 
 /// Novelty scores of the learner's own clusters, for calibrating a gate without pool labels.

@@ -9,7 +9,7 @@ use ndarray::Axis;
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
-use crate::{Aggregate, NoveltyModel, NoveltyParams, Reference, References};
+use crate::{Aggregate, Answer, NoveltyModel, NoveltyParams, Reference, References};
 
 /// How the gate's threshold is set from the learner's own clusters (never from pool labels).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -38,6 +38,12 @@ pub struct GateParams {
     pub reference: Reference,
     /// Reference clusters used per class at most (evenly spaced), bounding the cost.
     pub max_references: usize,
+    /// Scale the threshold as far as the learner's own answers demand ([`learned_threshold`]
+    /// on the answers' scores over the threshold at their time): each past answer says whether
+    /// the instance asked about was of a new class.
+    pub learn: bool,
+    /// With `learn`: what a missed new class costs against a firing on a known class.
+    pub miss_cost: f64,
 }
 
 impl Default for GateParams {
@@ -47,6 +53,8 @@ impl Default for GateParams {
             quantile: 0.9,
             reference: Reference::Instances,
             max_references: 64,
+            learn: false,
+            miss_cost: 1.0,
         }
     }
 }
@@ -55,6 +63,7 @@ impl GateParams {
     /// Every field in range, or an error naming it (`gate.quantile`).
     pub fn check(&self) -> Result<(), ParamError> {
         check_range("hybrid", "gate.quantile", self.quantile, 0.0, 1.0)?;
+        curio_core::check_positive("hybrid", "gate.miss_cost", self.miss_cost)?;
         if self.max_references == 0 {
             return Err(ParamError::new(
                 "hybrid",
@@ -77,6 +86,66 @@ impl GateParams {
             GateRule::EqualError => equal_error(&r.known, &r.unseen),
         }
     }
+}
+
+/// The threshold nearest to `prior` among those with the least cost on the past `answers`: an
+/// answer above the threshold that was a known class costs 1, one at or below it that was new
+/// costs `miss_cost`.
+/// With no answer against it, `prior` stands; answers above it that were all known classes
+/// raise it past them, new classes below it lower it.
+pub fn learned_threshold(prior: f64, answers: &[Answer], miss_cost: f64) -> f64 {
+    let mut a: Vec<(f64, bool)> = answers
+        .iter()
+        .filter(|a| a.score.is_finite())
+        .map(|a| (a.score, a.new))
+        .collect();
+    if a.is_empty() || !prior.is_finite() {
+        return prior;
+    }
+    a.sort_by(|x, y| x.0.total_cmp(&y.0));
+    // Threshold in [a[i-1], a[i]) (i = 0: below all): the first i answers do not fire.
+    let known_total = a.iter().filter(|x| !x.1).count();
+    let (mut new_below, mut known_below) = (0, 0);
+    let mut best: Option<(f64, f64)> = None;
+    for i in 0..=a.len() {
+        if i > 0 {
+            if a[i - 1].1 {
+                new_below += 1;
+            } else {
+                known_below += 1;
+            }
+            // Equal scores cannot be split.
+            if i < a.len() && a[i].0 == a[i - 1].0 {
+                continue;
+            }
+        }
+        let errors = miss_cost * new_below as f64 + (known_total - known_below) as f64;
+        let lo = if i == 0 {
+            f64::NEG_INFINITY
+        } else {
+            a[i - 1].0
+        };
+        let hi = a.get(i).map_or(f64::INFINITY, |x| x.0);
+        let t = if prior < lo {
+            lo
+        } else if prior >= hi {
+            if lo.is_finite() {
+                0.5 * (lo + hi)
+            } else {
+                hi - 1e-9 * hi.abs().max(1e-12)
+            }
+        } else {
+            prior
+        };
+        let better = match best {
+            None => true,
+            Some((e, bt)) => errors < e || (errors == e && (t - prior).abs() < (bt - prior).abs()),
+        };
+        if better {
+            best = Some((errors, t));
+        }
+    }
+    best.map_or(prior, |b| b.1)
 }
 
 /// The `q` quantile of `v` (linear interpolation between order statistics); `None` when empty.
@@ -216,6 +285,20 @@ pub struct Hybrid {
     name: String,
 }
 
+impl Hybrid {
+    /// The learner's past answers, each scored over this gate's threshold at its time.
+    pub fn answers(
+        &self,
+        memory: &curio_core::ClusterMemory,
+        params: &NoveltyParams,
+    ) -> Vec<Answer> {
+        let gate = &self.gate;
+        crate::answers(memory, params, &|m| {
+            gate.threshold(&m.references(gate.reference, gate.max_references))
+        })
+    }
+}
+
 impl QueryStrategy for Hybrid {
     fn name(&self) -> &str {
         &self.name
@@ -241,7 +324,17 @@ impl QueryStrategy for Hybrid {
         };
         let order = top_k(&scores, candidates.len());
         let refs = model.references(self.gate.reference, self.gate.max_references);
-        let first = match self.gate.threshold(&refs) {
+        let threshold = self.gate.threshold(&refs).map(|t| match self.gate.learn {
+            true => {
+                t * learned_threshold(
+                    1.0,
+                    &self.answers(learner.memory(), model.params()),
+                    self.gate.miss_cost,
+                )
+            }
+            false => t,
+        });
+        let first = match threshold {
             Some(t) => order.into_iter().filter(|&i| scores[i] > t).collect(),
             None => order.into_iter().take(1).collect(),
         };
