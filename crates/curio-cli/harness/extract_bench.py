@@ -5,7 +5,9 @@ prints JSON lines for xtask to read:
 
 - forward pass: the same preprocessed batches (raw f32 files written by xtask) through
   torchvision's MobileNetV2 with our converted weights, and EfficientNet-Lite0 written below;
-  PyTorch's default layout (NCHW) and channels-last are both timed;
+  PyTorch's default layout (NCHW), channels-last, and the TorchScript model frozen and
+  optimised for inference (`torch.jit.freeze` + `optimize_for_inference`) are all timed, in
+  inference mode;
 - the agreement of PyTorch's features with ours on those images, and with the golden
   features in `--golden` when given;
 - the whole job: decode, resize, normalise, batch and run every image of a list, then write
@@ -77,11 +79,12 @@ class SamePad(nn.Module):
 
 
 def conv_bn(cin, cout, k, stride, groups, act):
-    layers = [
-        SamePad(k, stride),
-        nn.Conv2d(cin, cout, k, stride, 0, groups=groups, bias=False),
-        nn.BatchNorm2d(cout, eps=1e-3),
-    ]
+    # SAME padding is symmetric (k // 2) at stride 1; only stride 2 needs the asymmetric pad.
+    if stride == 1:
+        conv = [nn.Conv2d(cin, cout, k, 1, k // 2, groups=groups, bias=False)]
+    else:
+        conv = [SamePad(k, stride), nn.Conv2d(cin, cout, k, stride, 0, groups=groups, bias=False)]
+    layers = conv + [nn.BatchNorm2d(cout, eps=1e-3)]
     if act:
         layers.append(nn.ReLU6())
     return nn.Sequential(*layers)
@@ -129,9 +132,12 @@ def efficientnet_lite0(weights):
     state = {}
 
     def put(dst, conv, bn):
-        state[f"{dst}.1.weight"] = ours[f"{conv}.weight"]
+        # The Conv2d and BatchNorm2d of a conv_bn, with or without a SamePad before them.
+        seq = model.get_submodule(dst)
+        at = next(i for i, m in enumerate(seq) if isinstance(m, nn.Conv2d))
+        state[f"{dst}.{at}.weight"] = ours[f"{conv}.weight"]
         for p in ["weight", "bias", "running_mean", "running_var"]:
-            state[f"{dst}.2.{p}"] = ours[f"{bn}.{p}"]
+            state[f"{dst}.{at + 1}.{p}"] = ours[f"{bn}.{p}"]
 
     put("stem", "_conv_stem", "_bn0")
     for i, block in enumerate(model.blocks):
@@ -176,7 +182,7 @@ class Images(torch.utils.data.Dataset):
 
 
 def timed_forward(model, batches, repeats):
-    with torch.no_grad():
+    with torch.inference_mode():
         model(batches[0])
         start = time.perf_counter()
         for _ in range(repeats):
@@ -208,7 +214,7 @@ def main():
         for img in ["chelsea", "coffee"]:
             x = np.fromfile(os.path.join(a.golden, f"{img}-{a.kind}-input.f32"), "<f4")
             want = np.fromfile(os.path.join(a.golden, f"{img}-{a.kind}-features.f32"), "<f4")
-            with torch.no_grad():
+            with torch.inference_mode():
                 got = model(torch.from_numpy(x).view(1, 3, 128, 128)).numpy().ravel()
             worst = max(worst, float(np.abs(got - want).max()))
         say(kind=a.kind, golden_max_abs_diff=worst)
@@ -224,12 +230,18 @@ def main():
     seconds, _ = timed_forward(model_cl, batches_cl, a.repeats)
     say(kind=a.kind, channels_last_seconds=seconds)
     model = model.to(memory_format=torch.contiguous_format)
+    with torch.inference_mode():
+        frozen = torch.jit.optimize_for_inference(
+            torch.jit.freeze(torch.jit.trace(model, batches[0])))
+        seconds, got = timed_forward(frozen, batches, a.repeats)
+    say(kind=a.kind, frozen_seconds=seconds,
+        frozen_max_abs_diff_from_ours=float(np.abs(got.numpy() - ours).max()))
 
     paths = [p for p in open(a.images).read().splitlines() if p]
     loader = torch.utils.data.DataLoader(
         Images(paths, size, a.kind), batch_size=a.batch, num_workers=1)
     start = time.perf_counter()
-    with torch.no_grad():
+    with torch.inference_mode():
         out = torch.cat([model(b) for b in loader]).numpy()
     tmp = a.out + ".tmp.npy"
     np.save(tmp, out)

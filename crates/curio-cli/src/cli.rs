@@ -60,21 +60,7 @@ pub enum Command {
     /// Print the registered component kinds of every role (third-party ones included).
     List,
     /// Print timings.
-    Bench {
-        /// `learner`, `extract` or `protocol`.
-        what: String,
-        /// Data set root for `extract` (ETH-80).
-        #[arg(long, default_value = "../shared/data/eth80-128")]
-        root: PathBuf,
-        /// The head's training step for `protocol`: `fused`, or `reference` (the candle-op step,
-        /// for before/after figures).
-        #[arg(long, default_value = "fused")]
-        head_step: String,
-        /// For `extract`: run the same images through PyTorch too (installed with pip into the
-        /// cache on first use) and print the ratios.
-        #[arg(long)]
-        against_pytorch: bool,
-    },
+    Bench(BenchArgs),
     /// The paper's MNIST illustration (points beside pseudo-exemplars).
     FigureMnist {
         /// The figure config.
@@ -235,6 +221,29 @@ pub struct SlurmArgs {
     /// knows every kind the plan names).
     #[arg(long, requires = "slurm")]
     pub curio: Option<PathBuf>,
+}
+
+/// `curio bench …`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct BenchArgs {
+    /// `learner`, `extract` or `protocol`.
+    pub what: String,
+    /// Data set root for `extract` (ETH-80).
+    #[arg(long, default_value = "../shared/data/eth80-128")]
+    pub root: PathBuf,
+    /// The head's training step for `protocol`: `fused`, or `reference` (the candle-op step,
+    /// for before/after figures).
+    #[arg(long, default_value = "fused")]
+    pub head_step: String,
+    /// For `extract`: run the same images through PyTorch too (installed with pip into the
+    /// cache on first use) and print the ratios.
+    #[arg(long)]
+    pub against_pytorch: bool,
+    /// For `extract`: run the same images through ONNX Runtime (graphs built from our weights;
+    /// installed with pip into the cache on first use) and PyTorch's frozen inference model,
+    /// and print the ratios.
+    #[arg(long)]
+    pub against_onnxruntime: bool,
 }
 
 /// `curio ask …`.

@@ -106,12 +106,7 @@ pub fn run(cmd: Command, cache: &Path, registry: &Registry) -> anyhow::Result<()
             print!("{}", tools::list(registry));
             Ok(())
         }
-        Command::Bench {
-            what,
-            root,
-            head_step,
-            against_pytorch,
-        } => bench::run(&what, cache, &root, &head_step, against_pytorch, registry),
+        Command::Bench(args) => bench::run(&args, cache, registry),
         Command::FigureMnist { config, root, out } => figure::run(&config, root, &out),
         Command::Weights { cmd } => tools::weights(cache, cmd),
         Command::Classify { images, input_size } => tools::classify(cache, &images, input_size),

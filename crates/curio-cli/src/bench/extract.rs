@@ -1,6 +1,9 @@
-//! `cargo xtask bench extract [--against-pytorch]`: the backbones' forward-pass rate on 320
-//! ETH-80 images and the whole `curio extract` job on all of ETH-80, optionally beside PyTorch
-//! on the same images, threads, batch and size (`crates/curio-cli/harness/extract_bench.py`, built into the binary).
+//! `cargo xtask bench extract [--against-pytorch | --against-onnxruntime]`: the backbones'
+//! forward-pass rate on 320 ETH-80 images and the whole `curio extract` job on all of ETH-80,
+//! optionally beside PyTorch (eager NCHW, channels-last, frozen + optimize_for_inference;
+//! `harness/extract_bench.py`) and ONNX Runtime (graphs built from our weights, every graph
+//! optimisation on; `harness/onnx_bench.py`) on the same images, threads, batch and size. Both
+//! harnesses are built into the binary; their packages are installed with pip into the cache.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -19,22 +22,27 @@ const REPEATS: usize = 3;
 const SCRIPT: &str = include_str!("../../harness/extract_bench.py");
 /// What the harness imports; `torch` brings its CUDA wheels (the only Linux ones on PyPI).
 const PACKAGES: [&str; 5] = ["torch", "torchvision", "numpy", "pillow", "safetensors"];
+/// The ONNX Runtime harness, and what it imports.
+const ORT_SCRIPT: &str = include_str!("../../harness/onnx_bench.py");
+const ORT_PACKAGES: [&str; 5] = ["onnxruntime", "onnx", "numpy", "pillow", "safetensors"];
 
 /// The Python interpreter (`CURIO_PYTHON`, or `python3`).
 fn python() -> String {
     std::env::var("CURIO_PYTHON").unwrap_or_else(|_| "python3".into())
 }
 
-/// The folder PyTorch is installed into with `pip --target`, installing it on first use.
-fn pytorch_env(cache: &Path) -> Result<PathBuf> {
-    let dir = cache.join("pytorch");
+/// The folder `cache/name` that `packages` are installed into with `pip --target`, installing
+/// them on first use (`size` says how big, for the message).
+fn python_env(cache: &Path, name: &str, packages: &[&str], size: &str) -> Result<PathBuf> {
+    let dir = cache.join(name);
     let marker = dir.join(".curio-installed");
     if marker.is_file() {
         return Ok(dir);
     }
-    let tmp = cache.join("pytorch.tmp");
+    let tmp = cache.join(format!("{name}.tmp"));
     println!(
-        "installing PyTorch with pip into {} (first use only; about 5 GB with its CUDA wheels)",
+        "installing {} with pip into {} (first use only; {size})",
+        packages.join(" "),
         dir.display()
     );
     let _ = std::fs::remove_dir_all(&tmp);
@@ -48,18 +56,18 @@ fn pytorch_env(cache: &Path) -> Result<PathBuf> {
         ])
         .arg("--target")
         .arg(&tmp)
-        .args(PACKAGES)
+        .args(packages)
         .output()
         .with_context(|| format!("cannot run `{} -m pip` (set CURIO_PYTHON)", python()))?;
     if !out.status.success() {
         bail!(
             "pip could not install {} into {}:\n{}",
-            PACKAGES.join(" "),
+            packages.join(" "),
             tmp.display(),
             last_lines(&out.stderr, 20)
         );
     }
-    std::fs::write(tmp.join(".curio-installed"), PACKAGES.join("\n"))?;
+    std::fs::write(tmp.join(".curio-installed"), packages.join("\n"))?;
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::rename(&tmp, &dir)?;
     Ok(dir)
@@ -76,20 +84,28 @@ fn write_f32(path: &Path, values: &[f32]) -> Result<()> {
     std::fs::write(path, bytes).with_context(|| path.display().to_string())
 }
 
-/// The harness's JSON lines, merged into one object.
-fn run_harness(env: &Path, args: &[(&str, String)]) -> Result<serde_json::Map<String, Value>> {
-    let script = env.with_file_name("extract_bench.py");
-    std::fs::write(&script, SCRIPT).with_context(|| script.display().to_string())?;
+/// A harness's JSON lines, merged into one object: `script` (saved as `file` beside `env`)
+/// run with `env` on its path.
+fn run_harness(
+    env: &Path,
+    file: &str,
+    script: &str,
+    args: &[(&str, String)],
+) -> Result<serde_json::Map<String, Value>> {
+    let path = env.with_file_name(file);
+    std::fs::write(&path, script).with_context(|| path.display().to_string())?;
     let mut cmd = Command::new(python());
-    cmd.arg(&script).env("PYTHONPATH", env);
+    cmd.arg(&path).env("PYTHONPATH", env);
     for (k, v) in args {
         cmd.arg(format!("--{k}")).arg(v);
     }
-    let out = cmd.output().context("cannot run the PyTorch harness")?;
+    let out = cmd
+        .output()
+        .with_context(|| format!("cannot run {}", path.display()))?;
     if !out.status.success() {
         bail!(
             "{} failed:\n{}",
-            script.display(),
+            path.display(),
             last_lines(&out.stderr, 20)
         );
     }
@@ -105,11 +121,12 @@ fn run_harness(env: &Path, args: &[(&str, String)]) -> Result<serde_json::Map<St
 fn num(m: &serde_json::Map<String, Value>, k: &str) -> Result<f64> {
     m.get(k)
         .and_then(Value::as_f64)
-        .with_context(|| format!("the PyTorch harness did not report `{k}`"))
+        .with_context(|| format!("the harness did not report `{k}`"))
 }
 
-/// Run the benchmark; `against_pytorch` also runs the PyTorch harness.
-pub fn run(cache: &Path, root: &Path, against_pytorch: bool) -> Result<()> {
+/// Run the benchmark; `against_pytorch` also runs the PyTorch harness, `against_ort` the ONNX
+/// Runtime one.
+pub fn run(cache: &Path, root: &Path, against_pytorch: bool, against_ort: bool) -> Result<()> {
     let index = curio_data::folder::load("eth80", root, &Default::default())?;
     let paths: Vec<String> = index
         .items
@@ -119,7 +136,19 @@ pub fn run(cache: &Path, root: &Path, against_pytorch: bool) -> Result<()> {
             other => bail!("{}: not an image file", other.describe()),
         })
         .collect::<Result<_>>()?;
-    let env = against_pytorch.then(|| pytorch_env(cache)).transpose()?;
+    let env = against_pytorch
+        .then(|| {
+            python_env(
+                cache,
+                "pytorch",
+                &PACKAGES,
+                "about 5 GB with its CUDA wheels",
+            )
+        })
+        .transpose()?;
+    let ort_env = against_ort
+        .then(|| python_env(cache, "onnxruntime", &ORT_PACKAGES, "about 200 MB"))
+        .transpose()?;
     let cacheidx = curio_data::IdxCache::default();
     let n = FORWARD_IMAGES.min(index.items.len());
     let imgs: Vec<_> = (0..n)
@@ -170,7 +199,9 @@ pub fn run(cache: &Path, root: &Path, against_pytorch: bool) -> Result<()> {
             job_s,
             rate(paths.len(), job_s)
         );
-        let Some(env) = &env else { continue };
+        if env.is_none() && ort_env.is_none() {
+            continue;
+        }
         let input = tmp.join("input.f32");
         write_f32(&input, &x.flatten_all()?.to_vec1::<f32>()?)?;
         let ours_file = tmp.join("ours.f32");
@@ -190,13 +221,52 @@ pub fn run(cache: &Path, root: &Path, against_pytorch: bool) -> Result<()> {
             ("batch", BATCH.to_string()),
             ("threads", threads.to_string()),
             ("repeats", REPEATS.to_string()),
-            ("out", tmp.join("pytorch.npy").display().to_string()),
         ];
+        if let Some(ort_env) = &ort_env {
+            let mut a = args.clone();
+            a.push(("out", tmp.join("onnxruntime.npy").display().to_string()));
+            a.push((
+                "model-out",
+                tmp.join(format!("{}.onnx", kind.name()))
+                    .display()
+                    .to_string(),
+            ));
+            let o = run_harness(ort_env, "onnx_bench.py", ORT_SCRIPT, &a)?;
+            let (fwd, diff, job) = (
+                num(&o, "seconds")?,
+                num(&o, "max_abs_diff_from_ours")?,
+                num(&o, "job_seconds")?,
+            );
+            println!(
+                "  forward pass, ONNX Runtime {} (all graph optimisations): {:.1} images/s -> curio {:.2}x (target >= 1.0)",
+                o.get("onnxruntime").and_then(Value::as_str).unwrap_or("?"),
+                rate(n, fwd),
+                fwd / forward
+            );
+            println!(
+                "  whole job, ONNX Runtime (one decoding thread): {job:.1} s ({:.1} images/s) -> curio {:.2}x (target >= 1.0)",
+                rate(paths.len(), job),
+                job / job_s
+            );
+            println!(
+                "  features: ONNX Runtime vs curio max abs diff {diff:.1e} ({})",
+                if diff <= 1e-4 {
+                    "within 1e-4"
+                } else {
+                    "OVER 1e-4"
+                }
+            );
+            if diff > 1e-4 {
+                bail!("{}: ONNX Runtime's features differ from ours by {diff:.1e} (> 1e-4): the graph is not our model", kind.name());
+            }
+        }
+        let Some(env) = &env else { continue };
+        args.push(("out", tmp.join("pytorch.npy").display().to_string()));
         let golden = Path::new("../shared/golden");
         if golden.is_dir() {
             args.push(("golden", golden.display().to_string()));
         }
-        let py = run_harness(env, &args)?;
+        let py = run_harness(env, "extract_bench.py", SCRIPT, &args)?;
         let (nchw, cl) = (
             num(&py, "nchw_seconds")?,
             num(&py, "channels_last_seconds")?,
@@ -209,6 +279,12 @@ pub fn run(cache: &Path, root: &Path, against_pytorch: bool) -> Result<()> {
             nchw / forward,
             rate(n, cl),
             cl / forward
+        );
+        let frozen = num(&py, "frozen_seconds")?;
+        println!(
+            "  forward pass, PyTorch frozen (torch.jit.freeze + optimize_for_inference): {:.1} images/s -> curio {:.2}x",
+            rate(n, frozen),
+            frozen / forward
         );
         let py_job = num(&py, "job_seconds")?;
         println!(

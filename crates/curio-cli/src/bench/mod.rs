@@ -275,17 +275,19 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
 
 /// Run one benchmark.
 pub fn run(
-    what: &str,
+    args: &crate::cli::BenchArgs,
     cache: &Path,
-    root: &Path,
-    head_step: &str,
-    against_pytorch: bool,
     registry: &curio_registry::Registry,
 ) -> Result<()> {
-    match what {
+    match args.what.as_str() {
         "learner" => learner_bench(),
-        "extract" => extract::run(cache, root, against_pytorch),
-        "protocol" => protocol_bench(head_step, registry),
+        "extract" => extract::run(
+            cache,
+            &args.root,
+            args.against_pytorch || args.against_onnxruntime,
+            args.against_onnxruntime,
+        ),
+        "protocol" => protocol_bench(&args.head_step, registry),
         other => bail!("unknown benchmark `{other}`; expected learner, extract or protocol"),
     }
 }
