@@ -19,7 +19,81 @@ struct Map {
     h: usize,
     w: usize,
     c: usize,
-    data: Vec<f32>,
+    data: Buf,
+}
+
+thread_local! {
+    /// Storage of the maps this thread has dropped, for its next layers and images.
+    static POOL: std::cell::RefCell<Vec<Vec<f32>>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// `n` floats of storage taken from this thread's pool (no allocation or page fault once the
+/// pool holds buffers as large as the network's maps). The contents are left over from earlier
+/// maps: every kernel writes each value it returns. Dropped, the storage goes back to the pool.
+#[derive(Debug)]
+struct Buf {
+    v: Vec<f32>,
+    n: usize,
+}
+
+impl Buf {
+    fn new(n: usize) -> Self {
+        let mut v = POOL.with(|p| {
+            let mut p = p.borrow_mut();
+            // The smallest buffer that holds n, else the largest (grown below).
+            let fits = (0..p.len())
+                .filter(|&i| p[i].len() >= n)
+                .min_by_key(|&i| p[i].len());
+            let at = fits.or_else(|| (0..p.len()).max_by_key(|&i| p[i].len()));
+            at.map(|i| p.swap_remove(i)).unwrap_or_default()
+        });
+        if v.len() < n {
+            v.resize(n, 0.0);
+        }
+        Self { v, n }
+    }
+
+    /// `n` zeros.
+    fn zeroed(n: usize) -> Self {
+        let mut b = Self::new(n);
+        b.fill(0.0);
+        b
+    }
+}
+
+impl Clone for Buf {
+    fn clone(&self) -> Self {
+        let mut b = Buf::new(self.n);
+        b.copy_from_slice(self);
+        b
+    }
+}
+
+impl Drop for Buf {
+    fn drop(&mut self) {
+        let v = std::mem::take(&mut self.v);
+        // At most a few buffers per thread: a block holds its input, one or two temporaries
+        // and its output.
+        let _ = POOL.try_with(|p| {
+            let mut p = p.borrow_mut();
+            if p.len() < 8 {
+                p.push(v);
+            }
+        });
+    }
+}
+
+impl std::ops::Deref for Buf {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        &self.v[..self.n]
+    }
+}
+
+impl std::ops::DerefMut for Buf {
+    fn deref_mut(&mut self) -> &mut [f32] {
+        &mut self.v[..self.n]
+    }
 }
 
 fn pad_for(padding: Padding, h: usize, w: usize, k: usize, stride: usize) -> Pad {
@@ -138,14 +212,10 @@ impl Pointwise {
     fn run(&self, x: &Map, residual: Option<&Map>) -> Map {
         debug_assert_eq!(x.c, self.cin);
         let p = x.h * x.w;
-        let mut data = vec![0f32; p * self.cout];
+        let mut data = Buf::new(p * self.cout);
+        let residual = residual.map(|r| &*r.data);
         matmul(&mut data, &x.data, &self.f.w, p, self.cin, self.cout);
-        bias_act(
-            &mut data,
-            &self.f.bias,
-            self.f.act,
-            residual.map(|r| r.data.as_slice()),
-        );
+        bias_act(&mut data, &self.f.bias, self.f.act, residual);
         Map {
             h: x.h,
             w: x.w,
@@ -188,7 +258,7 @@ impl Dense {
         let oh = Pad::out_len(x.h, k, s, p.top, p.bottom);
         let ow = Pad::out_len(x.w, k, s, p.left, p.right);
         let depth = k * k * cin;
-        let mut cols = vec![0f32; oh * ow * depth];
+        let mut cols = Buf::zeroed(oh * ow * depth);
         for (o, col) in cols.chunks_exact_mut(depth).enumerate() {
             let (oy, ox) = (o / ow, o % ow);
             for ky in 0..k {
@@ -204,7 +274,7 @@ impl Dense {
                 }
             }
         }
-        let mut data = vec![0f32; oh * ow * self.cout];
+        let mut data = Buf::new(oh * ow * self.cout);
         matmul(&mut data, &cols, &self.f.w, oh * ow, depth, self.cout);
         bias_act(&mut data, &self.f.bias, self.f.act, None);
         Map {
@@ -246,7 +316,7 @@ impl Depthwise {
         let p = pad_for(self.padding, x.h, x.w, k, s);
         let oh = Pad::out_len(x.h, k, s, p.top, p.bottom);
         let ow = Pad::out_len(x.w, k, s, p.left, p.right);
-        let mut data = vec![0f32; oh * ow * self.c];
+        let mut data = Buf::new(oh * ow * self.c);
         let c = self.c;
         for (oy, out) in data.chunks_exact_mut(ow * c).enumerate() {
             // In-bounds kernel rows: input row oy * s + ky - top.
@@ -261,6 +331,18 @@ impl Depthwise {
             } else {
                 lo
             };
+            #[cfg(target_arch = "x86_64")]
+            if c.is_multiple_of(16) && avx512() {
+                for ox in (0..lo).chain(hi..ow) {
+                    // SAFETY (both calls): the CPU has AVX-512F (checked by `avx512`).
+                    unsafe {
+                        self.pixel_avx512(x, p, oy, ox, rows.clone(), &mut out[ox * c..][..c])
+                    };
+                }
+                // SAFETY: as above; `lo..hi` are columns whose taps are all in bounds.
+                unsafe { self.interior_avx512(x, p, oy, lo..hi, rows, out) };
+                continue;
+            }
             #[cfg(target_arch = "x86_64")]
             if c.is_multiple_of(8) && fma() {
                 for ox in (0..lo).chain(hi..ow) {
@@ -286,6 +368,20 @@ impl Depthwise {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn pixel_fma(
+        &self,
+        x: &Map,
+        p: Pad,
+        oy: usize,
+        ox: usize,
+        rows: std::ops::Range<usize>,
+        out: &mut [f32],
+    ) {
+        self.pixel::<true>(x, p, oy, ox, rows, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    unsafe fn pixel_avx512(
         &self,
         x: &Map,
         p: Pad,
@@ -397,6 +493,81 @@ impl Depthwise {
     }
 }
 
+impl Depthwise {
+    /// [`Self::interior_avx2`] with 16 channels by 8 pixels per register block: the same sums
+    /// in the same order, so the same bits.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F, `c` must be a multiple of 16, and every tap of `cols` in
+    /// kernel rows `rows` must lie inside `x`.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    unsafe fn interior_avx512(
+        &self,
+        x: &Map,
+        p: Pad,
+        oy: usize,
+        cols: std::ops::Range<usize>,
+        rows: std::ops::Range<usize>,
+        out: &mut [f32],
+    ) {
+        use std::arch::x86_64::*;
+        const PIXELS: usize = 8;
+        let (k, s, c) = (self.k, self.stride, self.c);
+        assert!(cols.end * c <= out.len() && self.f.w.len() == k * k * c);
+        if !rows.is_empty() && !cols.is_empty() {
+            let last =
+                ((oy * s + rows.end - 1 - p.top) * x.w + (cols.end - 1) * s + k - 1 - p.left) * c;
+            assert!(last + c <= x.data.len());
+        }
+        let (xp, wp, op) = (x.data.as_ptr(), self.f.w.as_ptr(), out.as_mut_ptr());
+        let (zero, six) = (_mm512_setzero_ps(), _mm512_set1_ps(6.0));
+        let act = |v: __m512| match self.f.act {
+            Act::None => v,
+            Act::Relu6 => _mm512_min_ps(_mm512_max_ps(v, zero), six),
+            Act::Relu => _mm512_max_ps(v, zero),
+        };
+        for cb in (0..c).step_by(16) {
+            let bias = _mm512_loadu_ps(self.f.bias.as_ptr().add(cb));
+            let mut ox = cols.start;
+            while ox < cols.end {
+                let n = PIXELS.min(cols.end - ox);
+                let mut acc = [bias; PIXELS];
+                for ky in rows.clone() {
+                    let row = (oy * s + ky - p.top) * x.w;
+                    for kx in 0..k {
+                        let wv = _mm512_loadu_ps(wp.add((ky * k + kx) * c + cb));
+                        let base = (row + ox * s + kx - p.left) * c + cb;
+                        if n == PIXELS {
+                            for (i, a) in acc.iter_mut().enumerate() {
+                                let v = _mm512_loadu_ps(xp.add(base + i * s * c));
+                                *a = _mm512_fmadd_ps(v, wv, *a);
+                            }
+                        } else {
+                            for (i, a) in acc.iter_mut().enumerate().take(n) {
+                                let v = _mm512_loadu_ps(xp.add(base + i * s * c));
+                                *a = _mm512_fmadd_ps(v, wv, *a);
+                            }
+                        }
+                    }
+                }
+                for (i, a) in acc.iter().enumerate().take(n) {
+                    _mm512_storeu_ps(op.add((ox + i) * c + cb), act(*a));
+                }
+                ox += n;
+            }
+        }
+    }
+}
+
+/// The AVX-512 paths may run: the CPU has AVX-512F and FMA and `CURIO_KERNELS=portable` is not
+/// set.
+#[cfg(target_arch = "x86_64")]
+fn avx512() -> bool {
+    static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *HAS.get_or_init(|| fma() && std::arch::is_x86_feature_detected!("avx512f"))
+}
+
 /// The AVX2 and FMA paths may run: the CPU has both and `CURIO_KERNELS=portable` is not set.
 #[cfg(target_arch = "x86_64")]
 fn fma() -> bool {
@@ -476,7 +647,7 @@ impl Engine {
     /// Pooled features of one CHW image.
     fn image(&self, chw: &[f32], h: usize, w: usize) -> Vec<f32> {
         let c = self.stem.cin;
-        let mut data = vec![0f32; h * w * c];
+        let mut data = Buf::new(h * w * c);
         for (ch, plane) in chw.chunks_exact(h * w).enumerate() {
             for (i, v) in plane.iter().enumerate() {
                 data[i * c + ch] = *v;

@@ -94,6 +94,29 @@ pub trait RehearsalGenerator: Send + Sync + Debug {
         rows.sort_unstable();
         all.select(ndarray::Axis(0), &rows)
     }
+
+    /// Append the rows of [`generate`](Self::generate) (`at_most: None`) or of
+    /// [`generate_at_most`](Self::generate_at_most) to `out`, row-major, drawing the same
+    /// numbers; returns how many rows. The learner builds its training set this way, in one
+    /// buffer. The default copies the matrix; generators that can write in place should.
+    fn generate_into(
+        &self,
+        class: &ClassClusters,
+        dim: usize,
+        at_most: Option<usize>,
+        rng: &mut dyn RngCore,
+        out: &mut Vec<f32>,
+    ) -> usize {
+        let rows = match at_most {
+            Some(n) => self.generate_at_most(class, dim, n, rng),
+            None => self.generate(class, dim, rng),
+        };
+        match rows.as_slice() {
+            Some(s) => out.extend_from_slice(s),
+            None => out.extend(rows.iter()),
+        }
+        rows.nrows()
+    }
 }
 
 /// Training data for a classifier: rows of `x` with class indices `y` (indices into the

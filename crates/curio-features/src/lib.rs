@@ -27,8 +27,9 @@ pub const FORMAT_VERSION: u32 = 2;
 
 /// Bumped when the backbones compute their features differently (in rounding), so that cached
 /// files from the old code are recomputed rather than mixed with new ones. 2: the channels-last
-/// engine (`curio_backbone::nhwc`).
-pub const CACHE_REVISION: u32 = 2;
+/// engine (`curio_backbone::nhwc`); 3: its AVX-512 kernels (gemm's x86-v4 micro-kernels and the
+/// AVX-512 depthwise blocks), within 1.3e-5 of revision 2 on ETH-80.
+pub const CACHE_REVISION: u32 = 3;
 
 /// Errors of the pipeline; each names the file involved.
 #[derive(Debug, Error)]

@@ -167,8 +167,10 @@ impl Learner {
         if self.memory.dim == 0 {
             self.memory.dim = dim;
         }
-        // 1. Pseudo-exemplars of what every class held before this increment.
-        let mut parts: Vec<Array2<f32>> = Vec::new();
+        // 1. Pseudo-exemplars of what every class held before this increment, drawn straight
+        // into the training-row buffer kept from the last increment.
+        let mut rows = std::mem::take(&mut self.rows);
+        rows.clear();
         let mut y: Vec<usize> = Vec::new();
         let represented: Vec<usize> = self
             .memory
@@ -180,14 +182,17 @@ impl Learner {
             Some(b) => b.caps(&represented),
             None => represented.clone(),
         };
+        rows.reserve(
+            (represented.iter().sum::<usize>()
+                + batch.iter().map(|b| b.features.nrows()).sum::<usize>())
+                * dim,
+        );
         for (i, class) in self.memory.classes.iter().enumerate() {
-            let p = if caps[i] < represented[i] {
-                self.rehearsal.generate_at_most(class, dim, caps[i], rng)
-            } else {
-                self.rehearsal.generate(class, dim, rng)
-            };
-            y.extend(std::iter::repeat_n(i, p.nrows()));
-            parts.push(p);
+            let at_most = (caps[i] < represented[i]).then_some(caps[i]);
+            let n = self
+                .rehearsal
+                .generate_into(class, dim, at_most, rng, &mut rows);
+            y.extend(std::iter::repeat_n(i, n));
         }
         // 2. Cluster the new features; 4. they are trained on as they are.
         let increment = self.increments as u64 + 1;
@@ -206,22 +211,15 @@ impl Learner {
                 }
             }
             y.extend(std::iter::repeat_n(i, b.features.nrows()));
-            parts.push(b.features.to_owned());
+            match b.features.as_slice() {
+                Some(s) => rows.extend_from_slice(s),
+                None => rows.extend(b.features.iter()),
+            }
         }
         // 3. Budget.
         if let Some(max) = self.max_clusters {
             self.clusterer.reduce(&mut self.memory, max, rng)?;
         }
-        let mut rows = std::mem::take(&mut self.rows);
-        rows.clear();
-        rows.reserve(y.len() * dim);
-        for p in &parts {
-            match p.as_slice() {
-                Some(s) => rows.extend_from_slice(s),
-                None => rows.extend(p.iter()),
-            }
-        }
-        drop(parts);
         let x = Array2::from_shape_vec((y.len(), dim), rows)
             .map_err(|e| CurioError::Other(e.to_string()))?;
         let data = TrainingSet {

@@ -52,8 +52,25 @@ impl RehearsalGenerator for Gaussian {
     }
 
     fn generate(&self, class: &ClassClusters, dim: usize, rng: &mut dyn RngCore) -> Array2<f32> {
+        let mut out = Vec::new();
+        let rows = self.generate_into(class, dim, None, rng, &mut out);
+        Array2::from_shape_vec((rows, dim), out).expect("rows of dim values")
+    }
+
+    fn generate_into(
+        &self,
+        class: &ClassClusters,
+        dim: usize,
+        at_most: Option<usize>,
+        rng: &mut dyn RngCore,
+        out: &mut Vec<f32>,
+    ) -> usize {
         let counts: Vec<usize> = class.clusters.iter().map(|c| c.count as usize).collect();
-        self.draw(class, dim, &counts, rng)
+        let draws = match at_most {
+            Some(n) => curio_core::apportion(&counts, n),
+            None => counts,
+        };
+        self.draw(class, dim, &draws, rng, out)
     }
 
     /// `n` draws shared among the clusters in proportion to their counts.
@@ -64,22 +81,25 @@ impl RehearsalGenerator for Gaussian {
         n: usize,
         rng: &mut dyn RngCore,
     ) -> Array2<f32> {
-        let counts: Vec<usize> = class.clusters.iter().map(|c| c.count as usize).collect();
-        self.draw(class, dim, &curio_core::apportion(&counts, n), rng)
+        let mut out = Vec::new();
+        let rows = self.generate_into(class, dim, Some(n), rng, &mut out);
+        Array2::from_shape_vec((rows, dim), out).expect("rows of dim values")
     }
 }
 
 impl Gaussian {
-    /// `draws[k]` pseudo-exemplars of cluster k (a one-point cluster replays its point).
+    /// `draws[k]` pseudo-exemplars of cluster k (a one-point cluster replays its point),
+    /// appended to `out`; returns how many.
     fn draw(
         &self,
         class: &ClassClusters,
         dim: usize,
         draws: &[usize],
         rng: &mut dyn RngCore,
-    ) -> Array2<f32> {
+        out: &mut Vec<f32>,
+    ) -> usize {
         let rows: usize = draws.iter().sum();
-        let mut out = Vec::with_capacity(rows * dim);
+        out.reserve(rows * dim);
         for (c, &times) in class.clusters.iter().zip(draws) {
             match c.variance() {
                 None => {
@@ -101,7 +121,7 @@ impl Gaussian {
                 }
             }
         }
-        Array2::from_shape_vec((out.len() / dim.max(1), dim), out).expect("rows of dim values")
+        rows
     }
 }
 
