@@ -30,6 +30,12 @@ pub struct LinearHeadParams {
     /// How a training step is computed: `fused` (one SIMD pass, the default) or `reference`
     /// (ten candle ops per step, as first written; slower, for checking and before/after runs).
     pub step: HeadStep,
+    /// Continue from the previous increment's weights (new classes start from the usual
+    /// initialisation) for `warm_epochs` passes, instead of rebuilding the head from scratch
+    /// for `epochs` passes as the paper does (the default, false).
+    pub warm_start: bool,
+    /// Passes over the training set per increment when `warm_start` continues a fitted head.
+    pub warm_epochs: usize,
 }
 
 /// The implementation of the head's training step; both compute the same SGD update and differ
@@ -53,6 +59,8 @@ impl Default for LinearHeadParams {
             epochs: 25,
             batch_size: 64,
             step: HeadStep::Fused,
+            warm_start: false,
+            warm_epochs: 2,
         }
     }
 }
@@ -69,6 +77,9 @@ impl Checked for LinearHeadParams {
         }
         if self.batch_size == 0 {
             return Err(ParamError::new(c, "batch_size", 0, "an integer >= 1"));
+        }
+        if self.warm_epochs == 0 {
+            return Err(ParamError::new(c, "warm_epochs", 0, "an integer >= 1"));
         }
         Ok(LinearHead {
             params: self.clone(),
@@ -176,6 +187,31 @@ impl LinearHead {
         (w, b)
     }
 
+    /// The weights training starts from and the passes it makes: a fresh initialisation for
+    /// `epochs`, or with `warm_start` and a fitted head of `d` inputs, its rows for the classes
+    /// it knows (the first ones: classes are appended) and fresh rows for the rest, for
+    /// `warm_epochs`.
+    fn start(&self, c: usize, d: usize, rng: &mut dyn RngCore) -> (Vec<f32>, Vec<f32>, usize) {
+        let (mut w, mut b) = self.init(c, d, rng);
+        let prev = self.layer.as_ref().filter(|_| self.params.warm_start);
+        let Some(l) = prev else {
+            return (w, b, self.params.epochs);
+        };
+        let (Ok(pw), Ok(pb)) = (
+            l.weight().flatten_all().and_then(|t| t.to_vec1::<f32>()),
+            l.bias().expect("a bias").to_vec1::<f32>(),
+        ) else {
+            return (w, b, self.params.epochs);
+        };
+        let known = pb.len();
+        if known > c || pw.len() != known * d {
+            return (w, b, self.params.epochs);
+        }
+        w[..known * d].copy_from_slice(&pw);
+        b[..known].copy_from_slice(&pb);
+        (w, b, self.params.warm_epochs)
+    }
+
     fn sgd_config(&self) -> SgdMomentumConfig {
         SgdMomentumConfig {
             lr: self.params.lr,
@@ -195,7 +231,7 @@ impl LinearHead {
     ) -> candle_core::Result<Linear> {
         let (n, d) = data.x.dim();
         let c = data.n_classes;
-        let (w, b) = self.init(c, d, rng);
+        let (w, b, epochs) = self.start(c, d, rng);
         let s = fused::stride(d);
         let mut wb = vec![0f32; c * s];
         for k in 0..c {
@@ -213,7 +249,7 @@ impl LinearHead {
         let p = &self.params;
         let mut model = SoftmaxSgd::new(wb, c, s, p.batch_size.min(n), self.sgd_config());
         let mut order: Vec<u32> = (0..n as u32).collect();
-        for _ in 0..p.epochs {
+        for _ in 0..epochs {
             order.shuffle(rng);
             for rows in order.chunks(p.batch_size) {
                 model.step(Batch {
@@ -247,7 +283,7 @@ impl LinearHead {
         let dev = Device::Cpu;
         let (n, d) = data.x.dim();
         let c = data.n_classes;
-        let (w, b) = self.init(c, d, rng);
+        let (w, b, epochs) = self.start(c, d, rng);
         let mut wb = Tensor::cat(
             &[
                 Tensor::from_vec(w, (c, d), &dev)?,
@@ -269,7 +305,7 @@ impl LinearHead {
         }
         let onehot = Tensor::from_vec(onehot, (n, c), &dev)?;
         let mut order: Vec<u32> = (0..n as u32).collect();
-        for _ in 0..p.epochs {
+        for _ in 0..epochs {
             order.shuffle(rng);
             let idx = Tensor::from_slice(&order, n, &dev)?;
             let (xe, ye) = (x.index_select(&idx, 0)?, onehot.index_select(&idx, 0)?);

@@ -329,3 +329,71 @@ fn logits_equal_candle_and_predictions_follow_the_probabilities() {
         );
     }
 }
+
+#[test]
+fn a_warm_start_continues_from_the_last_weights_and_a_rebuild_does_not() {
+    // Increment 1: classes 0-2; increment 2: all four classes.
+    let all = training_set(5);
+    let first: Vec<usize> = (0..all.y.len()).filter(|&i| all.y[i] < 3).collect();
+    let three = TrainingSet {
+        x: all.x.select(ndarray::Axis(0), &first),
+        y: first.iter().map(|&i| all.y[i]).collect(),
+        n_classes: 3,
+    };
+    let memory = ClusterMemory::default();
+    // A learning rate so small that training barely moves the weights it starts from.
+    let params = |warm_start| LinearHeadParams {
+        lr: 1e-9,
+        epochs: 3,
+        warm_start,
+        warm_epochs: 1,
+        ..Default::default()
+    };
+    let weights = |h: &LinearHead| flat(h.layer().unwrap().weight());
+    for warm in [false, true] {
+        let mut head = params(warm).check().unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        head.fit(&three, &memory, &mut rng).unwrap();
+        let before = weights(&head);
+        head.fit(&all, &memory, &mut rng).unwrap();
+        let after = weights(&head);
+        assert_eq!(after.len(), 4 * 20);
+        let moved = max_diff(&before, &after[..3 * 20]);
+        if warm {
+            assert!(moved < 1e-6, "the known classes' rows continue: {moved}");
+        } else {
+            assert!(moved > 1e-2, "a rebuild starts afresh: {moved}");
+        }
+    }
+    // A warm start makes warm_epochs passes: one pass draws one shuffle, so a head continued
+    // for one pass leaves the generator where a one-pass fit would.
+    let mut warm = params(true).check().unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    warm.fit(&three, &memory, &mut rng).unwrap();
+    let mut one = LinearHeadParams {
+        epochs: 1,
+        ..params(false)
+    }
+    .check()
+    .unwrap();
+    let mut other = ChaCha8Rng::seed_from_u64(2);
+    LinearHeadParams {
+        epochs: 3,
+        ..params(false)
+    }
+    .check()
+    .unwrap()
+    .fit(&three, &memory, &mut other)
+    .unwrap();
+    warm.fit(&all, &memory, &mut rng).unwrap();
+    one.fit(&all, &memory, &mut other).unwrap();
+    assert_eq!(rng.gen::<u64>(), other.gen::<u64>());
+    let e = LinearHeadParams {
+        warm_epochs: 0,
+        ..Default::default()
+    }
+    .check()
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("warm_epochs"), "{e}");
+}

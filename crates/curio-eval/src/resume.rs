@@ -8,10 +8,11 @@ use sha2::{Digest, Sha256};
 
 use crate::{EvalConfig, RunRecord};
 
-/// Bumped whenever a run record gains information or the computation changes its rounding (3:
-/// the fused head step; 4: the record names its kernels), so that older run files are
-/// recomputed.
-const RECORD_VERSION: u32 = 4;
+/// Bumped whenever a run record gains information, the computation changes its rounding or a
+/// component's default changes (3: the fused head step; 4: the record names its kernels; 5:
+/// the hybrid gate learns from its answers by default), so that older run files are recomputed:
+/// the fingerprint hashes the parameters as written, not their defaults.
+const RECORD_VERSION: u32 = 5;
 
 /// A hash of everything that determines one run: Curio's version, the record format, the
 /// learner, the protocol (including the reported window), the strategy, the seed and the

@@ -430,9 +430,14 @@ mod tests {
         }
         mem.classes[1].clusters[0].origin = Some(2);
         let view = View(mem);
-        let plain = || HybridParams::default();
+        let plain = || {
+            let mut p = HybridParams::default();
+            p.gate.learn = false;
+            p
+        };
         let mut learning = plain();
         learning.gate.learn = true;
+        learning.gate.miss_cost = 1.0;
         let margin =
             || Box::new(Uncertainty::new(UncertaintyKind::Margin)) as Box<dyn QueryStrategy>;
         let (fixed, learned) = (

@@ -629,10 +629,13 @@ pub struct Answer {
 /// threshold then), so that answers from a small early memory and a large later one compare.
 /// Those clusters hold the points later instances added to them too, so the memory "before"
 /// is approximate. Increments whose model gives no scale are left out.
+///
+/// Only the latest `last` increments are read, which bounds the cost.
 pub fn answers(
     memory: &ClusterMemory,
     params: &NoveltyParams,
     scale: &dyn Fn(&NoveltyModel) -> Option<f64>,
+    last: usize,
 ) -> Vec<Answer> {
     let mut times: Vec<u64> = memory
         .iter_clusters()
@@ -640,6 +643,7 @@ pub fn answers(
         .collect();
     times.sort_unstable();
     times.dedup();
+    let times = times.split_off(times.len().saturating_sub(last));
     let before = |t: u64| ClusterMemory {
         dim: memory.dim,
         classes: memory

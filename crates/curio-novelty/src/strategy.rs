@@ -44,6 +44,9 @@ pub struct GateParams {
     pub learn: bool,
     /// With `learn`: what a missed new class costs against a firing on a known class.
     pub miss_cost: f64,
+    /// With `learn`: how many of the latest answers are read (each costs a model fit per
+    /// question).
+    pub max_answers: usize,
 }
 
 impl Default for GateParams {
@@ -53,8 +56,9 @@ impl Default for GateParams {
             quantile: 0.9,
             reference: Reference::Instances,
             max_references: 64,
-            learn: false,
-            miss_cost: 1.0,
+            learn: true,
+            miss_cost: 3.0,
+            max_answers: 50,
         }
     }
 }
@@ -64,6 +68,14 @@ impl GateParams {
     pub fn check(&self) -> Result<(), ParamError> {
         check_range("hybrid", "gate.quantile", self.quantile, 0.0, 1.0)?;
         curio_core::check_positive("hybrid", "gate.miss_cost", self.miss_cost)?;
+        if self.max_answers == 0 {
+            return Err(ParamError::new(
+                "hybrid",
+                "gate.max_answers",
+                0,
+                "an integer >= 1",
+            ));
+        }
         if self.max_references == 0 {
             return Err(ParamError::new(
                 "hybrid",
@@ -293,9 +305,12 @@ impl Hybrid {
         params: &NoveltyParams,
     ) -> Vec<Answer> {
         let gate = &self.gate;
-        crate::answers(memory, params, &|m| {
-            gate.threshold(&m.references(gate.reference, gate.max_references))
-        })
+        crate::answers(
+            memory,
+            params,
+            &|m| gate.threshold(&m.references(gate.reference, gate.max_references)),
+            gate.max_answers,
+        )
     }
 }
 

@@ -263,6 +263,29 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
             );
         }
     }
+    // The head continued from the last increment's weights (`warm_start`): the memory of 399
+    // instances learns the 400th untimed (a fresh head, 25 passes); then one more increment of
+    // that size is timed as above.
+    let warm = LearnerConfig {
+        classifier: learner.classifier.clone().with("warm_start", true),
+        ..learner.clone()
+    };
+    let mut l = registry.learner(&warm)?;
+    l.restore(memory, &Default::default(), 399)?;
+    l.learn(prep.instances[399].view(), prep.labels[399], &mut rng)?;
+    let start = Instant::now();
+    let pool: Vec<usize> = (399..400).collect();
+    let ids = curio_eval::CandidateIds::new(prep.instances.len(), 0);
+    let (drawn, cands) = curio_eval::draw_candidates(&prep, &pool, 5, &ids, &mut rng);
+    let sel = strat.select(&l, &cands, 1, &mut rng)?;
+    let i = drawn[sel.chosen[0]];
+    l.learn(prep.instances[i].view(), prep.labels[i], &mut rng)?;
+    let _acc = l.accuracy(prep.test_x.view(), &prep.test_y)?;
+    println!(
+        "increment 401, head warm start ({} passes instead of 25): {:.2} s (target <= 0.5 s)",
+        curio_classifier::LinearHeadParams::default().warm_epochs,
+        start.elapsed().as_secs_f64()
+    );
     println!(
         "peak memory of the process (protocol and increments): {}",
         curio_eval::peak_memory_bytes().map_or("unknown".into(), |b| format!(
