@@ -427,8 +427,8 @@ impl Depthwise {
         }
     }
 
-    /// Output columns `cols` of row `oy`, all of whose taps are in bounds, 8 channels by
-    /// `PIXELS` pixels per register block; the same sums in the same order as [`Self::pixel`].
+    /// Output columns `cols` of row `oy`, all of whose taps are in bounds, 8 channels by 4
+    /// pixels per register block; the same sums in the same order as [`Self::pixel`].
     ///
     /// # Safety
     /// The CPU must have AVX2 and FMA, `c` must be a multiple of 8, and every tap of `cols` in
@@ -444,56 +444,9 @@ impl Depthwise {
         rows: std::ops::Range<usize>,
         out: &mut [f32],
     ) {
-        use std::arch::x86_64::*;
-        const PIXELS: usize = 4;
-        let (k, s, c) = (self.k, self.stride, self.c);
-        assert!(cols.end * c <= out.len() && self.f.w.len() == k * k * c);
-        if !rows.is_empty() && !cols.is_empty() {
-            let last =
-                ((oy * s + rows.end - 1 - p.top) * x.w + (cols.end - 1) * s + k - 1 - p.left) * c;
-            assert!(last + c <= x.data.len());
-        }
-        let (xp, wp, op) = (x.data.as_ptr(), self.f.w.as_ptr(), out.as_mut_ptr());
-        let (zero, six) = (_mm256_setzero_ps(), _mm256_set1_ps(6.0));
-        let act = |v: __m256| match self.f.act {
-            Act::None => v,
-            Act::Relu6 => _mm256_min_ps(_mm256_max_ps(v, zero), six),
-            Act::Relu => _mm256_max_ps(v, zero),
-        };
-        for cb in (0..c).step_by(8) {
-            let bias = _mm256_loadu_ps(self.f.bias.as_ptr().add(cb));
-            let mut ox = cols.start;
-            while ox < cols.end {
-                let n = PIXELS.min(cols.end - ox);
-                let mut acc = [bias; PIXELS];
-                for ky in rows.clone() {
-                    let row = (oy * s + ky - p.top) * x.w;
-                    for kx in 0..k {
-                        let wv = _mm256_loadu_ps(wp.add((ky * k + kx) * c + cb));
-                        let base = (row + ox * s + kx - p.left) * c + cb;
-                        if n == PIXELS {
-                            for (i, a) in acc.iter_mut().enumerate() {
-                                let v = _mm256_loadu_ps(xp.add(base + i * s * c));
-                                *a = _mm256_fmadd_ps(v, wv, *a);
-                            }
-                        } else {
-                            for (i, a) in acc.iter_mut().enumerate().take(n) {
-                                let v = _mm256_loadu_ps(xp.add(base + i * s * c));
-                                *a = _mm256_fmadd_ps(v, wv, *a);
-                            }
-                        }
-                    }
-                }
-                for (i, a) in acc.iter().enumerate().take(n) {
-                    _mm256_storeu_ps(op.add((ox + i) * c + cb), act(*a));
-                }
-                ox += n;
-            }
-        }
+        self.interior::<lanes::Avx, 4>(x, p, oy, cols, rows, out)
     }
-}
 
-impl Depthwise {
     /// [`Self::interior_avx2`] with 16 channels by 8 pixels per register block: the same sums
     /// in the same order, so the same bits.
     ///
@@ -511,9 +464,28 @@ impl Depthwise {
         rows: std::ops::Range<usize>,
         out: &mut [f32],
     ) {
-        use std::arch::x86_64::*;
-        const PIXELS: usize = 8;
+        self.interior::<lanes::Avx512, 8>(x, p, oy, cols, rows, out)
+    }
+
+    /// The body of the interior kernels: `V::N` channels by `PIXELS` pixels per block, each
+    /// sum started at the bias and taken over the taps in (ky, kx) order.
+    ///
+    /// # Safety
+    /// As for the callers: the CPU has `V`'s instructions, `c` is a multiple of `V::N`, and
+    /// every tap is inside `x`.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn interior<V: lanes::Lanes, const PIXELS: usize>(
+        &self,
+        x: &Map,
+        p: Pad,
+        oy: usize,
+        cols: std::ops::Range<usize>,
+        rows: std::ops::Range<usize>,
+        out: &mut [f32],
+    ) {
         let (k, s, c) = (self.k, self.stride, self.c);
+        assert!(c.is_multiple_of(V::N));
         assert!(cols.end * c <= out.len() && self.f.w.len() == k * k * c);
         if !rows.is_empty() && !cols.is_empty() {
             let last =
@@ -521,14 +493,8 @@ impl Depthwise {
             assert!(last + c <= x.data.len());
         }
         let (xp, wp, op) = (x.data.as_ptr(), self.f.w.as_ptr(), out.as_mut_ptr());
-        let (zero, six) = (_mm512_setzero_ps(), _mm512_set1_ps(6.0));
-        let act = |v: __m512| match self.f.act {
-            Act::None => v,
-            Act::Relu6 => _mm512_min_ps(_mm512_max_ps(v, zero), six),
-            Act::Relu => _mm512_max_ps(v, zero),
-        };
-        for cb in (0..c).step_by(16) {
-            let bias = _mm512_loadu_ps(self.f.bias.as_ptr().add(cb));
+        for cb in (0..c).step_by(V::N) {
+            let bias = V::load(self.f.bias.as_ptr().add(cb));
             let mut ox = cols.start;
             while ox < cols.end {
                 let n = PIXELS.min(cols.end - ox);
@@ -536,26 +502,106 @@ impl Depthwise {
                 for ky in rows.clone() {
                     let row = (oy * s + ky - p.top) * x.w;
                     for kx in 0..k {
-                        let wv = _mm512_loadu_ps(wp.add((ky * k + kx) * c + cb));
+                        let wv = V::load(wp.add((ky * k + kx) * c + cb));
                         let base = (row + ox * s + kx - p.left) * c + cb;
                         if n == PIXELS {
                             for (i, a) in acc.iter_mut().enumerate() {
-                                let v = _mm512_loadu_ps(xp.add(base + i * s * c));
-                                *a = _mm512_fmadd_ps(v, wv, *a);
+                                *a = V::madd(V::load(xp.add(base + i * s * c)), wv, *a);
                             }
                         } else {
                             for (i, a) in acc.iter_mut().enumerate().take(n) {
-                                let v = _mm512_loadu_ps(xp.add(base + i * s * c));
-                                *a = _mm512_fmadd_ps(v, wv, *a);
+                                *a = V::madd(V::load(xp.add(base + i * s * c)), wv, *a);
                             }
                         }
                     }
                 }
                 for (i, a) in acc.iter().enumerate().take(n) {
-                    _mm512_storeu_ps(op.add((ox + i) * c + cb), act(*a));
+                    a.activate(self.f.act).store(op.add((ox + i) * c + cb));
                 }
                 ox += n;
             }
+        }
+    }
+}
+
+/// Registers of 8 (AVX2) or 16 (AVX-512) f32 lanes for the depthwise kernels. Their methods
+/// are only called from functions that enable the instructions (`interior_avx2`,
+/// `interior_avx512`), into which they are inlined.
+#[cfg(target_arch = "x86_64")]
+mod lanes {
+    use super::Act;
+    use std::arch::x86_64::*;
+
+    pub trait Lanes: Copy {
+        const N: usize;
+        /// # Safety
+        /// `N` values readable at `p`, and the CPU has the instructions.
+        unsafe fn load(p: *const f32) -> Self;
+        /// # Safety
+        /// `N` values writable at `p`, and the CPU has the instructions.
+        unsafe fn store(self, p: *mut f32);
+        /// `a * b + c`, fused.
+        /// # Safety
+        /// The CPU has the instructions.
+        unsafe fn madd(a: Self, b: Self, c: Self) -> Self;
+        /// # Safety
+        /// The CPU has the instructions.
+        unsafe fn activate(self, act: Act) -> Self;
+    }
+
+    #[derive(Clone, Copy)]
+    pub struct Avx(__m256);
+
+    impl Lanes for Avx {
+        const N: usize = 8;
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> Self {
+            Avx(_mm256_loadu_ps(p))
+        }
+        #[inline(always)]
+        unsafe fn store(self, p: *mut f32) {
+            _mm256_storeu_ps(p, self.0)
+        }
+        #[inline(always)]
+        unsafe fn madd(a: Self, b: Self, c: Self) -> Self {
+            Avx(_mm256_fmadd_ps(a.0, b.0, c.0))
+        }
+        #[inline(always)]
+        unsafe fn activate(self, act: Act) -> Self {
+            let zero = _mm256_setzero_ps();
+            Avx(match act {
+                Act::None => self.0,
+                Act::Relu6 => _mm256_min_ps(_mm256_max_ps(self.0, zero), _mm256_set1_ps(6.0)),
+                Act::Relu => _mm256_max_ps(self.0, zero),
+            })
+        }
+    }
+
+    #[derive(Clone, Copy)]
+    pub struct Avx512(__m512);
+
+    impl Lanes for Avx512 {
+        const N: usize = 16;
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> Self {
+            Avx512(_mm512_loadu_ps(p))
+        }
+        #[inline(always)]
+        unsafe fn store(self, p: *mut f32) {
+            _mm512_storeu_ps(p, self.0)
+        }
+        #[inline(always)]
+        unsafe fn madd(a: Self, b: Self, c: Self) -> Self {
+            Avx512(_mm512_fmadd_ps(a.0, b.0, c.0))
+        }
+        #[inline(always)]
+        unsafe fn activate(self, act: Act) -> Self {
+            let zero = _mm512_setzero_ps();
+            Avx512(match act {
+                Act::None => self.0,
+                Act::Relu6 => _mm512_min_ps(_mm512_max_ps(self.0, zero), _mm512_set1_ps(6.0)),
+                Act::Relu => _mm512_max_ps(self.0, zero),
+            })
         }
     }
 }

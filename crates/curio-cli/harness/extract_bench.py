@@ -25,8 +25,9 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from PIL import Image
 from safetensors.torch import load_file
+
+from images import PREPROCESSING, load_image
 
 
 def say(**kw):
@@ -156,29 +157,15 @@ def efficientnet_lite0(weights):
 
 # ---------------------------------------------------------------- the benchmark
 
-PREPROCESSING = {
-    "efficientnet-lite0": (1.0, [127.0] * 3, [128.0] * 3),
-    "mobilenet-v2": (1.0 / 255.0, [0.485, 0.456, 0.406], [0.229, 0.224, 0.225]),
-}
-
-
 class Images(torch.utils.data.Dataset):
     def __init__(self, paths, size, kind):
-        self.paths, self.size = paths, size
-        scale, mean, std = PREPROCESSING[kind]
-        self.scale = scale
-        self.mean = torch.tensor(mean).view(3, 1, 1)
-        self.std = torch.tensor(std).view(3, 1, 1)
+        self.paths, self.size, self.kind = paths, size, kind
 
     def __len__(self):
         return len(self.paths)
 
     def __getitem__(self, i):
-        img = Image.open(self.paths[i]).convert("RGB")
-        if img.size != (self.size, self.size):
-            img = img.resize((self.size, self.size), Image.BILINEAR)
-        x = torch.from_numpy(np.asarray(img, dtype=np.float32).copy()).permute(2, 0, 1)
-        return (x * self.scale - self.mean) / self.std
+        return torch.from_numpy(load_image(self.paths[i], self.size, self.kind))
 
 
 def timed_forward(model, batches, repeats):

@@ -22,8 +22,9 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 from onnx import TensorProto, helper, numpy_helper
-from PIL import Image
 from safetensors.numpy import load_file
+
+from images import PREPROCESSING, load_image
 
 
 def say(**kw):
@@ -140,21 +141,6 @@ def mobilenet_v2(w):
             block, cin = block + 1, cout
     x = g.conv_bn(x, w["features.18.0.weight"], bn_of(w, "features.18.1"), eps, 1, True, False)
     return g.model(x, 1280)
-
-
-PREPROCESSING = {
-    "efficientnet-lite0": (1.0, [127.0] * 3, [128.0] * 3),
-    "mobilenet-v2": (1.0 / 255.0, [0.485, 0.456, 0.406], [0.229, 0.224, 0.225]),
-}
-
-
-def load_image(path, size, kind):
-    scale, mean, std = PREPROCESSING[kind]
-    img = Image.open(path).convert("RGB")
-    if img.size != (size, size):
-        img = img.resize((size, size), Image.BILINEAR)
-    x = np.asarray(img, dtype=np.float32).transpose(2, 0, 1) * scale
-    return (x - np.array(mean, np.float32)[:, None, None]) / np.array(std, np.float32)[:, None, None]
 
 
 def main():

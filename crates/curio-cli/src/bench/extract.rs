@@ -22,6 +22,8 @@ const REPEATS: usize = 3;
 const SCRIPT: &str = include_str!("../../harness/extract_bench.py");
 /// What the harness imports; `torch` brings its CUDA wheels (the only Linux ones on PyPI).
 const PACKAGES: [&str; 5] = ["torch", "torchvision", "numpy", "pillow", "safetensors"];
+/// Image decoding and preprocessing, which both harnesses import.
+const IMAGES: &str = include_str!("../../harness/images.py");
 /// The ONNX Runtime harness, and what it imports.
 const ORT_SCRIPT: &str = include_str!("../../harness/onnx_bench.py");
 const ORT_PACKAGES: [&str; 5] = ["onnxruntime", "onnx", "numpy", "pillow", "safetensors"];
@@ -93,7 +95,12 @@ fn run_harness(
     args: &[(&str, String)],
 ) -> Result<serde_json::Map<String, Value>> {
     let path = env.with_file_name(file);
-    std::fs::write(&path, script).with_context(|| path.display().to_string())?;
+    for (p, text) in [
+        (path.clone(), script),
+        (env.with_file_name("images.py"), IMAGES),
+    ] {
+        std::fs::write(&p, text).with_context(|| p.display().to_string())?;
+    }
     let mut cmd = Command::new(python());
     cmd.arg(&path).env("PYTHONPATH", env);
     for (k, v) in args {

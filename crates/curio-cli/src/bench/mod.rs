@@ -117,6 +117,25 @@ fn head_bench() -> Result<()> {
     Ok(())
 }
 
+/// One increment as a person's answer costs it, timed: 5 candidates drawn from `pool` and
+/// scored, the chosen one learned, the test set predicted.
+fn timed_increment(
+    l: &mut curio_learner::Learner,
+    prep: &curio_eval::Prepared,
+    strat: &dyn curio_core::QueryStrategy,
+    pool: &[usize],
+    rng: &mut curio_core::CurioRng,
+) -> Result<f64> {
+    let start = Instant::now();
+    let ids = curio_eval::CandidateIds::new(prep.instances.len(), 0);
+    let (drawn, cands) = curio_eval::draw_candidates(prep, pool, 5, &ids, rng);
+    let sel = strat.select(l, &cands, 1, rng)?;
+    let i = drawn[sel.chosen[0]];
+    l.learn(prep.instances[i].view(), prep.labels[i], rng)?;
+    let _acc = l.accuracy(prep.test_x.view(), &prep.test_y)?;
+    Ok(start.elapsed().as_secs_f64())
+}
+
 fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()> {
     // CORe50's size: 400 training instances of 300 frames, 45,000 test vectors, 512-d, 10 classes.
     let (dim, per, classes) = (512usize, 300usize, 10usize);
@@ -235,14 +254,8 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
             };
             let mut l = registry.learner(&cfg)?;
             l.restore(memory.clone(), &Default::default(), t - 1)?;
-            let start = Instant::now();
             let pool: Vec<usize> = (t - 1..400).collect();
-            let ids = curio_eval::CandidateIds::new(prep.instances.len(), 0);
-            let (drawn, cands) = curio_eval::draw_candidates(&prep, &pool, 5, &ids, &mut rng);
-            let sel = strat.select(&l, &cands, 1, &mut rng)?;
-            let i = drawn[sel.chosen[0]];
-            l.learn(prep.instances[i].view(), prep.labels[i], &mut rng)?;
-            let _acc = l.accuracy(prep.test_x.view(), &prep.test_y)?;
+            let seconds = timed_increment(&mut l, &prep, strat.as_ref(), &pool, &mut rng)?;
             let rehearsed = match budget {
                 None => memory.represented(),
                 Some(b) => {
@@ -257,9 +270,9 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
             println!(
                 "increment {t}{}: {:.2} s ({} clusters, {rehearsed} pseudo-exemplars + 300 new vectors trained on){}",
                 budget.map_or(String::new(), |b| format!(", rehearsal_budget {b:?}")),
-                start.elapsed().as_secs_f64(),
+                seconds,
                 l.memory().n_clusters(),
-                if t == 400 && budget.is_none() { " (target < 2.5 s)" } else { "" }
+                if t == 400 && budget.is_none() { " (target < 2.0 s)" } else { "" }
             );
         }
     }
@@ -273,18 +286,10 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
     let mut l = registry.learner(&warm)?;
     l.restore(memory, &Default::default(), 399)?;
     l.learn(prep.instances[399].view(), prep.labels[399], &mut rng)?;
-    let start = Instant::now();
-    let pool: Vec<usize> = (399..400).collect();
-    let ids = curio_eval::CandidateIds::new(prep.instances.len(), 0);
-    let (drawn, cands) = curio_eval::draw_candidates(&prep, &pool, 5, &ids, &mut rng);
-    let sel = strat.select(&l, &cands, 1, &mut rng)?;
-    let i = drawn[sel.chosen[0]];
-    l.learn(prep.instances[i].view(), prep.labels[i], &mut rng)?;
-    let _acc = l.accuracy(prep.test_x.view(), &prep.test_y)?;
+    let seconds = timed_increment(&mut l, &prep, strat.as_ref(), &[399], &mut rng)?;
     println!(
-        "increment 401, head warm start ({} passes instead of 25): {:.2} s (target <= 0.5 s)",
+        "increment 401, head warm start ({} passes instead of 25): {seconds:.2} s (target <= 0.5 s)",
         curio_classifier::LinearHeadParams::default().warm_epochs,
-        start.elapsed().as_secs_f64()
     );
     println!(
         "peak memory of the process (protocol and increments): {}",
