@@ -1,6 +1,6 @@
 //! Novelty scores from cluster statistics (docs/strategies.md gives every formula).
 
-use curio_core::{check_positive, check_range, ClassClusters, Cluster, ClusterMemory, ParamError};
+use curio_core::{check_positive, check_range, Cluster, ClusterMemory, ParamError};
 use linfa_linalg::cholesky::CholeskyInplace;
 use linfa_linalg::triangular::{SolveTriangularInplace, UPLO};
 use ndarray::Array2;
@@ -116,6 +116,16 @@ pub enum Reference {
     Clusters,
 }
 
+/// `Σ_r f(x[r, k])` for every column k, the rows added in order (as a column's own sum adds
+/// them), but reading the matrix row by row.
+fn column_sums(x: &Array2<f64>, f: impl Fn(f64) -> f64) -> Vec<f64> {
+    let mut s = vec![0.0; x.ncols()];
+    for row in x.rows() {
+        s.iter_mut().zip(row).for_each(|(a, &v)| *a += f(v));
+    }
+    s
+}
+
 /// Maps vectors so that the (shrunk) Mahalanobis distance becomes a sum of squares.
 #[derive(Debug, Clone)]
 enum Whitening {
@@ -135,20 +145,14 @@ impl Whitening {
     /// only, or in full when `full`.
     fn fit(m2: &[f64], u: &Array2<f64>, dof: f64, shrinkage: f64, full: bool) -> Self {
         let d = m2.len();
+        let between = column_sums(u, |v| v * v);
+        if !full {
+            return Self::diagonal(m2, &between, dof, shrinkage);
+        }
         let dof = dof.max(1.0);
-        let between: Vec<f64> = (0..d)
-            .map(|k| u.column(k).iter().map(|v| v * v).sum())
-            .collect();
         let trace: f64 = m2.iter().zip(&between).map(|(a, b)| a + b).sum();
         let target = shrinkage * (trace / dof / d as f64).max(1e-12);
         let c = (1.0 - shrinkage) / dof;
-        if !full {
-            return Whitening::Diagonal(
-                (0..d)
-                    .map(|k| 1.0 / (c * (m2[k] + between[k]) + target).max(1e-12).sqrt())
-                    .collect(),
-            );
-        }
         let dvec: Vec<f64> = m2.iter().map(|m| (c * m + target).max(1e-12)).collect();
         let diagonal = || Whitening::fit(m2, u, dof, shrinkage, false);
         if u.nrows() < d {
@@ -182,6 +186,21 @@ impl Whitening {
                 Err(_) => diagonal(),
             }
         }
+    }
+
+    /// The diagonal whitening of the scatter `diag(m2) + diag(between)` (`between`: the column
+    /// sums of squares of the between-cluster rows `u` of [`Whitening::fit`]).
+    fn diagonal(m2: &[f64], between: &[f64], dof: f64, shrinkage: f64) -> Self {
+        let d = m2.len();
+        let dof = dof.max(1.0);
+        let trace: f64 = m2.iter().zip(between).map(|(a, b)| a + b).sum();
+        let target = shrinkage * (trace / dof / d as f64).max(1e-12);
+        let c = (1.0 - shrinkage) / dof;
+        Whitening::Diagonal(
+            (0..d)
+                .map(|k| 1.0 / (c * (m2[k] + between[k]) + target).max(1e-12).sqrt())
+                .collect(),
+        )
     }
 
     /// Whitened copies of the rows of `x` (n x d).
@@ -279,15 +298,39 @@ fn unit(v: &mut [f64]) -> f64 {
 impl NoveltyModel {
     /// Fit to `memory`; `None` when nothing has been learned.
     pub fn fit(memory: &ClusterMemory, params: &NoveltyParams) -> Option<Self> {
+        Self::fit_where(memory, params, &|_| true)
+    }
+
+    /// Fit to the clusters of `memory` that `keep` accepts, without copying them; a class
+    /// whose clusters are all refused is left out. `None` when nothing is left.
+    pub fn fit_where(
+        memory: &ClusterMemory,
+        params: &NoveltyParams,
+        keep: &dyn Fn(&Cluster) -> bool,
+    ) -> Option<Self> {
+        let kept: Vec<Vec<&Cluster>> = memory
+            .classes
+            .iter()
+            .map(|class| {
+                class
+                    .clusters
+                    .iter()
+                    .filter(|c| keep(c))
+                    .collect::<Vec<_>>()
+            })
+            .zip(&memory.classes)
+            .filter(|(k, class)| !k.is_empty() || class.clusters.is_empty())
+            .map(|(k, _)| k)
+            .collect();
         let d = memory.dim;
-        let c = memory.n_clusters();
-        if memory.n_classes() == 0 || c == 0 || d == 0 {
+        let c: usize = kept.iter().map(Vec::len).sum();
+        if kept.is_empty() || c == 0 || d == 0 {
             return None;
         }
         let mut means = Array2::zeros((c, d));
         let mut m2 = Array2::zeros((c, d));
         let mut counts = Vec::with_capacity(c);
-        for (row, (_, cl)) in memory.iter_clusters().enumerate() {
+        for (row, cl) in kept.iter().flatten().enumerate() {
             let mut mu = cl.mean.clone();
             // Unit-length vectors: a cluster's mean is put on the sphere and its spread scaled
             // by the same factor (first order).
@@ -299,16 +342,17 @@ impl NoveltyModel {
             }
             counts.push(cl.count as f64);
         }
-        let origins: Vec<Option<u64>> = memory.iter_clusters().map(|(_, c)| c.origin).collect();
+        let origins: Vec<Option<u64>> = kept.iter().flatten().map(|c| c.origin).collect();
         let mut classes = Vec::new();
-        let mut class_means = Array2::zeros((memory.n_classes(), d));
+        let mut class_means = Array2::zeros((kept.len(), d));
         let mut start = 0;
-        for (j, class) in memory.classes.iter().enumerate() {
-            let end = start + class.clusters.len();
+        for (j, class) in kept.iter().enumerate() {
+            let end = start + class.len();
             let n: f64 = counts[start..end].iter().sum();
-            for r in start..end {
-                for k in 0..d {
-                    class_means[[j, k]] += counts[r] * means[[r, k]] / n.max(1.0);
+            let mut cm = class_means.row_mut(j);
+            for (r, &nr) in counts.iter().enumerate().take(end).skip(start) {
+                for (a, &m) in cm.iter_mut().zip(means.row(r)) {
+                    *a += nr * m / n.max(1.0);
                 }
             }
             classes.push(ClassStat {
@@ -323,10 +367,15 @@ impl NoveltyModel {
         for (j, cs) in classes.iter_mut().enumerate() {
             let mut s = 0.0;
             for r in cs.clusters.clone() {
-                for k in 0..d {
-                    let dev = means[[r, k]] - class_means[[j, k]];
-                    let v = m2[[r, k]] + counts[r] * dev * dev;
-                    within[k] += v;
+                let rows = means
+                    .row(r)
+                    .into_iter()
+                    .zip(m2.row(r))
+                    .zip(class_means.row(j));
+                for (wk, ((&m, &v2), &c)) in within.iter_mut().zip(rows) {
+                    let dev = m - c;
+                    let v = v2 + counts[r] * dev * dev;
+                    *wk += v;
                     s += v;
                 }
             }
@@ -350,7 +399,7 @@ impl NoveltyModel {
             params.score,
             Score::Mahalanobis | Score::RelativeMahalanobis
         );
-        let m2sum: Vec<f64> = (0..d).map(|k| m2.column(k).sum()).collect();
+        let m2sum = column_sums(&m2, |v| v);
         // Rows sqrt(n_c) (μ_c − centre of c): the between-cluster part of a scatter.
         let deviations = |centres: &Array2<f64>, at: &dyn Fn(usize) -> usize| {
             let mut u = means.clone();
@@ -369,13 +418,25 @@ impl NoveltyModel {
             .collect();
         let full = params.covariance == Covariance::Full;
         let white = mahalanobis.then(|| {
-            let u = deviations(&class_means, &|r| owner[r]);
             let dof = n_total - k_classes;
             // No within-class spread yet (one vector per class): Euclidean distances.
-            let w = if dof >= 1.0 && within.iter().any(|&v| v > 0.0) {
-                Whitening::fit(&m2sum, &u, dof, params.shrinkage, full)
-            } else {
+            let w = if !(dof >= 1.0 && within.iter().any(|&v| v > 0.0)) {
                 Whitening::Diagonal(vec![1.0; d])
+            } else if full {
+                let u = deviations(&class_means, &|r| owner[r]);
+                Whitening::fit(&m2sum, &u, dof, params.shrinkage, true)
+            } else {
+                // The rows of `deviations` squared and summed as they are made, not stored.
+                let mut between = vec![0.0; d];
+                for (r, row) in means.rows().into_iter().enumerate() {
+                    let w = counts[r].sqrt();
+                    for ((b, &m), &c) in between.iter_mut().zip(row).zip(class_means.row(owner[r]))
+                    {
+                        let v = w * (m - c);
+                        *b += v * v;
+                    }
+                }
+                Whitening::diagonal(&m2sum, &between, dof, params.shrinkage)
             };
             let (zm, zc) = (w.apply(&means), w.apply(&class_means));
             (w, zm, zc)
@@ -644,26 +705,11 @@ pub fn answers(
     times.sort_unstable();
     times.dedup();
     let times = times.split_off(times.len().saturating_sub(last));
-    let before = |t: u64| ClusterMemory {
-        dim: memory.dim,
-        classes: memory
-            .classes
-            .iter()
-            .map(|class| ClassClusters {
-                label: class.label,
-                clusters: class
-                    .clusters
-                    .iter()
-                    .filter(|c| c.origin.is_none_or(|o| o < t))
-                    .cloned()
-                    .collect(),
-            })
-            .filter(|class| !class.clusters.is_empty())
-            .collect(),
-    };
     let mut out = Vec::new();
     for t in times {
-        let Some(model) = NoveltyModel::fit(&before(t), params) else {
+        // The clusters made before t (untagged ones count as older).
+        let before = |c: &Cluster| c.origin.is_none_or(|o| o < t);
+        let Some(model) = NoveltyModel::fit_where(memory, params, &before) else {
             continue;
         };
         let Some(unit_scale) = scale(&model).filter(|s| *s > 0.0 && s.is_finite()) else {
