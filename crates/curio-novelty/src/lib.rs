@@ -486,4 +486,35 @@ mod tests {
         let sel = learned.select(&view, &cands, 1, &mut rng).unwrap();
         assert_eq!((sel.chosen.clone(), sel.gate), (vec![2], Some(true)));
     }
+
+    #[test]
+    fn reading_the_answers_keeps_to_its_budget_newest_first() {
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        // Two classes of six instances each, one cluster per instance, increments 1..=12.
+        let modes: Vec<(f32, f32)> = (0..6).map(|i| (0.0, 2.0 * i as f32)).collect();
+        let far: Vec<(f32, f32)> = (0..6).map(|i| (30.0, 2.0 * i as f32)).collect();
+        let mut mem = memory_at(&mut rng, 4, &[&modes, &far]);
+        for (j, class) in mem.classes.iter_mut().enumerate() {
+            for (i, c) in class.clusters.iter_mut().enumerate() {
+                c.origin = Some((2 * i + j + 1) as u64);
+            }
+        }
+        let p = NoveltyParams::default();
+        let one = |_: &NoveltyModel| Some(1.0);
+        let incs = |a: Vec<Answer>| a.iter().map(|a| a.increment).collect::<Vec<_>>();
+        // Increment 1 has nothing before it; every later one is read.
+        assert_eq!(
+            incs(answers(&mem, &p, &one, 50, usize::MAX)),
+            (2..=12).collect::<Vec<_>>()
+        );
+        assert_eq!(
+            incs(answers(&mem, &p, &one, 3, usize::MAX)),
+            vec![10, 11, 12]
+        );
+        // Increment t's model holds t - 1 clusters: 11 + 10 + 9 = 30 fit a budget of 30.
+        assert_eq!(incs(answers(&mem, &p, &one, 50, 30)), vec![10, 11, 12]);
+        assert_eq!(incs(answers(&mem, &p, &one, 50, 29)), vec![11, 12]);
+        // The newest is read even when its model alone is over the budget.
+        assert_eq!(incs(answers(&mem, &p, &one, 50, 1)), vec![12]);
+    }
 }

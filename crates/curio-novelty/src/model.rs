@@ -691,20 +691,35 @@ pub struct Answer {
 /// Those clusters hold the points later instances added to them too, so the memory "before"
 /// is approximate. Increments whose model gives no scale are left out.
 ///
-/// Only the latest `last` increments are read, which bounds the cost.
+/// The cost is bounded two ways: only the latest `last` increments are read, and only as many
+/// of those, newest first, as fit `budget` clusters over all their models (at least one).
 pub fn answers(
     memory: &ClusterMemory,
     params: &NoveltyParams,
     scale: &dyn Fn(&NoveltyModel) -> Option<f64>,
     last: usize,
+    budget: usize,
 ) -> Vec<Answer> {
-    let mut times: Vec<u64> = memory
+    let mut origins: Vec<u64> = memory
         .iter_clusters()
         .filter_map(|(_, c)| c.origin)
         .collect();
-    times.sort_unstable();
+    origins.sort_unstable();
+    let untagged = memory.n_clusters() - origins.len();
+    let mut times = origins.clone();
     times.dedup();
-    let times = times.split_off(times.len().saturating_sub(last));
+    let mut times = times.split_off(times.len().saturating_sub(last));
+    // Newest first, while the models' clusters fit the budget.
+    let mut spent = 0;
+    let mut keep = 0;
+    for &t in times.iter().rev() {
+        spent += untagged + origins.partition_point(|&o| o < t);
+        if keep > 0 && spent > budget {
+            break;
+        }
+        keep += 1;
+    }
+    let times = times.split_off(times.len() - keep);
     let mut out = Vec::new();
     for t in times {
         // The clusters made before t (untagged ones count as older).

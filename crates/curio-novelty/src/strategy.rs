@@ -47,6 +47,9 @@ pub struct GateParams {
     /// With `learn`: how many of the latest answers are read (each costs a model fit per
     /// question).
     pub max_answers: usize,
+    /// With `learn`: the clusters all those fits may hold together, per question; on a large
+    /// memory fewer (the latest) answers are read.
+    pub answer_budget: usize,
 }
 
 impl Default for GateParams {
@@ -59,6 +62,7 @@ impl Default for GateParams {
             learn: true,
             miss_cost: 3.0,
             max_answers: 50,
+            answer_budget: 200_000,
         }
     }
 }
@@ -68,6 +72,14 @@ impl GateParams {
     pub fn check(&self) -> Result<(), ParamError> {
         check_range("hybrid", "gate.quantile", self.quantile, 0.0, 1.0)?;
         curio_core::check_positive("hybrid", "gate.miss_cost", self.miss_cost)?;
+        if self.answer_budget == 0 {
+            return Err(ParamError::new(
+                "hybrid",
+                "gate.answer_budget",
+                0,
+                "an integer >= 1",
+            ));
+        }
         if self.max_answers == 0 {
             return Err(ParamError::new(
                 "hybrid",
@@ -310,6 +322,7 @@ impl Hybrid {
             params,
             &|m| gate.threshold(&m.references(gate.reference, gate.max_references)),
             gate.max_answers,
+            gate.answer_budget,
         )
     }
 }
