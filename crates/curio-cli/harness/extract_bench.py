@@ -14,7 +14,6 @@ prints JSON lines for xtask to read:
   the features, with a DataLoader worker decoding beside the model (as `curio extract` does).
 """
 
-import argparse
 import json
 import math
 import os
@@ -27,7 +26,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from safetensors.torch import load_file
 
-from images import PREPROCESSING, load_image
+from common import arguments, load_image
 
 
 def say(**kw):
@@ -179,18 +178,8 @@ def timed_forward(model, batches, repeats):
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--kind", required=True, choices=sorted(PREPROCESSING))
-    ap.add_argument("--weights", required=True)
-    ap.add_argument("--input", required=True, help="raw f32, (N, 3, size, size)")
-    ap.add_argument("--ours", required=True, help="raw f32, our (N, 1280) features")
-    ap.add_argument("--images", required=True, help="text file, one image path per line")
-    ap.add_argument("--size", type=int, required=True)
-    ap.add_argument("--batch", type=int, required=True)
-    ap.add_argument("--threads", type=int, required=True)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap = arguments()
     ap.add_argument("--golden")
-    ap.add_argument("--out", required=True)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     model = (mobilenet_v2 if a.kind == "mobilenet-v2" else efficientnet_lite0)(a.weights)

@@ -12,7 +12,6 @@ then, on the threads, batches and size that xtask gives, prints JSON lines for x
   the features, with one thread decoding the next batch beside the model.
 """
 
-import argparse
 import concurrent.futures
 import json
 import os
@@ -24,7 +23,7 @@ import onnxruntime as ort
 from onnx import TensorProto, helper, numpy_helper
 from safetensors.numpy import load_file
 
-from images import PREPROCESSING, load_image
+from common import arguments, load_image
 
 
 def say(**kw):
@@ -144,18 +143,8 @@ def mobilenet_v2(w):
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--kind", required=True, choices=sorted(PREPROCESSING))
-    ap.add_argument("--weights", required=True)
-    ap.add_argument("--input", required=True, help="raw f32, (N, 3, size, size)")
-    ap.add_argument("--ours", required=True, help="raw f32, our (N, 1280) features")
-    ap.add_argument("--images", required=True, help="text file, one image path per line")
-    ap.add_argument("--size", type=int, required=True)
-    ap.add_argument("--batch", type=int, required=True)
-    ap.add_argument("--threads", type=int, required=True)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap = arguments()
     ap.add_argument("--model-out", required=True, help="where to write the .onnx graph")
-    ap.add_argument("--out", required=True)
     a = ap.parse_args()
     weights = {k: v.astype(np.float32) for k, v in load_file(a.weights).items()}
     model = (mobilenet_v2 if a.kind == "mobilenet-v2" else efficientnet_lite0)(weights)

@@ -113,18 +113,7 @@ fn files_that_are_not_images_are_named_in_the_report() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let root = d.join("eth");
-    for (c, o) in [
-        ("apple", "apple1"),
-        ("apple", "apple2"),
-        ("cup", "cup1"),
-        ("cup", "cup2"),
-    ] {
-        let to = root.join(c).join(o);
-        std::fs::create_dir_all(&to).unwrap();
-        for f in curio_data::image_files(&eth.join(c).join(o)).unwrap() {
-            std::fs::copy(&f, to.join(f.file_name().unwrap())).unwrap();
-        }
-    }
+    common::small_eth80(&eth, &root);
     std::fs::write(root.join("cup/cup2/notes.txt"), "not an image").unwrap();
     let cfg = CONFIG
         .replace("ROOT", &root.display().to_string())

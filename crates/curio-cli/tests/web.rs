@@ -135,18 +135,7 @@ fn web_ask_serves_only_the_data_set_and_learns_each_answer_once() {
     let root = dir.path().join("eth");
     let outside = dir.path().join("outside.png");
     std::fs::copy(eth.join("cup/cup1/cup1-000-000.png"), &outside).unwrap();
-    for (c, o) in [
-        ("apple", "apple1"),
-        ("apple", "apple2"),
-        ("cup", "cup1"),
-        ("cup", "cup2"),
-    ] {
-        let to = root.join(c).join(o);
-        std::fs::create_dir_all(&to).unwrap();
-        for f in curio_data::image_files(&eth.join(c).join(o)).unwrap() {
-            std::fs::copy(&f, to.join(f.file_name().unwrap())).unwrap();
-        }
-    }
+    common::small_eth80(&eth, &root);
     let (cfg, feats) = setup(dir.path(), &root);
     let state = dir.path().join("state.json");
     let (mut child, url) = start(&cfg, &feats, &state);

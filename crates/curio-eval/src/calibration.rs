@@ -24,7 +24,7 @@ const STREAM: u64 = 5;
 /// The `n` training instances calibration uses: a seeded random sample of the whole pool,
 /// drawn without looking at labels (the index is ordered by class, so its first `n` instances
 /// would be one or two classes only).
-pub fn calibration_sample(pool: usize, n: usize, seed: u64) -> Vec<usize> {
+fn calibration_sample(pool: usize, n: usize, seed: u64) -> Vec<usize> {
     let mut all: Vec<usize> = (0..pool).collect();
     all.shuffle(&mut curio_core::seeded_rng(seed, STREAM));
     all.truncate(n.min(pool));

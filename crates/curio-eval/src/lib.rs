@@ -26,7 +26,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-pub use calibration::{calibrate, calibration_sample, Calibration};
+pub use calibration::{calibrate, Calibration};
 pub use config::{EvalConfig, ProtocolConfig, StrategyConfig};
 pub use prepare::{
     draw_candidates, features_file, prepare, prepare_cached, prepare_with, CandidateIds,

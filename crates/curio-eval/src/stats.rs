@@ -80,7 +80,7 @@ pub struct Comparison {
 }
 
 /// The increment at which all classes were learned, `censor` when never.
-fn all_at(r: &RunRecord, censor: usize) -> f64 {
+pub(crate) fn all_at(r: &RunRecord, censor: usize) -> f64 {
     r.all_classes_at.unwrap_or(censor) as f64
 }
 

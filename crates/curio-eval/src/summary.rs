@@ -110,7 +110,7 @@ pub fn close_gaps(
         let v: Vec<f64> = runs
             .iter()
             .filter(|r| r.strategy == name)
-            .map(|r| r.all_classes_at.unwrap_or(increments + 1) as f64)
+            .map(|r| crate::stats::all_at(r, increments + 1))
             .collect();
         (!v.is_empty()).then(|| mean_std(&v).0)
     };

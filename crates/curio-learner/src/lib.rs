@@ -182,11 +182,8 @@ impl Learner {
             Some(b) => b.caps(&represented),
             None => represented.clone(),
         };
-        rows.reserve(
-            (represented.iter().sum::<usize>()
-                + batch.iter().map(|b| b.features.nrows()).sum::<usize>())
-                * dim,
-        );
+        let new_rows: usize = batch.iter().map(|b| b.features.nrows()).sum();
+        rows.reserve((caps.iter().sum::<usize>() + new_rows) * dim);
         for (i, class) in self.memory.classes.iter().enumerate() {
             let at_most = (caps[i] < represented[i]).then_some(caps[i]);
             let n = self

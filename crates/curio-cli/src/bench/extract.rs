@@ -22,8 +22,8 @@ const REPEATS: usize = 3;
 const SCRIPT: &str = include_str!("../../harness/extract_bench.py");
 /// What the harness imports; `torch` brings its CUDA wheels (the only Linux ones on PyPI).
 const PACKAGES: [&str; 5] = ["torch", "torchvision", "numpy", "pillow", "safetensors"];
-/// Image decoding and preprocessing, which both harnesses import.
-const IMAGES: &str = include_str!("../../harness/images.py");
+/// What both harnesses import: their common arguments and the image preprocessing.
+const COMMON: &str = include_str!("../../harness/common.py");
 /// The ONNX Runtime harness, and what it imports.
 const ORT_SCRIPT: &str = include_str!("../../harness/onnx_bench.py");
 const ORT_PACKAGES: [&str; 5] = ["onnxruntime", "onnx", "numpy", "pillow", "safetensors"];
@@ -97,7 +97,7 @@ fn run_harness(
     let path = env.with_file_name(file);
     for (p, text) in [
         (path.clone(), script),
-        (env.with_file_name("images.py"), IMAGES),
+        (env.with_file_name("common.py"), COMMON),
     ] {
         std::fs::write(&p, text).with_context(|| p.display().to_string())?;
     }

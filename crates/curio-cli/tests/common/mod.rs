@@ -47,3 +47,19 @@ pub fn extract_features(dir: &Path, cfg: &Path, out: &Path) {
         String::from_utf8_lossy(&run.stderr)
     );
 }
+
+/// A small copy of ETH-80 under `root`: 2 categories x 2 objects, every view.
+pub fn small_eth80(eth: &Path, root: &Path) {
+    for (c, o) in [
+        ("apple", "apple1"),
+        ("apple", "apple2"),
+        ("cup", "cup1"),
+        ("cup", "cup2"),
+    ] {
+        let to = root.join(c).join(o);
+        std::fs::create_dir_all(&to).unwrap();
+        for f in curio_data::image_files(&eth.join(c).join(o)).unwrap() {
+            std::fs::copy(&f, to.join(f.file_name().unwrap())).unwrap();
+        }
+    }
+}
