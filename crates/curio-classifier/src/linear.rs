@@ -89,6 +89,9 @@ impl Checked for LinearHeadParams {
     }
 }
 
+/// Floats in a cache line: [`LinearHead::fit_in_place`] starts its rows on one.
+const ROW_ALIGN: usize = 16;
+
 /// Rows per forward pass when predicting.
 const PREDICT_CHUNK: usize = 4096;
 
@@ -220,9 +223,8 @@ impl LinearHead {
         }
     }
 
-    /// Mini-batch SGD on softmax cross-entropy, one [`SoftmaxSgd`] step per batch. The bias
-    /// rides along as a last weight column against a constant-1 input column; weight decay
-    /// applies to it as in PyTorch's SGD. Each epoch shuffles the row order with `rng`.
+    /// Mini-batch SGD on softmax cross-entropy, one [`SoftmaxSgd`] step per batch, on rows
+    /// copied into `x` with their bias column and padding (see [`LinearHead::train_rows`]).
     fn train(
         &self,
         data: &TrainingSet,
@@ -230,6 +232,60 @@ impl LinearHead {
         x: &mut Aligned,
     ) -> candle_core::Result<Linear> {
         let (n, d) = data.x.dim();
+        let s = fused::stride(d);
+        x.reset(n * s);
+        for (dst, src) in x.chunks_exact_mut(s).zip(data.x.rows()) {
+            for (o, v) in dst.iter_mut().zip(src) {
+                *o = *v;
+            }
+            dst[d] = 1.0;
+        }
+        self.train_rows(x, d, data, rng)
+    }
+
+    /// [`LinearHead::train`] with the rows laid out in their own buffer: each row moves, last
+    /// first, to a stride of [`fused::stride`] from a cache-line boundary, and gains its bias
+    /// column and zero padding. The same values as the copy, so the same bits. `data.x` is left
+    /// empty, holding the buffer.
+    fn train_in_place(
+        &self,
+        data: &mut TrainingSet,
+        rng: &mut dyn RngCore,
+    ) -> candle_core::Result<Linear> {
+        let (n, d) = data.x.dim();
+        let s = fused::stride(d);
+        let (mut v, offset) = std::mem::take(&mut data.x).into_raw_vec_and_offset();
+        // A standard-layout array: its n x d values are contiguous from `offset`.
+        v.drain(..offset.unwrap_or(0));
+        v.truncate(n * d);
+        v.reserve((ROW_ALIGN + n * s).saturating_sub(v.len()));
+        // Floats from the buffer's start to the first cache-line boundary.
+        let a = v.as_ptr().align_offset(4 * ROW_ALIGN).min(ROW_ALIGN - 1);
+        v.resize(a + n * s, 0.0);
+        // Row i goes from i d to a + i s >= i d, so no row is overwritten before it moves.
+        for i in (0..n).rev() {
+            let to = a + i * s;
+            v.copy_within(i * d..(i + 1) * d, to);
+            v[to + d] = 1.0;
+            v[to + d + 1..to + s].fill(0.0);
+        }
+        let layer = self.train_rows(&v[a..], d, data, rng);
+        v.clear();
+        data.x = Array2::from_shape_vec((0, d), v).expect("an empty array");
+        layer
+    }
+
+    /// Mini-batch SGD on `x`: rows of [`fused::stride`] values, `d` features, then 1 (the
+    /// bias rides along as a last weight column; weight decay applies to it as in PyTorch's
+    /// SGD), then zeros. Each epoch shuffles the row order with `rng`.
+    fn train_rows(
+        &self,
+        x: &[f32],
+        d: usize,
+        data: &TrainingSet,
+        rng: &mut dyn RngCore,
+    ) -> candle_core::Result<Linear> {
+        let n = data.y.len();
         let c = data.n_classes;
         let (w, b, epochs) = self.start(c, d, rng);
         let s = fused::stride(d);
@@ -237,13 +293,6 @@ impl LinearHead {
         for k in 0..c {
             wb[k * s..k * s + d].copy_from_slice(&w[k * d..(k + 1) * d]);
             wb[k * s + d] = b[k];
-        }
-        x.reset(n * s);
-        for (dst, src) in x.chunks_exact_mut(s).zip(data.x.rows()) {
-            for (o, v) in dst.iter_mut().zip(src) {
-                *o = *v;
-            }
-            dst[d] = 1.0;
         }
         let labels: Vec<u32> = data.y.iter().map(|&y| y as u32).collect();
         let p = &self.params;
@@ -351,6 +400,27 @@ impl Classifier for LinearHead {
         };
         self.layer = Some(layer.map_err(tensor_err)?);
         Ok(())
+    }
+
+    /// The fused step on the learner's own buffer, grown to [`LinearHead::rows_capacity`]
+    /// ([`LinearHead::train_in_place`]): no copy of the rows, the same bits as `fit`.
+    fn fit_in_place(
+        &mut self,
+        data: &mut TrainingSet,
+        memory: &ClusterMemory,
+        rng: &mut dyn RngCore,
+    ) -> Result<()> {
+        let plain = data.x.is_standard_layout();
+        if self.params.step != HeadStep::Fused || data.x.nrows() == 0 || !plain {
+            return self.fit(data, memory, rng);
+        }
+        let layer = self.train_in_place(data, rng);
+        self.layer = Some(layer.map_err(tensor_err)?);
+        Ok(())
+    }
+
+    fn rows_capacity(&self, rows: usize, dim: usize) -> usize {
+        ROW_ALIGN + rows * fused::stride(dim)
     }
 
     fn predict_proba(&self, x: ArrayView2<'_, f32>) -> Result<Array2<f32>> {

@@ -397,3 +397,57 @@ fn a_warm_start_continues_from_the_last_weights_and_a_rebuild_does_not() {
     .to_string();
     assert!(e.contains("warm_epochs"), "{e}");
 }
+
+#[test]
+fn fitting_in_place_gives_the_bits_of_a_fit_on_a_copy_and_keeps_the_buffer() {
+    let memory = ClusterMemory::default();
+    let params = LinearHeadParams {
+        epochs: 3,
+        batch_size: 16,
+        ..Default::default()
+    };
+    let weights = |head: &LinearHead| {
+        let l = head.layer().unwrap();
+        (flat(l.weight()), flat(l.bias().unwrap()))
+    };
+    let data = training_set(5);
+    let (n, d) = data.x.dim();
+    let mut copy = params.check().unwrap();
+    copy.fit(&data, &memory, &mut ChaCha8Rng::seed_from_u64(1))
+        .unwrap();
+    let want = weights(&copy);
+
+    // The learner's way: rows in a buffer with the room the head asks for.
+    let mut head = params.check().unwrap();
+    let mut buffer = Vec::with_capacity(head.rows_capacity(n, d));
+    buffer.extend(data.x.iter());
+    let (at, room) = (buffer.as_ptr(), buffer.capacity());
+    let mut owned = TrainingSet {
+        x: Array2::from_shape_vec((n, d), buffer).unwrap(),
+        ..data.clone()
+    };
+    head.fit_in_place(&mut owned, &memory, &mut ChaCha8Rng::seed_from_u64(1))
+        .unwrap();
+    assert_eq!(weights(&head), want, "the same bits as a fit on a copy");
+    let (back, _) = owned.x.into_raw_vec_and_offset();
+    assert_eq!(
+        (back.as_ptr(), back.capacity()),
+        (at, room),
+        "the rows stayed in their buffer, which comes back"
+    );
+
+    // Arrays that do not start their buffer, or are not row-major, give the same bits too.
+    let mut wider = Array2::zeros((n + 3, d));
+    wider.slice_mut(ndarray::s![3.., ..]).assign(&data.x);
+    let shifted = wider.slice_move(ndarray::s![3.., ..]);
+    let mut columns = Array2::zeros(ndarray::ShapeBuilder::f((n, d)));
+    columns.assign(&data.x);
+    assert!(!columns.is_standard_layout());
+    for x in [shifted, columns] {
+        let mut set = TrainingSet { x, ..data.clone() };
+        let mut head = params.check().unwrap();
+        head.fit_in_place(&mut set, &memory, &mut ChaCha8Rng::seed_from_u64(1))
+            .unwrap();
+        assert_eq!(weights(&head), want);
+    }
+}

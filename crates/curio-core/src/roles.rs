@@ -165,6 +165,22 @@ pub trait Classifier: Send + Sync + Debug {
         memory: &ClusterMemory,
         rng: &mut dyn RngCore,
     ) -> Result<()>;
+    /// [`Classifier::fit`] on rows it may rearrange in their own buffer instead of copying
+    /// them: the learner hands over its row buffer in `data.x` and takes back whatever
+    /// allocation `data.x` holds afterwards, to reuse next increment. By default, `fit`.
+    fn fit_in_place(
+        &mut self,
+        data: &mut TrainingSet,
+        memory: &ClusterMemory,
+        rng: &mut dyn RngCore,
+    ) -> Result<()> {
+        self.fit(data, memory, rng)
+    }
+    /// The buffer length [`Classifier::fit_in_place`] works in for `rows` rows of `dim`
+    /// values; the learner reserves it, so that the rows are never moved to grow it.
+    fn rows_capacity(&self, rows: usize, dim: usize) -> usize {
+        rows * dim
+    }
     /// Class probabilities, one row per input row, one column per class of the last `fit`.
     fn predict_proba(&self, x: ArrayView2<'_, f32>) -> Result<Array2<f32>>;
     /// The most probable class (its column) of each row: the first of the largest

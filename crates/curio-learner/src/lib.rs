@@ -183,7 +183,10 @@ impl Learner {
             None => represented.clone(),
         };
         let new_rows: usize = batch.iter().map(|b| b.features.nrows()).sum();
-        rows.reserve((caps.iter().sum::<usize>() + new_rows) * dim);
+        let capacity = self
+            .classifier
+            .rows_capacity(caps.iter().sum::<usize>() + new_rows, dim);
+        rows.reserve(capacity);
         for (i, class) in self.memory.classes.iter().enumerate() {
             let at_most = (caps[i] < represented[i]).then_some(caps[i]);
             let n = self
@@ -219,12 +222,12 @@ impl Learner {
         }
         let x = Array2::from_shape_vec((y.len(), dim), rows)
             .map_err(|e| CurioError::Other(e.to_string()))?;
-        let data = TrainingSet {
+        let mut data = TrainingSet {
             x,
             y,
             n_classes: self.memory.n_classes(),
         };
-        let fitted = self.classifier.fit(&data, &self.memory, rng);
+        let fitted = self.classifier.fit_in_place(&mut data, &self.memory, rng);
         self.rows = data.x.into_raw_vec_and_offset().0;
         fitted?;
         self.increments += 1;
