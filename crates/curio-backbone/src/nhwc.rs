@@ -252,25 +252,32 @@ impl Dense {
         })
     }
 
-    fn run(&self, x: &Map) -> Map {
+    /// The convolution of one CHW image (`chw`: `cin` planes of `h x w`): its im2col columns are
+    /// read straight from the planes, so the image is never transposed to channels-last.
+    fn run_chw(&self, chw: &[f32], h: usize, w: usize) -> Map {
         let (k, s, cin) = (self.k, self.stride, self.cin);
-        let p = pad_for(self.padding, x.h, x.w, k, s);
-        let oh = Pad::out_len(x.h, k, s, p.top, p.bottom);
-        let ow = Pad::out_len(x.w, k, s, p.left, p.right);
+        debug_assert_eq!(chw.len(), cin * h * w);
+        let p = pad_for(self.padding, h, w, k, s);
+        let oh = Pad::out_len(h, k, s, p.top, p.bottom);
+        let ow = Pad::out_len(w, k, s, p.left, p.right);
         let depth = k * k * cin;
         let mut cols = Buf::zeroed(oh * ow * depth);
-        for (o, col) in cols.chunks_exact_mut(depth).enumerate() {
-            let (oy, ox) = (o / ow, o % ow);
+        for (oy, band) in cols.chunks_exact_mut(ow * depth).enumerate() {
             for ky in 0..k {
-                let Some(iy) = (oy * s + ky).checked_sub(p.top).filter(|&y| y < x.h) else {
+                let Some(iy) = (oy * s + ky).checked_sub(p.top).filter(|&y| y < h) else {
                     continue;
                 };
                 for kx in 0..k {
-                    let Some(ix) = (ox * s + kx).checked_sub(p.left).filter(|&v| v < x.w) else {
-                        continue;
-                    };
-                    let src = (iy * x.w + ix) * cin;
-                    col[(ky * k + kx) * cin..][..cin].copy_from_slice(&x.data[src..src + cin]);
+                    // Output columns whose tap kx falls inside the row: ix = ox s + kx - left.
+                    let lo = p.left.saturating_sub(kx).div_ceil(s);
+                    let hi = (w + p.left).saturating_sub(kx).div_ceil(s).min(ow);
+                    for (ci, plane) in chw.chunks_exact(h * w).enumerate() {
+                        let row = &plane[iy * w..][..w];
+                        let at = (ky * k + kx) * cin + ci;
+                        for ox in lo..hi {
+                            band[ox * depth + at] = row[ox * s + kx - p.left];
+                        }
+                    }
                 }
             }
         }
@@ -692,14 +699,7 @@ impl Engine {
 
     /// Pooled features of one CHW image.
     fn image(&self, chw: &[f32], h: usize, w: usize) -> Vec<f32> {
-        let c = self.stem.cin;
-        let mut data = Buf::new(h * w * c);
-        for (ch, plane) in chw.chunks_exact(h * w).enumerate() {
-            for (i, v) in plane.iter().enumerate() {
-                data[i * c + ch] = *v;
-            }
-        }
-        let mut x = self.stem.run(&Map { h, w, c, data });
+        let mut x = self.stem.run_chw(chw, h, w);
         for b in &self.blocks {
             x = b.run(&x);
         }
