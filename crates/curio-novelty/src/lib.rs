@@ -264,6 +264,73 @@ mod tests {
         assert!(hybrid.select(&empty, &mixed, 1, &mut rng).unwrap().fallback);
     }
 
+    /// Scores candidates by id: a ranking that disagrees with novelty.
+    #[derive(Debug)]
+    struct ById(Vec<(usize, f64)>);
+
+    impl QueryStrategy for ById {
+        fn name(&self) -> &str {
+            "by-id"
+        }
+        fn scores(
+            &self,
+            _: &dyn LearnerView,
+            candidates: &[Candidate<'_>],
+        ) -> curio_core::Result<Option<Vec<f64>>> {
+            let of = |id| self.0.iter().find(|p| p.0 == id).map_or(0.0, |p| p.1);
+            Ok(Some(candidates.iter().map(|c| of(c.id)).collect()))
+        }
+    }
+
+    #[test]
+    fn a_ranked_hybrid_lets_its_gate_say_when_and_its_rank_which() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let view = View(memory_at(
+            &mut rng,
+            4,
+            &[
+                &[(0.0, 0.0), (1.5, 0.0), (3.0, 0.0)],
+                &[(2.0, 0.0), (3.5, 0.0), (5.0, 0.0)],
+            ],
+        ));
+        let inside0 = instance(&mut rng, &[0.0, 0.0, 0.0, 0.0]);
+        let boundary = instance(&mut rng, &[2.5, 0.0, 0.0, 0.0]);
+        let inside1 = instance(&mut rng, &[5.0, 0.0, 0.0, 0.0]);
+        let far = instance(&mut rng, &[2.5, 0.0, 12.0, 0.0]);
+        let margin =
+            || Box::new(Uncertainty::new(UncertaintyKind::Margin)) as Box<dyn QueryStrategy>;
+        // The rank puts candidate id 0 first and the far one (id 3) second.
+        let rank = || Box::new(ById(vec![(0, 10.0), (3, 9.0)])) as Box<dyn QueryStrategy>;
+        let ranked = HybridParams::default()
+            .build(margin())
+            .unwrap()
+            .with_rank(rank());
+        assert_eq!(ranked.name(), "hybrid(margin), ranked by by-id");
+        let known = [
+            Candidate::new(0, inside0.view()),
+            Candidate::new(1, inside1.view()),
+            Candidate::new(2, boundary.view()),
+        ];
+        // The gate shut: margin decides, whatever the rank says.
+        let sel = ranked.select(&view, &known, 1, &mut rng).unwrap();
+        assert_eq!((sel.chosen, sel.gate), (vec![2], Some(false)));
+        // The gate open (the far candidate): the rank's first is asked about.
+        let mixed = [known[0], known[1], Candidate::new(3, far.view()), known[2]];
+        let sel = ranked.select(&view, &mixed, 1, &mut rng).unwrap();
+        assert_eq!((sel.chosen, sel.gate), (vec![0], Some(true)));
+        // Blended with the novelty order, the far one (first and second) beats id 0 (first in
+        // the rank only).
+        let blended = HybridParams {
+            rank_blend: true,
+            ..Default::default()
+        }
+        .build(margin())
+        .unwrap()
+        .with_rank(rank());
+        let sel = blended.select(&view, &mixed, 1, &mut rng).unwrap();
+        assert_eq!((sel.chosen, sel.gate), (vec![2], Some(true)));
+    }
+
     #[test]
     fn full_covariance_by_woodbury_equals_the_dense_solve() {
         use linfa_linalg::cholesky::SolveCInplace;

@@ -281,6 +281,10 @@ pub struct HybridParams {
     pub novelty: NoveltyParams,
     /// The gate.
     pub gate: GateParams,
+    /// With a `rank` strategy (built by the registry): when the gate fires, order the
+    /// candidates by the sum of their places in the novelty order and in `rank`'s order
+    /// (ties to the more novel) instead of by `rank` alone.
+    pub rank_blend: bool,
 }
 
 impl HybridParams {
@@ -292,6 +296,8 @@ impl HybridParams {
             novelty: self.novelty.check()?,
             gate: self.gate.clone(),
             inner,
+            rank: None,
+            blend: self.rank_blend,
             name,
         })
     }
@@ -306,10 +312,52 @@ pub struct Hybrid {
     novelty: Novelty,
     gate: GateParams,
     inner: Box<dyn QueryStrategy>,
+    rank: Option<Box<dyn QueryStrategy>>,
+    blend: bool,
     name: String,
 }
 
 impl Hybrid {
+    /// When the gate fires, ask about the candidates `rank` scores highest (or, with
+    /// `rank_blend`, highest in novelty and `rank` together), as many as the gate let through:
+    /// the gate decides when to look for a new class, `rank` which candidate. `rank` sees the
+    /// candidates without labels.
+    pub fn with_rank(mut self, rank: Box<dyn QueryStrategy>) -> Self {
+        self.name = format!("{}, ranked by {}", self.name, rank.name());
+        self.rank = Some(rank);
+        self
+    }
+
+    /// The candidates in the order the gate asks about them: by novelty, or by `rank`.
+    fn ranked(
+        &self,
+        learner: &dyn LearnerView,
+        candidates: &[Candidate<'_>],
+        novelty_order: Vec<usize>,
+    ) -> Result<Vec<usize>> {
+        let Some(rank) = &self.rank else {
+            return Ok(novelty_order);
+        };
+        let shown: Vec<Candidate<'_>> = candidates.iter().map(|c| c.unlabeled()).collect();
+        let Some(r) = rank.scores(learner, &shown)? else {
+            return Ok(novelty_order);
+        };
+        let by_rank = top_k(&r, candidates.len());
+        if !self.blend {
+            return Ok(by_rank);
+        }
+        let mut place = vec![[0usize; 2]; candidates.len()];
+        for (at, &i) in novelty_order.iter().enumerate() {
+            place[i][1] = at;
+        }
+        for (at, &i) in by_rank.iter().enumerate() {
+            place[i][0] = at;
+        }
+        let mut order = novelty_order;
+        order.sort_by_key(|&i| (place[i][0] + place[i][1], place[i][1]));
+        Ok(order)
+    }
+
     /// The learner's past answers, each scored over this gate's threshold at its time.
     pub fn answers(
         &self,
@@ -362,9 +410,17 @@ impl QueryStrategy for Hybrid {
             }
             false => t,
         });
-        let first = match threshold {
-            Some(t) => order.into_iter().filter(|&i| scores[i] > t).collect(),
-            None => order.into_iter().take(1).collect(),
+        let fired = match threshold {
+            Some(t) => scores.iter().filter(|&&v| v > t).count(),
+            None => 1,
+        };
+        let first = match fired {
+            0 => Vec::new(),
+            n => {
+                let mut o = self.ranked(learner, candidates, order)?;
+                o.truncate(n);
+                o
+            }
         };
         let sel = gate_then(first, self.inner.as_ref(), learner, candidates, k, rng)?;
         Ok(Selection {

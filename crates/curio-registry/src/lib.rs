@@ -363,8 +363,19 @@ impl Registry {
             "hybrid",
             Box::new(|c, reg| {
                 let (inner, rest) = reg.inner_query(c, "inner", "margin")?;
+                let (rank, rest) = match rest.params.contains_key("rank") {
+                    true => {
+                        let (r, rest) = reg.inner_query(&rest, "rank", "novelty")?;
+                        (Some(r), rest)
+                    }
+                    false => (None, rest),
+                };
                 let p: curio_novelty::HybridParams = deserialize_params("query strategy", &rest)?;
-                Ok(Box::new(p.build(inner)?) as Box<dyn QueryStrategy>)
+                let hybrid = p.build(inner)?;
+                Ok(Box::new(match rank {
+                    Some(r) => hybrid.with_rank(r),
+                    None => hybrid,
+                }) as Box<dyn QueryStrategy>)
             }),
         );
         for kind in ["efficientnet-lite0", "mobilenet-v2", "resnet18"] {
@@ -690,6 +701,22 @@ mod tests {
             name(Component::kind("novelty")).unwrap(),
             ("novelty".into(), false)
         );
+        let curious =
+            toml::Table::from_iter([("kind".to_string(), toml::Value::from("curiosity"))]);
+        assert_eq!(
+            name(
+                Component::kind("hybrid")
+                    .with("rank", curious)
+                    .with("rank_blend", true)
+            )
+            .unwrap(),
+            ("hybrid(margin), ranked by curiosity-distance".into(), false)
+        );
+        let bad = toml::Table::from_iter([("kind".to_string(), toml::Value::from("curiosty"))]);
+        let e = name(Component::kind("hybrid").with("rank", bad))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("rank") && e.contains("curiosty"), "{e}");
         let bad = toml::Table::from_iter([("kind".to_string(), toml::Value::from("margn"))]);
         let e = name(Component::kind("hybrid").with("inner", bad))
             .unwrap_err()
