@@ -214,25 +214,33 @@ mod tests {
         assert_eq!(plain.references(Reference::Instances, 2).known.len(), 4);
     }
 
-    #[test]
-    fn hybrid_takes_the_novel_candidate_else_the_boundary_one() {
-        let mut rng = ChaCha8Rng::seed_from_u64(3);
-        // Two classes that meet: modes at x = 0, 1.5, 3 and x = 2, 3.5, 5 (class means 1.5 and
-        // 3.5). A candidate at x = 2.5 lies inside both classes' spread, on the boundary.
+    /// Two classes that meet: modes at x = 0, 1.5, 3 and x = 2, 3.5, 5 (class means 1.5 and
+    /// 3.5), and four instances: inside class 0, on the boundary (x = 2.5, inside both classes'
+    /// spread), inside class 1, and far from both.
+    fn two_classes_and_four_instances(rng: &mut ChaCha8Rng) -> (View, [Array2<f32>; 4]) {
         let view = View(memory_at(
-            &mut rng,
+            rng,
             4,
             &[
                 &[(0.0, 0.0), (1.5, 0.0), (3.0, 0.0)],
                 &[(2.0, 0.0), (3.5, 0.0), (5.0, 0.0)],
             ],
         ));
-        let inside0 = instance(&mut rng, &[0.0, 0.0, 0.0, 0.0]);
-        let boundary = instance(&mut rng, &[2.5, 0.0, 0.0, 0.0]);
-        let inside1 = instance(&mut rng, &[5.0, 0.0, 0.0, 0.0]);
-        let far = instance(&mut rng, &[2.5, 0.0, 12.0, 0.0]);
-        let margin =
-            || Box::new(Uncertainty::new(UncertaintyKind::Margin)) as Box<dyn QueryStrategy>;
+        let inside0 = instance(rng, &[0.0, 0.0, 0.0, 0.0]);
+        let boundary = instance(rng, &[2.5, 0.0, 0.0, 0.0]);
+        let inside1 = instance(rng, &[5.0, 0.0, 0.0, 0.0]);
+        let far = instance(rng, &[2.5, 0.0, 12.0, 0.0]);
+        (view, [inside0, boundary, inside1, far])
+    }
+
+    fn margin() -> Box<dyn QueryStrategy> {
+        Box::new(Uncertainty::new(UncertaintyKind::Margin))
+    }
+
+    #[test]
+    fn hybrid_takes_the_novel_candidate_else_the_boundary_one() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (view, [inside0, boundary, inside1, far]) = two_classes_and_four_instances(&mut rng);
         let hybrid = HybridParams::default().build(margin()).unwrap();
         assert_eq!(hybrid.name(), "hybrid(margin)");
         assert!(!hybrid.reads_labels());
@@ -285,20 +293,7 @@ mod tests {
     #[test]
     fn a_ranked_hybrid_lets_its_gate_say_when_and_its_rank_which() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let view = View(memory_at(
-            &mut rng,
-            4,
-            &[
-                &[(0.0, 0.0), (1.5, 0.0), (3.0, 0.0)],
-                &[(2.0, 0.0), (3.5, 0.0), (5.0, 0.0)],
-            ],
-        ));
-        let inside0 = instance(&mut rng, &[0.0, 0.0, 0.0, 0.0]);
-        let boundary = instance(&mut rng, &[2.5, 0.0, 0.0, 0.0]);
-        let inside1 = instance(&mut rng, &[5.0, 0.0, 0.0, 0.0]);
-        let far = instance(&mut rng, &[2.5, 0.0, 12.0, 0.0]);
-        let margin =
-            || Box::new(Uncertainty::new(UncertaintyKind::Margin)) as Box<dyn QueryStrategy>;
+        let (view, [inside0, boundary, inside1, far]) = two_classes_and_four_instances(&mut rng);
         // The rank puts candidate id 0 first and the far one (id 3) second.
         let rank = || Box::new(ById(vec![(0, 10.0), (3, 9.0)])) as Box<dyn QueryStrategy>;
         let ranked = HybridParams::default()
@@ -505,8 +500,6 @@ mod tests {
         let mut learning = plain();
         learning.gate.learn = true;
         learning.gate.miss_cost = 1.0;
-        let margin =
-            || Box::new(Uncertainty::new(UncertaintyKind::Margin)) as Box<dyn QueryStrategy>;
         let (fixed, learned) = (
             plain().build(margin()).unwrap(),
             learning.build(margin()).unwrap(),
