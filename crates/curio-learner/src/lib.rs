@@ -71,6 +71,19 @@ pub struct Learner {
     /// The training set's rows, kept between increments: the set grows with every increment,
     /// and a fresh allocation of it each time costs page faults as large as the copy.
     rows: Vec<f32>,
+    times: IncrementTimes,
+}
+
+/// How long the parts of the last successful increment took (wall time), for benchmarks and
+/// profiles.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct IncrementTimes {
+    /// Drawing the pseudo-exemplars of the classes learned before.
+    pub rehearsal: std::time::Duration,
+    /// Clustering the new features and enforcing a cluster budget.
+    pub clustering: std::time::Duration,
+    /// Fitting the classifier.
+    pub fit: std::time::Duration,
 }
 
 impl Learner {
@@ -90,7 +103,13 @@ impl Learner {
             threshold: None,
             increments: 0,
             rows: Vec::new(),
+            times: IncrementTimes::default(),
         }
+    }
+
+    /// How long the parts of the last successful increment took.
+    pub fn last_increment_times(&self) -> IncrementTimes {
+        self.times
     }
 
     /// Cap the total number of clusters (SPEC section 3's memory budget).
@@ -169,6 +188,7 @@ impl Learner {
         }
         // 1. Pseudo-exemplars of what every class held before this increment, drawn straight
         // into the training-row buffer kept from the last increment.
+        let start = std::time::Instant::now();
         let mut rows = std::mem::take(&mut self.rows);
         rows.clear();
         let mut y: Vec<usize> = Vec::new();
@@ -194,6 +214,7 @@ impl Learner {
                 .generate_into(class, dim, at_most, rng, &mut rows);
             y.extend(std::iter::repeat_n(i, n));
         }
+        let drawn = std::time::Instant::now();
         // 2. Cluster the new features; 4. they are trained on as they are.
         let increment = self.increments as u64 + 1;
         for b in batch {
@@ -227,9 +248,15 @@ impl Learner {
             y,
             n_classes: self.memory.n_classes(),
         };
+        let clustered = std::time::Instant::now();
         let fitted = self.classifier.fit_in_place(&mut data, &self.memory, rng);
         self.rows = data.x.into_raw_vec_and_offset().0;
         fitted?;
+        self.times = IncrementTimes {
+            rehearsal: drawn - start,
+            clustering: clustered - drawn,
+            fit: clustered.elapsed(),
+        };
         self.increments += 1;
         Ok(())
     }
@@ -455,6 +482,31 @@ mod tests {
     }
 
     #[test]
+    fn the_increment_times_cover_its_parts_and_no_more() {
+        let mut l = Learner::new(
+            Box::new(AggVarParams { threshold: 1.0 }.check().unwrap()),
+            Box::new(GaussianParams::default().check().unwrap()),
+            Box::new(NearestCentroidParams::default().check().unwrap()),
+        );
+        assert_eq!(l.last_increment_times(), IncrementTimes::default());
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let x = Array2::from_shape_fn((200, 16), |(i, j)| ((i * 7 + j * 3) % 11) as f32);
+        l.learn(x.view(), 1, &mut rng).unwrap();
+        let t = std::time::Instant::now();
+        l.learn((&x + 30.0).view(), 2, &mut rng).unwrap();
+        let wall = t.elapsed();
+        let times = l.last_increment_times();
+        // Class 1's clusters were drawn from, class 2's features clustered, the head fitted.
+        assert!(times.rehearsal > std::time::Duration::ZERO, "{times:?}");
+        assert!(times.clustering > std::time::Duration::ZERO, "{times:?}");
+        assert!(times.fit > std::time::Duration::ZERO, "{times:?}");
+        assert!(
+            times.rehearsal + times.clustering + times.fit <= wall,
+            "{times:?} > {wall:?}"
+        );
+    }
+
+    #[test]
     fn a_failed_increment_changes_nothing() {
         let fail = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
         let head = NearestCentroidParams::default().check().unwrap();
@@ -474,6 +526,7 @@ mod tests {
             l.classifier.state(),
             l.predict_proba(probe.view()).unwrap(),
         );
+        let times = l.last_increment_times();
         fail.store(true, std::sync::atomic::Ordering::SeqCst);
         // A new class and a known one in one increment; the head fits, then fails.
         let (x3, x1) = (
@@ -496,6 +549,11 @@ mod tests {
         assert_eq!(l.classifier.state(), head);
         assert_eq!(l.predict_proba(probe.view()).unwrap(), p);
         assert_eq!(l.increments(), 2);
+        assert_eq!(
+            l.last_increment_times(),
+            times,
+            "the last successful increment's"
+        );
         // Retried, it learns the increment once.
         fail.store(false, std::sync::atomic::Ordering::SeqCst);
         l.learn_increment(&batch, &mut rng).unwrap();

@@ -119,21 +119,39 @@ fn head_bench() -> Result<()> {
 
 /// One increment as a person's answer costs it, timed: 5 candidates drawn from `pool` and
 /// scored, the chosen one learned, the test set predicted.
+/// One timed increment: its seconds in all, and where they went.
+struct Timed {
+    seconds: f64,
+    parts: String,
+}
+
 fn timed_increment(
     l: &mut curio_learner::Learner,
     prep: &curio_eval::Prepared,
     strat: &dyn curio_core::QueryStrategy,
     pool: &[usize],
     rng: &mut curio_core::CurioRng,
-) -> Result<f64> {
+) -> Result<Timed> {
     let start = Instant::now();
     let ids = curio_eval::CandidateIds::new(prep.instances.len(), 0);
     let (drawn, cands) = curio_eval::draw_candidates(prep, pool, 5, &ids, rng);
     let sel = strat.select(l, &cands, 1, rng)?;
+    let chosen = start.elapsed();
     let i = drawn[sel.chosen[0]];
     l.learn(prep.instances[i].view(), prep.labels[i], rng)?;
+    let learned = start.elapsed();
     let _acc = l.accuracy(prep.test_x.view(), &prep.test_y)?;
-    Ok(start.elapsed().as_secs_f64())
+    let seconds = start.elapsed().as_secs_f64();
+    let t = l.last_increment_times();
+    let parts = format!(
+        "choosing {:.2} s, rehearsal draws {:.2} s, clustering {:.2} s, head {:.2} s, test accuracy {:.2} s",
+        chosen.as_secs_f64(),
+        t.rehearsal.as_secs_f64(),
+        t.clustering.as_secs_f64(),
+        t.fit.as_secs_f64(),
+        seconds - learned.as_secs_f64(),
+    );
+    Ok(Timed { seconds, parts })
 }
 
 fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()> {
@@ -255,7 +273,7 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
             let mut l = registry.learner(&cfg)?;
             l.restore(memory.clone(), &Default::default(), t - 1)?;
             let pool: Vec<usize> = (t - 1..400).collect();
-            let seconds = timed_increment(&mut l, &prep, strat.as_ref(), &pool, &mut rng)?;
+            let timed = timed_increment(&mut l, &prep, strat.as_ref(), &pool, &mut rng)?;
             let rehearsed = match budget {
                 None => memory.represented(),
                 Some(b) => {
@@ -270,10 +288,13 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
             println!(
                 "increment {t}{}: {:.2} s ({} clusters, {rehearsed} pseudo-exemplars + 300 new vectors trained on){}",
                 budget.map_or(String::new(), |b| format!(", rehearsal_budget {b:?}")),
-                seconds,
+                timed.seconds,
                 l.memory().n_clusters(),
                 if t == 400 && budget.is_none() { " (target < 2.0 s)" } else { "" }
             );
+            if t == 400 && budget.is_none() {
+                println!("  {}", timed.parts);
+            }
         }
     }
     // The head continued from the last increment's weights (`warm_start`): the memory of 399
@@ -286,10 +307,12 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
     let mut l = registry.learner(&warm)?;
     l.restore(memory, &Default::default(), 399)?;
     l.learn(prep.instances[399].view(), prep.labels[399], &mut rng)?;
-    let seconds = timed_increment(&mut l, &prep, strat.as_ref(), &[399], &mut rng)?;
+    let timed = timed_increment(&mut l, &prep, strat.as_ref(), &[399], &mut rng)?;
     println!(
-        "increment 401, head warm start ({} passes instead of 25): {seconds:.2} s (target <= 0.5 s)",
+        "increment 401, head warm start ({} passes instead of 25): {:.2} s (target <= 0.5 s)\n  {}",
         curio_classifier::LinearHeadParams::default().warm_epochs,
+        timed.seconds,
+        timed.parts,
     );
     println!(
         "peak memory of the process (protocol and increments): {}",
