@@ -261,20 +261,24 @@ impl Dense {
         let oh = Pad::out_len(h, k, s, p.top, p.bottom);
         let ow = Pad::out_len(w, k, s, p.left, p.right);
         let depth = k * k * cin;
+        // For each tap kx, the output columns whose input column ox s + kx - left is inside.
+        let spans: Vec<std::ops::Range<usize>> = (0..k)
+            .map(|kx| {
+                p.left.saturating_sub(kx).div_ceil(s)
+                    ..(w + p.left).saturating_sub(kx).div_ceil(s).min(ow)
+            })
+            .collect();
         let mut cols = Buf::zeroed(oh * ow * depth);
         for (oy, band) in cols.chunks_exact_mut(ow * depth).enumerate() {
             for ky in 0..k {
                 let Some(iy) = (oy * s + ky).checked_sub(p.top).filter(|&y| y < h) else {
                     continue;
                 };
-                for kx in 0..k {
-                    // Output columns whose tap kx falls inside the row: ix = ox s + kx - left.
-                    let lo = p.left.saturating_sub(kx).div_ceil(s);
-                    let hi = (w + p.left).saturating_sub(kx).div_ceil(s).min(ow);
+                for (kx, span) in spans.iter().enumerate() {
                     for (ci, plane) in chw.chunks_exact(h * w).enumerate() {
                         let row = &plane[iy * w..][..w];
                         let at = (ky * k + kx) * cin + ci;
-                        for ox in lo..hi {
+                        for ox in span.clone() {
                             band[ox * depth + at] = row[ox * s + kx - p.left];
                         }
                     }

@@ -363,19 +363,19 @@ impl Registry {
             "hybrid",
             Box::new(|c, reg| {
                 let (inner, rest) = reg.inner_query(c, "inner", "margin")?;
-                let (rank, rest) = match rest.params.contains_key("rank") {
-                    true => {
-                        let (r, rest) = reg.inner_query(&rest, "rank", "novelty")?;
-                        (Some(r), rest)
-                    }
-                    false => (None, rest),
+                let (rank, rest) = if rest.params.contains_key("rank") {
+                    let (r, rest) = reg.inner_query(&rest, "rank", "novelty")?;
+                    (Some(r), rest)
+                } else {
+                    (None, rest)
                 };
                 let p: curio_novelty::HybridParams = deserialize_params("query strategy", &rest)?;
                 let hybrid = p.build(inner)?;
-                Ok(Box::new(match rank {
+                let hybrid = match rank {
                     Some(r) => hybrid.with_rank(r),
                     None => hybrid,
-                }) as Box<dyn QueryStrategy>)
+                };
+                Ok(Box::new(hybrid) as Box<dyn QueryStrategy>)
             }),
         );
         for kind in ["efficientnet-lite0", "mobilenet-v2", "resnet18"] {

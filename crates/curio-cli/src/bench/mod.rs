@@ -117,14 +117,14 @@ fn head_bench() -> Result<()> {
     Ok(())
 }
 
-/// One increment as a person's answer costs it, timed: 5 candidates drawn from `pool` and
-/// scored, the chosen one learned, the test set predicted.
 /// One timed increment: its seconds in all, and where they went.
 struct Timed {
     seconds: f64,
     parts: String,
 }
 
+/// One increment as a person's answer costs it, timed: 5 candidates drawn from `pool` and
+/// scored, the chosen one learned, the test set predicted.
 fn timed_increment(
     l: &mut curio_learner::Learner,
     prep: &curio_eval::Prepared,
