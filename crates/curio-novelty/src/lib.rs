@@ -241,7 +241,7 @@ mod tests {
     fn hybrid_takes_the_novel_candidate_else_the_boundary_one() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let (view, [inside0, boundary, inside1, far]) = two_classes_and_four_instances(&mut rng);
-        let hybrid = HybridParams::default().build(margin()).unwrap();
+        let hybrid = HybridParams::default().build(margin(), None).unwrap();
         assert_eq!(hybrid.name(), "hybrid(margin)");
         assert!(!hybrid.reads_labels());
         // Known classes only: the gate stays shut and margin picks the boundary candidate.
@@ -297,9 +297,8 @@ mod tests {
         // The rank puts candidate id 0 first and the far one (id 3) second.
         let rank = || Box::new(ById(vec![(0, 10.0), (3, 9.0)])) as Box<dyn QueryStrategy>;
         let ranked = HybridParams::default()
-            .build(margin())
-            .unwrap()
-            .with_rank(rank());
+            .build(margin(), Some(rank()))
+            .unwrap();
         assert_eq!(ranked.name(), "hybrid(margin), ranked by by-id");
         let known = [
             Candidate::new(0, inside0.view()),
@@ -319,9 +318,9 @@ mod tests {
             rank_blend: true,
             ..Default::default()
         }
-        .build(margin())
-        .unwrap()
-        .with_rank(rank());
+        .build(margin(), Some(rank()))
+        .unwrap();
+        assert_eq!(blended.name(), "hybrid(margin), ranked by novelty + by-id");
         let sel = blended.select(&view, &mixed, 1, &mut rng).unwrap();
         assert_eq!((sel.chosen, sel.gate), (vec![2], Some(true)));
     }
@@ -501,8 +500,8 @@ mod tests {
         learning.gate.learn = true;
         learning.gate.miss_cost = 1.0;
         let (fixed, learned) = (
-            plain().build(margin()).unwrap(),
-            learning.build(margin()).unwrap(),
+            plain().build(margin(), None).unwrap(),
+            learning.build(margin(), None).unwrap(),
         );
         let model = NoveltyModel::fit(view.memory(), &NoveltyParams::default()).unwrap();
         let history = learned.answers(view.memory(), &NoveltyParams::default());

@@ -288,15 +288,37 @@ pub struct HybridParams {
 }
 
 impl HybridParams {
-    /// Check the parameters and wrap `inner`.
-    pub fn build(&self, inner: Box<dyn QueryStrategy>) -> Result<Hybrid, ParamError> {
+    /// Check the parameters and wrap `inner`. With `rank`, when the gate fires the candidates
+    /// `rank` scores highest are asked about (or, with `rank_blend`, those highest in novelty
+    /// and `rank` together), as many as the gate let through: the gate decides when to look for
+    /// a new class, `rank` which candidate. `rank` sees the candidates without labels.
+    /// `rank_blend` without a `rank` is an error (there would be nothing to blend).
+    pub fn build(
+        &self,
+        inner: Box<dyn QueryStrategy>,
+        rank: Option<Box<dyn QueryStrategy>>,
+    ) -> Result<Hybrid, ParamError> {
         self.gate.check()?;
-        let name = format!("hybrid({})", inner.name());
+        if self.rank_blend && rank.is_none() {
+            return Err(ParamError::new(
+                "hybrid",
+                "rank_blend",
+                true,
+                "false unless a `rank` strategy is given (it blends the novelty order with rank's)",
+            ));
+        }
+        let name = match &rank {
+            None => format!("hybrid({})", inner.name()),
+            Some(r) if self.rank_blend => {
+                format!("hybrid({}), ranked by novelty + {}", inner.name(), r.name())
+            }
+            Some(r) => format!("hybrid({}), ranked by {}", inner.name(), r.name()),
+        };
         Ok(Hybrid {
             novelty: self.novelty.check()?,
             gate: self.gate.clone(),
             inner,
-            rank: None,
+            rank,
             blend: self.rank_blend,
             name,
         })
@@ -318,16 +340,6 @@ pub struct Hybrid {
 }
 
 impl Hybrid {
-    /// When the gate fires, ask about the candidates `rank` scores highest (or, with
-    /// `rank_blend`, highest in novelty and `rank` together), as many as the gate let through:
-    /// the gate decides when to look for a new class, `rank` which candidate. `rank` sees the
-    /// candidates without labels.
-    pub fn with_rank(mut self, rank: Box<dyn QueryStrategy>) -> Self {
-        self.name = format!("{}, ranked by {}", self.name, rank.name());
-        self.rank = Some(rank);
-        self
-    }
-
     /// The candidates in the order the gate asks about them: by novelty, or by `rank`.
     fn ranked(
         &self,

@@ -370,12 +370,7 @@ impl Registry {
                     (None, rest)
                 };
                 let p: curio_novelty::HybridParams = deserialize_params("query strategy", &rest)?;
-                let hybrid = p.build(inner)?;
-                let hybrid = match rank {
-                    Some(r) => hybrid.with_rank(r),
-                    None => hybrid,
-                };
-                Ok(Box::new(hybrid) as Box<dyn QueryStrategy>)
+                Ok(Box::new(p.build(inner, rank)?) as Box<dyn QueryStrategy>)
             }),
         );
         for kind in ["efficientnet-lite0", "mobilenet-v2", "resnet18"] {
@@ -710,8 +705,15 @@ mod tests {
                     .with("rank_blend", true)
             )
             .unwrap(),
-            ("hybrid(margin), ranked by curiosity-distance".into(), false)
+            (
+                "hybrid(margin), ranked by novelty + curiosity-distance".into(),
+                false
+            )
         );
+        let e = name(Component::kind("hybrid").with("rank_blend", true))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("rank_blend") && e.contains("rank"), "{e}");
         let bad = toml::Table::from_iter([("kind".to_string(), toml::Value::from("curiosty"))]);
         let e = name(Component::kind("hybrid").with("rank", bad))
             .unwrap_err()
