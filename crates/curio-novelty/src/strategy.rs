@@ -350,11 +350,9 @@ impl Hybrid {
         let Some(rank) = &self.rank else {
             return Ok(novelty_order);
         };
-        let shown: Vec<Candidate<'_>> = candidates.iter().map(|c| c.unlabeled()).collect();
-        let Some(r) = rank.scores(learner, &shown)? else {
+        let Some(by_rank) = curio_query::rank_order(rank.as_ref(), learner, candidates)? else {
             return Ok(novelty_order);
         };
-        let by_rank = top_k(&r, candidates.len());
         if !self.blend {
             return Ok(by_rank);
         }

@@ -20,7 +20,7 @@ mod oracle;
 mod uncertainty;
 
 pub use curiosity::{cluster_log_probabilities, Curiosity, CuriosityParams, Probability};
-pub use oracle::{gate_then, unseen_class_candidates, OracleGate};
+pub use oracle::{gate_then, rank_order, unseen_class_candidates, OracleGate};
 pub use uncertainty::{RandomParams, RandomQuery, Uncertainty, UncertaintyKind, UncertaintyParams};
 
 /// `ln Σ exp(v)`, stable.

@@ -1,7 +1,7 @@
 //! Diagnostic strategies that read the candidates' true labels: upper bounds on what perfect
 //! novelty detection would give, never a real strategy.
 
-use curio_core::{Candidate, CurioError, LearnerView, QueryStrategy, Result, Selection};
+use curio_core::{top_k, Candidate, CurioError, LearnerView, QueryStrategy, Result, Selection};
 use rand::RngCore;
 
 use crate::RandomQuery;
@@ -38,6 +38,19 @@ pub fn gate_then(
     })
 }
 
+/// All candidate positions, highest `rank` score first, the candidates shown to `rank` without
+/// their labels; `None` when `rank` has no scores (it would fall back).
+pub fn rank_order(
+    rank: &dyn QueryStrategy,
+    learner: &dyn LearnerView,
+    candidates: &[Candidate<'_>],
+) -> Result<Option<Vec<usize>>> {
+    let shown: Vec<Candidate<'_>> = candidates.iter().map(|c| c.unlabeled()).collect();
+    Ok(rank
+        .scores(learner, &shown)?
+        .map(|s| top_k(&s, candidates.len())))
+}
+
 /// Positions of the candidates whose class the learner has not learned, one per unseen class, in
 /// candidate order. Errors when a label is missing (the caller did not give them).
 pub fn unseen_class_candidates(
@@ -64,10 +77,13 @@ pub fn unseen_class_candidates(
 }
 
 /// Diagnostic: ask about a candidate of an unseen class whenever one is offered, otherwise let
-/// `inner` choose (random for `oracle-novel`). Reads the true labels.
+/// `inner` choose (random for `oracle-novel`). Reads the true labels. With a `rank`
+/// ([`OracleGate::with_rank`]) only the *when* is perfect: as many candidates as unseen classes
+/// were offered are asked about, the ones `rank` scores highest.
 #[derive(Debug)]
 pub struct OracleGate {
     inner: Box<dyn QueryStrategy>,
+    rank: Option<Box<dyn QueryStrategy>>,
     name: String,
 }
 
@@ -76,6 +92,7 @@ impl OracleGate {
     pub fn novel() -> Self {
         Self {
             inner: Box::new(RandomQuery),
+            rank: None,
             name: "oracle-novel".into(),
         }
     }
@@ -83,7 +100,20 @@ impl OracleGate {
     /// `oracle-gate`: an unseen-class candidate if offered, else `inner`'s choice.
     pub fn new(inner: Box<dyn QueryStrategy>) -> Self {
         let name = format!("oracle-gate({})", inner.name());
-        Self { inner, name }
+        Self {
+            inner,
+            rank: None,
+            name,
+        }
+    }
+
+    /// When an unseen class is offered, ask about the candidates `rank` scores highest (shown
+    /// without labels) instead of the unseen-class ones: the bound of a perfect gate in front of
+    /// `rank`, such as a gated strategy's novelty order.
+    pub fn with_rank(mut self, rank: Box<dyn QueryStrategy>) -> Self {
+        self.name = format!("{}, ranked by {}", self.name, rank.name());
+        self.rank = Some(rank);
+        self
     }
 }
 
@@ -111,7 +141,13 @@ impl QueryStrategy for OracleGate {
         k: usize,
         rng: &mut dyn RngCore,
     ) -> Result<Selection> {
-        let first = unseen_class_candidates(&self.name, learner, candidates)?;
+        let mut first = unseen_class_candidates(&self.name, learner, candidates)?;
+        if let (Some(rank), false) = (&self.rank, first.is_empty()) {
+            if let Some(mut order) = rank_order(rank.as_ref(), learner, candidates)? {
+                order.truncate(first.len());
+                first = order;
+            }
+        }
         gate_then(first, self.inner.as_ref(), learner, candidates, k, rng)
     }
 }
@@ -148,6 +184,23 @@ mod tests {
                 })
                 .collect(),
         })
+    }
+
+    /// Scores candidate position `0` highest, then by position, and never reads labels.
+    #[derive(Debug)]
+    struct Prefer(usize);
+    impl QueryStrategy for Prefer {
+        fn name(&self) -> &str {
+            "prefer"
+        }
+        fn scores(&self, _: &dyn LearnerView, c: &[Candidate<'_>]) -> Result<Option<Vec<f64>>> {
+            assert!(c.iter().all(|c| c.label.is_none()), "the rank saw labels");
+            Ok(Some(
+                (0..c.len())
+                    .map(|i| if i == self.0 { 10.0 } else { -(i as f64) })
+                    .collect(),
+            ))
+        }
     }
 
     #[test]
@@ -191,6 +244,23 @@ mod tests {
         // Two candidates of one unseen class and k = 2: one of them, then margin's pick.
         let sel = gated.select(&view, &cands([5, 1, 5]), 2, &mut rng).unwrap();
         assert_eq!(sel.chosen, vec![0, 1]);
+        // Ranked by curiosity-like scores that prefer candidate 0: the gate opens only when an
+        // unseen class is offered, and then the rank, not the label, says which.
+        let ranked = OracleGate::new(margin()).with_rank(Box::new(Prefer(0)));
+        assert_eq!(ranked.name(), "oracle-gate(margin), ranked by prefer");
+        let sel = ranked
+            .select(&view, &cands([0, 1, 7]), 1, &mut rng)
+            .unwrap();
+        assert_eq!((sel.chosen, sel.gate), (vec![0], Some(true)));
+        let sel = ranked
+            .select(&view, &cands([0, 1, 1]), 1, &mut rng)
+            .unwrap();
+        assert_eq!((sel.chosen, sel.gate), (vec![1], Some(false)));
+        // Two unseen classes offered (0 and 2), k = 2: the rank's two highest, 0 and 1.
+        let sel = ranked
+            .select(&view, &cands([6, 1, 7]), 2, &mut rng)
+            .unwrap();
+        assert_eq!((sel.chosen, sel.gate), (vec![0, 1], Some(true)));
         // Without labels the oracle refuses, naming itself.
         let plain = [Candidate::new(3, sure.view())];
         let e = gated

@@ -355,20 +355,20 @@ impl Registry {
             "oracle-gate",
             Box::new(|c, reg| {
                 let (inner, rest) = reg.inner_query(c, "inner", "margin")?;
+                let (rank, rest) = reg.optional_inner_query(&rest, "rank")?;
                 deserialize_params::<NoParams>("query strategy", &rest)?;
-                Ok(Box::new(curio_query::OracleGate::new(inner)) as Box<dyn QueryStrategy>)
+                let gate = curio_query::OracleGate::new(inner);
+                Ok(Box::new(match rank {
+                    Some(r) => gate.with_rank(r),
+                    None => gate,
+                }) as Box<dyn QueryStrategy>)
             }),
         );
         r.register_composite_query(
             "hybrid",
             Box::new(|c, reg| {
                 let (inner, rest) = reg.inner_query(c, "inner", "margin")?;
-                let (rank, rest) = if rest.params.contains_key("rank") {
-                    let (r, rest) = reg.inner_query(&rest, "rank", "novelty")?;
-                    (Some(r), rest)
-                } else {
-                    (None, rest)
-                };
+                let (rank, rest) = reg.optional_inner_query(&rest, "rank")?;
                 let p: curio_novelty::HybridParams = deserialize_params("query strategy", &rest)?;
                 Ok(Box::new(p.build(inner, rank)?) as Box<dyn QueryStrategy>)
             }),
@@ -534,6 +534,20 @@ impl Registry {
             message: format!("{key}: {e}"),
         })?;
         Ok((built, rest))
+    }
+
+    /// The strategy named by `section.params[key]` if the key is there (as [`Self::inner_query`]),
+    /// and the section less that key.
+    pub fn optional_inner_query(
+        &self,
+        section: &Component,
+        key: &str,
+    ) -> Result<(Option<Box<dyn QueryStrategy>>, Component), RegistryError> {
+        if !section.params.contains_key(key) {
+            return Ok((None, section.clone()));
+        }
+        let (q, rest) = self.inner_query(section, key, "")?;
+        Ok((Some(q), rest))
     }
 
     /// Build a learner from its config.
@@ -714,6 +728,11 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("rank_blend") && e.contains("rank"), "{e}");
+        let novel = toml::Table::from_iter([("kind".to_string(), toml::Value::from("novelty"))]);
+        assert_eq!(
+            name(Component::kind("oracle-gate").with("rank", novel)).unwrap(),
+            ("oracle-gate(margin), ranked by novelty".into(), true)
+        );
         let bad = toml::Table::from_iter([("kind".to_string(), toml::Value::from("curiosty"))]);
         let e = name(Component::kind("hybrid").with("rank", bad))
             .unwrap_err()
