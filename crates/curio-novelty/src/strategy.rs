@@ -50,6 +50,10 @@ pub struct GateParams {
     /// With `learn`: the clusters all those fits may hold together, per question; on a large
     /// memory fewer (the latest) answers are read.
     pub answer_budget: usize,
+    /// With `learn`: weigh each past answer by how much likelier a new class was then than now
+    /// ([`crate::discovery_weights`], Good–Turing on the learner's answers), so that the
+    /// threshold follows the falling discovery rate. Off by default.
+    pub discovery_prior: bool,
 }
 
 impl Default for GateParams {
@@ -63,6 +67,7 @@ impl Default for GateParams {
             miss_cost: 3.0,
             max_answers: 50,
             answer_budget: 200_000,
+            discovery_prior: false,
         }
     }
 }
@@ -118,32 +123,45 @@ impl GateParams {
 /// With no answer against it, `prior` stands; answers above it that were all known classes
 /// raise it past them, new classes below it lower it.
 pub fn learned_threshold(prior: f64, answers: &[Answer], miss_cost: f64) -> f64 {
-    let mut a: Vec<(f64, bool)> = answers
+    learned_threshold_weighted(prior, answers, &vec![1.0; answers.len()], miss_cost)
+}
+
+/// [`learned_threshold`] with answer `i` counting `weights[i]` times (for example
+/// [`crate::discovery_weights`]).
+pub fn learned_threshold_weighted(
+    prior: f64,
+    answers: &[Answer],
+    weights: &[f64],
+    miss_cost: f64,
+) -> f64 {
+    assert_eq!(answers.len(), weights.len(), "one weight per answer");
+    let mut a: Vec<(f64, bool, f64)> = answers
         .iter()
-        .filter(|a| a.score.is_finite())
-        .map(|a| (a.score, a.new))
+        .zip(weights)
+        .filter(|(a, _)| a.score.is_finite())
+        .map(|(a, &w)| (a.score, a.new, w))
         .collect();
     if a.is_empty() || !prior.is_finite() {
         return prior;
     }
     a.sort_by(|x, y| x.0.total_cmp(&y.0));
     // Threshold in [a[i-1], a[i]) (i = 0: below all): the first i answers do not fire.
-    let known_total = a.iter().filter(|x| !x.1).count();
-    let (mut new_below, mut known_below) = (0, 0);
+    let known_total: f64 = a.iter().filter(|x| !x.1).map(|x| x.2).sum();
+    let (mut new_below, mut known_below) = (0.0, 0.0);
     let mut best: Option<(f64, f64)> = None;
     for i in 0..=a.len() {
         if i > 0 {
             if a[i - 1].1 {
-                new_below += 1;
+                new_below += a[i - 1].2;
             } else {
-                known_below += 1;
+                known_below += a[i - 1].2;
             }
             // Equal scores cannot be split.
             if i < a.len() && a[i].0 == a[i - 1].0 {
                 continue;
             }
         }
-        let errors = miss_cost * new_below as f64 + (known_total - known_below) as f64;
+        let errors = miss_cost * new_below + (known_total - known_below);
         let lo = if i == 0 {
             f64::NEG_INFINITY
         } else {
@@ -412,11 +430,12 @@ impl QueryStrategy for Hybrid {
         let refs = model.references(self.gate.reference, self.gate.max_references);
         let threshold = self.gate.threshold(&refs).map(|t| match self.gate.learn {
             true => {
-                t * learned_threshold(
-                    1.0,
-                    &self.answers(learner.memory(), model.params()),
-                    self.gate.miss_cost,
-                )
+                let answers = self.answers(learner.memory(), model.params());
+                let weights = match self.gate.discovery_prior {
+                    true => crate::discovery_weights(learner.memory(), &answers),
+                    false => vec![1.0; answers.len()],
+                };
+                t * learned_threshold_weighted(1.0, &answers, &weights, self.gate.miss_cost)
             }
             false => t,
         });
