@@ -36,9 +36,6 @@ pub struct LinearHeadParams {
     pub warm_start: bool,
     /// Passes over the training set per increment when `warm_start` continues a fitted head.
     pub warm_epochs: usize,
-    /// With `warm_start`: rebuild the head from scratch (for `epochs` passes) whenever the
-    /// increment brings a class the head has not seen, and continue it only otherwise.
-    pub rebuild_on_new_class: bool,
 }
 
 /// The implementation of the head's training step; both compute the same SGD update and differ
@@ -64,7 +61,6 @@ impl Default for LinearHeadParams {
             step: HeadStep::Fused,
             warm_start: false,
             warm_epochs: 2,
-            rebuild_on_new_class: false,
         }
     }
 }
@@ -197,7 +193,7 @@ impl LinearHead {
     /// The weights training starts from and the passes it makes: a fresh initialisation for
     /// `epochs`, or with `warm_start` and a fitted head of `d` inputs, its rows for the classes
     /// it knows (the first ones: classes are appended) and fresh rows for the rest, for
-    /// `warm_epochs` (with `rebuild_on_new_class`, only when there is no rest).
+    /// `warm_epochs`.
     fn start(&self, c: usize, d: usize, rng: &mut dyn RngCore) -> (Vec<f32>, Vec<f32>, usize) {
         let (mut w, mut b) = self.init(c, d, rng);
         let prev = self.layer.as_ref().filter(|_| self.params.warm_start);
@@ -211,7 +207,7 @@ impl LinearHead {
             return (w, b, self.params.epochs);
         };
         let known = pb.len();
-        if known > c || pw.len() != known * d || (known < c && self.params.rebuild_on_new_class) {
+        if known > c || pw.len() != known * d {
             return (w, b, self.params.epochs);
         }
         w[..known * d].copy_from_slice(&pw);

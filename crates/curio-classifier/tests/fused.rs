@@ -399,45 +399,6 @@ fn a_warm_start_continues_from_the_last_weights_and_a_rebuild_does_not() {
 }
 
 #[test]
-fn rebuild_on_new_class_rebuilds_when_a_class_arrives_and_continues_otherwise() {
-    let all = training_set(5);
-    let first: Vec<usize> = (0..all.y.len()).filter(|&i| all.y[i] < 3).collect();
-    let three = TrainingSet {
-        x: all.x.select(ndarray::Axis(0), &first),
-        y: first.iter().map(|&i| all.y[i]).collect(),
-        n_classes: 3,
-    };
-    let memory = ClusterMemory::default();
-    let params = |warm_start, rebuild_on_new_class| LinearHeadParams {
-        epochs: 3,
-        warm_start,
-        warm_epochs: 1,
-        rebuild_on_new_class,
-        ..Default::default()
-    };
-    let layer = |h: &LinearHead| {
-        let l = h.layer().unwrap();
-        (flat(l.weight()), flat(l.bias().unwrap()))
-    };
-    // Three classes, then a fourth: the rebuilding warm head is, to the bit, the rebuilt one.
-    let fits = |p: LinearHeadParams, sets: &[&TrainingSet]| {
-        let mut head = p.check().unwrap();
-        let mut rng = ChaCha8Rng::seed_from_u64(4);
-        for s in sets {
-            head.fit(s, &memory, &mut rng).unwrap();
-        }
-        (layer(&head), rng.gen::<u64>())
-    };
-    let rebuilt = fits(params(false, false), &[&three, &all]);
-    assert_eq!(fits(params(true, true), &[&three, &all]), rebuilt);
-    assert_ne!(fits(params(true, false), &[&three, &all]), rebuilt);
-    // The same four classes again: it continues (one pass), as a plain warm start does.
-    let continued = fits(params(true, false), &[&all, &all]);
-    assert_eq!(fits(params(true, true), &[&all, &all]), continued);
-    assert_ne!(fits(params(false, false), &[&all, &all]), continued);
-}
-
-#[test]
 fn fitting_in_place_gives_the_bits_of_a_fit_on_a_copy_and_keeps_the_buffer() {
     let memory = ClusterMemory::default();
     let params = LinearHeadParams {
