@@ -533,3 +533,71 @@ fn calibration_samples_the_pool_not_the_first_classes() {
     assert!(line.contains(&format!("D = {:.4}", c.threshold)), "{line}");
     assert!(line.contains(&format!("from {drawn} classes")), "{line}");
 }
+
+/// A default that "changes in code" between two evaluations: what a `tunable` strategy is
+/// built with when its section leaves `weight` out.
+static TUNABLE_DEFAULT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(1);
+
+/// Each candidate's id times `weight` (the order, and so the run, is the same for any weight).
+#[derive(Debug)]
+struct Tunable {
+    weight: u32,
+}
+
+impl curio_core::QueryStrategy for Tunable {
+    fn name(&self) -> &str {
+        "tunable"
+    }
+    fn scores(
+        &self,
+        _learner: &dyn curio_core::LearnerView,
+        candidates: &[curio_core::Candidate<'_>],
+    ) -> curio_core::Result<Option<Vec<f64>>> {
+        let w = self.weight as f64;
+        Ok(Some(candidates.iter().map(|c| c.id as f64 * w).collect()))
+    }
+}
+
+#[test]
+fn a_default_changed_in_code_is_a_new_run_and_a_parameter_as_written_counts_too() {
+    let prep = prepared().expect("MNIST in ../shared");
+    let dir = tempfile::tempdir().unwrap();
+    let text = CONFIG.replace("seeds = [0, 1]", "seeds = [0]");
+    let text = format!("{}\n", &text[..text.find("[[strategies]]").unwrap()]);
+    let run = |strategy: &str| {
+        let mut r = registry();
+        r.register_query(
+            "tunable",
+            Box::new(|c: &curio_registry::Component| {
+                let weight = match c.params.get("weight") {
+                    Some(v) => v.as_integer().unwrap_or(0) as u32,
+                    None => TUNABLE_DEFAULT.load(std::sync::atomic::Ordering::SeqCst),
+                };
+                Ok(Box::new(Tunable { weight }) as Box<dyn curio_core::QueryStrategy>)
+            }),
+        );
+        let t = text.clone()
+            + &format!("[[strategies]]\nname = \"t\"\nkind = \"tunable\"\n{strategy}\n");
+        let cfg = EvalConfig::parse(&t, "d.toml".as_ref()).unwrap();
+        let (opts, lines) = collecting();
+        let res = evaluate(&cfg, &prep, dir.path(), &r, &opts).unwrap();
+        let reused = lines
+            .lock()
+            .unwrap()
+            .iter()
+            .any(|l| l.contains("reusing 1 finished runs"));
+        (res.runs[0].fingerprint.clone(), reused)
+    };
+    let (first, reused) = run("");
+    assert!(!reused);
+    assert_eq!(run(""), (first.clone(), true), "nothing changed: reused");
+    // The code's default moves from 1 to 2: the stored run was made with 1, so it is not reused.
+    TUNABLE_DEFAULT.store(2, std::sync::atomic::Ordering::SeqCst);
+    let (changed, reused) = run("");
+    assert_ne!(changed, first);
+    assert!(!reused, "a run made with the old default was reused");
+    // A parameter as written counts even where the built strategy does not show it.
+    let (written, reused) = run("note = \"v2\"");
+    assert_ne!(written, changed);
+    assert!(!reused);
+}

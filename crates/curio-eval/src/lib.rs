@@ -191,16 +191,24 @@ struct Job {
 
 /// Every run of `cfg` (calibrated) with its fingerprint, file and, when one is on disk, its
 /// finished record.
-fn plan_jobs(cfg: &EvalConfig, prep: &Prepared, runs_dir: &Path) -> Vec<Job> {
+fn plan_jobs(
+    cfg: &EvalConfig,
+    prep: &Prepared,
+    runs_dir: &Path,
+    registry: &Registry,
+) -> Result<Vec<Job>, EvalError> {
     let digest = prep.digest();
     let digest = &digest;
-    cfg.strategies
+    let built = resume::Built::of(cfg, registry)?;
+    let built = &built;
+    Ok(cfg
+        .strategies
         .iter()
         .enumerate()
         .flat_map(|(s, sc)| {
             let name = sc.display();
             cfg.protocol.seeds.iter().map(move |&seed| {
-                let fingerprint = resume::fingerprint(cfg, digest, &sc.component, seed);
+                let fingerprint = resume::fingerprint(cfg, built, digest, s, seed);
                 let path = resume::run_path(runs_dir, &name, seed);
                 let done = resume::finished(&path, &fingerprint);
                 Job {
@@ -212,7 +220,7 @@ fn plan_jobs(cfg: &EvalConfig, prep: &Prepared, runs_dir: &Path) -> Vec<Job> {
                 }
             })
         })
-        .collect()
+        .collect())
 }
 
 /// A run, as (strategy index, seed), and whether it is finished.
@@ -224,10 +232,11 @@ pub fn run_status(
     cfg: &EvalConfig,
     prep: &Prepared,
     out: &Path,
+    registry: &Registry,
 ) -> Result<Vec<RunStatus>, EvalError> {
     let mut cfg = cfg.clone();
     calibrate(&mut cfg, prep)?;
-    Ok(plan_jobs(&cfg, prep, &out.join("runs"))
+    Ok(plan_jobs(&cfg, prep, &out.join("runs"), registry)?
         .into_iter()
         .map(|j| ((j.strategy, j.seed), j.done.is_some()))
         .collect())
@@ -275,7 +284,7 @@ pub fn evaluate_selected(
         .zip(&cfg.strategies)
         .map(|(q, s)| (s.display(), q, s))
         .collect();
-    let jobs = plan_jobs(&cfg, prep, &runs_dir);
+    let jobs = plan_jobs(&cfg, prep, &runs_dir, registry)?;
     let jobs: Vec<Job> = match select {
         Select::All => jobs,
         Select::Only(which) => jobs

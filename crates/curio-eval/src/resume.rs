@@ -3,36 +3,77 @@
 
 use std::path::{Path, PathBuf};
 
-use curio_registry::Component;
+use curio_registry::Registry;
 use sha2::{Digest, Sha256};
 
-use crate::{EvalConfig, RunRecord};
+use crate::{EvalConfig, EvalError, RunRecord};
 
-/// Bumped whenever a run record gains information, the computation changes its rounding or a
-/// component's default changes (3: the fused head step; 4: the record names its kernels; 5:
-/// the hybrid gate learns from its answers by default), so that older run files are recomputed:
-/// the fingerprint hashes the parameters as written, not their defaults.
-const RECORD_VERSION: u32 = 5;
+/// Bumped whenever a run record gains information or the computation changes its rounding
+/// (3: the fused head step; 4: the record names its kernels; 5: the hybrid gate learns from
+/// its answers by default; 6: fingerprints hash the components as built), so that older run
+/// files are recomputed.
+const RECORD_VERSION: u32 = 6;
+
+/// The learner's components and every strategy, each as written in the config and as built
+/// (its `Debug` form: every parameter, defaults included), which the fingerprints hash. A default
+/// changed in code (Curio's or a third-party crate's) gives another run, never the old one; what
+/// a component carries only in its section (a Python strategy's code digest) counts too.
+pub(crate) struct Built {
+    learner: String,
+    strategies: Vec<String>,
+}
+
+impl Built {
+    /// Build `cfg`'s components through `registry` (errors name the section, as
+    /// [`EvalConfig::check_learner`] and [`EvalConfig::build_strategies`] do).
+    pub(crate) fn of(cfg: &EvalConfig, registry: &Registry) -> Result<Self, EvalError> {
+        let l = &cfg.learner;
+        let built = (|| -> Result<String, curio_registry::RegistryError> {
+            Ok(format!(
+                "{:?} {:?} {:?}",
+                registry.clusterer(&l.clusterer)?,
+                registry.rehearsal(&l.rehearsal)?,
+                registry.classifier(&l.classifier)?,
+            ))
+        })()
+        .map_err(|e| cfg.origin.locate("[learner]", e))?;
+        let learner = format!("{} {built}", serde_json::to_string(l).unwrap_or_default());
+        let strategies = cfg
+            .build_strategies(registry)?
+            .iter()
+            .zip(&cfg.strategies)
+            .map(|(q, s)| {
+                let written = serde_json::to_string(&s.component).unwrap_or_default();
+                format!("{written} {q:?}")
+            })
+            .collect();
+        Ok(Self {
+            learner,
+            strategies,
+        })
+    }
+}
 
 /// A hash of everything that determines one run: Curio's version, the record format, the
-/// learner, the protocol (including the reported window), the strategy, the seed and the
-/// features' content (`digest`, [`Prepared::digest`]).
+/// learner, the protocol (including the reported window), the strategy (number `strategy` of
+/// `built`), the seed and the features' content (`digest`, [`Prepared::digest`]).
 pub(crate) fn fingerprint(
     cfg: &EvalConfig,
+    built: &Built,
     digest: &str,
-    strategy: &Component,
+    strategy: usize,
     seed: u64,
 ) -> String {
     let mut h = Sha256::new();
     h.update(env!("CARGO_PKG_VERSION"));
     h.update(RECORD_VERSION.to_le_bytes());
-    h.update(serde_json::to_string(&cfg.learner).unwrap_or_default());
+    h.update(&built.learner);
     let p = &cfg.protocol;
     h.update(
         serde_json::to_string(&(p.candidates, p.ask, p.increments, p.report_first))
             .unwrap_or_default(),
     );
-    h.update(serde_json::to_string(strategy).unwrap_or_default());
+    h.update(&built.strategies[strategy]);
     h.update(seed.to_le_bytes());
     h.update(digest);
     h.finalize()

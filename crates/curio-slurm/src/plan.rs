@@ -298,7 +298,7 @@ impl Plan {
             let Some(prep) = &cached[&key] else {
                 continue;
             };
-            let status = curio_eval::run_status(&cell.config, prep, &self.cell_dir(c))?;
+            let status = curio_eval::run_status(&cell.config, prep, &self.cell_dir(c), registry)?;
             for (i, r) in self.runs.iter().enumerate() {
                 if r.cell == c && status.contains(&((r.strategy, r.seed), true)) {
                     done[i] = true;

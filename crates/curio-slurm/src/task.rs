@@ -208,7 +208,8 @@ pub fn merge(dir: &Path, registry: &Registry) -> Result<Vec<curio_eval::Results>
             eprintln!("removed {removed} temporary files left by killed tasks");
         }
         let prep = preparer.get(&plan, c, registry)?;
-        let status = curio_eval::run_status(&plan.cells[c].config, prep, &plan.cell_dir(c))?;
+        let status =
+            curio_eval::run_status(&plan.cells[c].config, prep, &plan.cell_dir(c), registry)?;
         for ((strategy, seed), done) in status {
             if done {
                 continue;
