@@ -326,6 +326,27 @@ impl Checked for OracleNovelParams {
     }
 }
 
+/// The strategy under `section.key` sees the candidates without their labels: refuse one that
+/// reads them (a diagnostic), which would fail at its first question.
+fn label_free(
+    section: &Component,
+    key: &str,
+    q: &dyn QueryStrategy,
+) -> Result<(), RegistryError> {
+    if !q.reads_labels() {
+        return Ok(());
+    }
+    Err(RegistryError::Params {
+        role: role::QUERY,
+        kind: section.kind.clone(),
+        message: format!(
+            "{key}: `{}` reads the candidates' true labels, and `{}` shows its {key} none; use a label-free strategy",
+            q.name(),
+            section.kind
+        ),
+    })
+}
+
 impl Registry {
     /// A registry with every component of Curio's own crates.
     pub fn with_builtins() -> Self {
@@ -356,6 +377,8 @@ impl Registry {
             Box::new(|c, reg| {
                 let (inner, rest) = reg.inner_query(c, "inner", "margin")?;
                 let (rank, rest) = reg.optional_inner_query(&rest, "rank")?;
+                label_free(c, "inner", inner.as_ref())?;
+                rank.iter().try_for_each(|r| label_free(c, "rank", r.as_ref()))?;
                 deserialize_params::<NoParams>("query strategy", &rest)?;
                 let gate = curio_query::OracleGate::new(inner);
                 Ok(Box::new(match rank {
@@ -369,6 +392,8 @@ impl Registry {
             Box::new(|c, reg| {
                 let (inner, rest) = reg.inner_query(c, "inner", "margin")?;
                 let (rank, rest) = reg.optional_inner_query(&rest, "rank")?;
+                label_free(c, "inner", inner.as_ref())?;
+                rank.iter().try_for_each(|r| label_free(c, "rank", r.as_ref()))?;
                 let p: curio_novelty::HybridParams = deserialize_params("query strategy", &rest)?;
                 Ok(Box::new(p.build(inner, rank)?) as Box<dyn QueryStrategy>)
             }),
@@ -733,6 +758,25 @@ mod tests {
             name(Component::kind("oracle-gate").with("rank", novel)).unwrap(),
             ("oracle-gate(margin), ranked by novelty".into(), true)
         );
+        for (outer, key) in [
+            ("hybrid", "inner"),
+            ("hybrid", "rank"),
+            ("oracle-gate", "inner"),
+            ("oracle-gate", "rank"),
+        ] {
+            let oracle =
+                toml::Table::from_iter([("kind".to_string(), toml::Value::from("oracle-novel"))]);
+            let e = name(Component::kind(outer).with(key, oracle))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains(outer)
+                    && e.contains(&format!("{key}:"))
+                    && e.contains("oracle-novel")
+                    && e.contains("labels"),
+                "{e}"
+            );
+        }
         let bad = toml::Table::from_iter([("kind".to_string(), toml::Value::from("curiosty"))]);
         let e = name(Component::kind("hybrid").with("rank", bad))
             .unwrap_err()
