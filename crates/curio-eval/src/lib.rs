@@ -195,14 +195,11 @@ fn plan_jobs(
     cfg: &EvalConfig,
     prep: &Prepared,
     runs_dir: &Path,
-    registry: &Registry,
-) -> Result<Vec<Job>, EvalError> {
+    built: &resume::Built,
+) -> Vec<Job> {
     let digest = prep.digest();
     let digest = &digest;
-    let built = resume::Built::of(cfg, registry)?;
-    let built = &built;
-    Ok(cfg
-        .strategies
+    cfg.strategies
         .iter()
         .enumerate()
         .flat_map(|(s, sc)| {
@@ -220,7 +217,7 @@ fn plan_jobs(
                 }
             })
         })
-        .collect())
+        .collect()
 }
 
 /// A run, as (strategy index, seed), and whether it is finished.
@@ -236,7 +233,8 @@ pub fn run_status(
 ) -> Result<Vec<RunStatus>, EvalError> {
     let mut cfg = cfg.clone();
     calibrate(&mut cfg, prep)?;
-    Ok(plan_jobs(&cfg, prep, &out.join("runs"), registry)?
+    let built = resume::Built::of(&cfg, registry, &cfg.build_strategies(registry)?)?;
+    Ok(plan_jobs(&cfg, prep, &out.join("runs"), &built)
         .into_iter()
         .map(|j| ((j.strategy, j.seed), j.done.is_some()))
         .collect())
@@ -279,12 +277,17 @@ pub fn evaluate_selected(
     let runs_dir = out.join("runs");
     let built = cfg.build_strategies(registry)?;
     let baseline = cfg.baseline_of(&built)?;
+    let jobs = plan_jobs(
+        &cfg,
+        prep,
+        &runs_dir,
+        &resume::Built::of(&cfg, registry, &built)?,
+    );
     let strategies: Vec<(String, Box<dyn QueryStrategy>, &StrategyConfig)> = built
         .into_iter()
         .zip(&cfg.strategies)
         .map(|(q, s)| (s.display(), q, s))
         .collect();
-    let jobs = plan_jobs(&cfg, prep, &runs_dir, registry)?;
     let jobs: Vec<Job> = match select {
         Select::All => jobs,
         Select::Only(which) => jobs

@@ -3,6 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
+use curio_core::QueryStrategy;
 use curio_registry::Registry;
 use sha2::{Digest, Sha256};
 
@@ -24,9 +25,14 @@ pub(crate) struct Built {
 }
 
 impl Built {
-    /// Build `cfg`'s components through `registry` (errors name the section, as
-    /// [`EvalConfig::check_learner`] and [`EvalConfig::build_strategies`] do).
-    pub(crate) fn of(cfg: &EvalConfig, registry: &Registry) -> Result<Self, EvalError> {
+    /// `cfg`'s learner components built through `registry` (errors name `[learner]`, as
+    /// [`EvalConfig::check_learner`] does), and its `strategies` as
+    /// [`EvalConfig::build_strategies`] built them.
+    pub(crate) fn of(
+        cfg: &EvalConfig,
+        registry: &Registry,
+        strategies: &[Box<dyn QueryStrategy>],
+    ) -> Result<Self, EvalError> {
         let l = &cfg.learner;
         let built = (|| -> Result<String, curio_registry::RegistryError> {
             Ok(format!(
@@ -38,8 +44,7 @@ impl Built {
         })()
         .map_err(|e| cfg.origin.locate("[learner]", e))?;
         let learner = format!("{} {built}", serde_json::to_string(l).unwrap_or_default());
-        let strategies = cfg
-            .build_strategies(registry)?
+        let strategies = strategies
             .iter()
             .zip(&cfg.strategies)
             .map(|(q, s)| {

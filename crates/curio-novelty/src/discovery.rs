@@ -11,18 +11,30 @@ use crate::Answer;
 /// learned (the instances that left clusters tagged with their increment) and `N1` classes were
 /// answered exactly once. 1 before any answer; it falls as every class gets a second answer.
 pub fn missing_mass(memory: &ClusterMemory, before: u64) -> f64 {
+    mass(&answer_times(memory), before)
+}
+
+/// Each class's answers: the distinct increments of its tagged clusters, sorted.
+fn answer_times(memory: &ClusterMemory) -> Vec<Vec<u64>> {
+    memory
+        .classes
+        .iter()
+        .map(|class| {
+            let mut times: Vec<u64> = class.clusters.iter().filter_map(|c| c.origin).collect();
+            times.sort_unstable();
+            times.dedup();
+            times
+        })
+        .collect()
+}
+
+/// [`missing_mass`] from [`answer_times`].
+fn mass(times: &[Vec<u64>], before: u64) -> f64 {
     let (mut n, mut once) = (0usize, 0usize);
-    for class in &memory.classes {
-        let mut times: Vec<u64> = class
-            .clusters
-            .iter()
-            .filter_map(|c| c.origin)
-            .filter(|&t| t < before)
-            .collect();
-        times.sort_unstable();
-        times.dedup();
-        n += times.len();
-        once += usize::from(times.len() == 1);
+    for t in times {
+        let k = t.partition_point(|&x| x < before);
+        n += k;
+        once += usize::from(k == 1);
     }
     (once as f64 + 1.0) / (n as f64 + 1.0)
 }
@@ -32,11 +44,12 @@ pub fn missing_mass(memory: &ClusterMemory, before: u64) -> f64 {
 /// `m` the [`missing_mass`] now and before the answer's increment. The past answers were drawn
 /// when new classes were likelier than now; the weights ask what they would cost at today's odds.
 pub fn discovery_weights(memory: &ClusterMemory, answers: &[Answer]) -> Vec<f64> {
-    let now = missing_mass(memory, u64::MAX);
+    let times = answer_times(memory);
+    let now = mass(&times, u64::MAX);
     answers
         .iter()
         .map(|a| {
-            let then = missing_mass(memory, a.increment);
+            let then = mass(&times, a.increment);
             match a.new {
                 true => now / then,
                 false if then < 1.0 => (1.0 - now) / (1.0 - then),

@@ -431,11 +431,14 @@ impl QueryStrategy for Hybrid {
         let threshold = self.gate.threshold(&refs).map(|t| match self.gate.learn {
             true => {
                 let answers = self.answers(learner.memory(), model.params());
-                let weights = match self.gate.discovery_prior {
-                    true => crate::discovery_weights(learner.memory(), &answers),
-                    false => vec![1.0; answers.len()],
-                };
-                t * learned_threshold_weighted(1.0, &answers, &weights, self.gate.miss_cost)
+                let cost = self.gate.miss_cost;
+                t * match self.gate.discovery_prior {
+                    true => {
+                        let w = crate::discovery_weights(learner.memory(), &answers);
+                        learned_threshold_weighted(1.0, &answers, &w, cost)
+                    }
+                    false => learned_threshold(1.0, &answers, cost),
+                }
             }
             false => t,
         });

@@ -326,25 +326,34 @@ impl Checked for OracleNovelParams {
     }
 }
 
-/// The strategy under `section.key` sees the candidates without their labels: refuse one that
-/// reads them (a diagnostic), which would fail at its first question.
-fn label_free(
-    section: &Component,
-    key: &str,
-    q: &dyn QueryStrategy,
-) -> Result<(), RegistryError> {
-    if !q.reads_labels() {
-        return Ok(());
+/// `inner`, `rank` and the rest of a gated composite's section.
+type GatedParts = (
+    Box<dyn QueryStrategy>,
+    Option<Box<dyn QueryStrategy>>,
+    Component,
+);
+
+/// The label-free strategies a gated composite (`hybrid`, `oracle-gate`) shows the candidates
+/// to without their labels: `inner` (margin when absent) and the optional `rank`, and the
+/// section less both. A strategy that reads labels (a diagnostic) is refused there, since it
+/// would fail at its first question.
+fn gated_parts(section: &Component, reg: &Registry) -> Result<GatedParts, RegistryError> {
+    let (inner, rest) = reg.inner_query(section, "inner", "margin")?;
+    let (rank, rest) = reg.optional_inner_query(&rest, "rank")?;
+    for (key, q) in std::iter::once(("inner", &inner)).chain(rank.iter().map(|r| ("rank", r))) {
+        if q.reads_labels() {
+            return Err(RegistryError::Params {
+                role: role::QUERY,
+                kind: section.kind.clone(),
+                message: format!(
+                    "{key}: `{}` reads the candidates' true labels, and `{}` shows its {key} none; use a label-free strategy",
+                    q.name(),
+                    section.kind
+                ),
+            });
+        }
     }
-    Err(RegistryError::Params {
-        role: role::QUERY,
-        kind: section.kind.clone(),
-        message: format!(
-            "{key}: `{}` reads the candidates' true labels, and `{}` shows its {key} none; use a label-free strategy",
-            q.name(),
-            section.kind
-        ),
-    })
+    Ok((inner, rank, rest))
 }
 
 impl Registry {
@@ -375,10 +384,7 @@ impl Registry {
         r.register_composite_query(
             "oracle-gate",
             Box::new(|c, reg| {
-                let (inner, rest) = reg.inner_query(c, "inner", "margin")?;
-                let (rank, rest) = reg.optional_inner_query(&rest, "rank")?;
-                label_free(c, "inner", inner.as_ref())?;
-                rank.iter().try_for_each(|r| label_free(c, "rank", r.as_ref()))?;
+                let (inner, rank, rest) = gated_parts(c, reg)?;
                 deserialize_params::<NoParams>("query strategy", &rest)?;
                 let gate = curio_query::OracleGate::new(inner);
                 Ok(Box::new(match rank {
@@ -390,10 +396,7 @@ impl Registry {
         r.register_composite_query(
             "hybrid",
             Box::new(|c, reg| {
-                let (inner, rest) = reg.inner_query(c, "inner", "margin")?;
-                let (rank, rest) = reg.optional_inner_query(&rest, "rank")?;
-                label_free(c, "inner", inner.as_ref())?;
-                rank.iter().try_for_each(|r| label_free(c, "rank", r.as_ref()))?;
+                let (inner, rank, rest) = gated_parts(c, reg)?;
                 let p: curio_novelty::HybridParams = deserialize_params("query strategy", &rest)?;
                 Ok(Box::new(p.build(inner, rank)?) as Box<dyn QueryStrategy>)
             }),
