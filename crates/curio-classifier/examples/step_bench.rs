@@ -1,6 +1,7 @@
-//! Times one fused head step against the number of rows it samples from (developer aid):
-//! `cargo run --release -p curio-classifier --example step_bench`.
-use curio_classifier::fused::{stride, Aligned, Batch, SoftmaxSgd};
+//! Times the fused head step against the number of rows it samples from, on one thread and on
+//! two (developer aid): `cargo run --release -p curio-classifier --example step_bench [rows]`.
+//! Both runs see the same batches, so their weights' bits must agree.
+use curio_classifier::fused::{stride, Aligned, SoftmaxSgd};
 use curio_classifier::SgdMomentumConfig;
 use rand::{seq::SliceRandom, Rng, SeedableRng};
 
@@ -10,7 +11,7 @@ fn main() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let sizes: Vec<usize> = match std::env::args().nth(1) {
         Some(a) => vec![a.parse().unwrap()],
-        None => vec![128, 1_000, 4_000, 20_000, 120_000],
+        None => vec![1_000, 4_000, 20_000, 120_000],
     };
     for n in sizes {
         let mut x = Aligned::zeros(n * s);
@@ -29,29 +30,32 @@ fn main() {
             momentum: 0.9,
             weight_decay: 5e-4,
         };
-        let mut m = SoftmaxSgd::new(vec![0.0; c * s], c, s, b, cfg);
-        let mut order: Vec<u32> = (0..n as u32).collect();
-        let steps = 10_000;
-        let mut best = f64::MAX;
-        for _ in 0..5 {
-            let mut done = 0;
-            let t = std::time::Instant::now();
-            while done < steps {
-                order.shuffle(&mut rng);
-                for rows in order.chunks_exact(b) {
-                    m.step(Batch {
-                        x: &x,
-                        rows,
-                        labels: &labels,
-                    });
-                    done += 1;
-                    if done == steps {
-                        break;
-                    }
+        // Five passes' orders, the same for both thread counts.
+        let orders: Vec<Vec<u32>> = (0..5)
+            .map(|_| {
+                let mut o: Vec<u32> = (0..n as u32).collect();
+                o.shuffle(&mut rng);
+                o
+            })
+            .collect();
+        let steps = orders.len() * n.div_ceil(b);
+        for threads in [1, 2] {
+            let mut m = SoftmaxSgd::new(vec![0.0; c * s], c, s, b, cfg).with_threads(threads);
+            let mut best = f64::MAX;
+            for _ in 0..3 {
+                let t = std::time::Instant::now();
+                for order in &orders {
+                    m.pass(&x, order, b, &labels);
                 }
+                best = best.min(t.elapsed().as_secs_f64() * 1e6 / steps as f64);
             }
-            best = best.min(t.elapsed().as_secs_f64() * 1e6 / steps as f64);
+            let bits = m
+                .weights()
+                .iter()
+                .fold(0u64, |h, v| h.rotate_left(5) ^ v.to_bits() as u64);
+            println!(
+                "{n} rows, {threads} thread(s): {best:.1} us/step (best of 3), weights' bits {bits:016x}"
+            );
         }
-        println!("{n} rows: {best:.1} us/step (best of 5)");
     }
 }

@@ -7,8 +7,14 @@
 //! order, compiled three times ([`Simd`]): 16 lanes of AVX-512, 8 of AVX2 with FMA, 8 portable
 //! ones; the widest the CPU has is chosen once per process. So one machine always gives the same
 //! bits; the kernels differ from each other, and from a plain serial sum, only by rounding.
+//!
+//! [`SoftmaxSgd::pass`] can share each step between two threads, each owning half of the
+//! classes (their logits, gradient and weights). Every value is still summed in the order one
+//! thread sums it, so the bits are those of one thread; [`threads_for`] says when it pays.
 
 use crate::SgdMomentumConfig;
+
+mod pair;
 
 /// A row's stride is a multiple of this: the widest block the kernels work on.
 pub const LANES: usize = 16;
@@ -100,6 +106,24 @@ pub fn stride(dim: usize) -> usize {
     (dim + 1).div_ceil(LANES) * LANES
 }
 
+/// Training sets of at least this many rows are trained on two threads where
+/// [`threads_for`] allows: below it two threads were not reliably faster, and at times much
+/// slower (docs/performance.md).
+pub const TWO_THREADS_FROM: usize = 16_384;
+
+/// The threads for passes over `rows` training rows: two when there are at least
+/// [`TWO_THREADS_FROM`], the machine has a second core and the caller is not one of rayon's
+/// workers (a parallel evaluation already keeps every core busy with its runs); else one. The
+/// bits are the same either way ([`SoftmaxSgd::with_threads`]).
+pub fn threads_for(rows: usize) -> usize {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if rows >= TWO_THREADS_FROM && cores >= 2 && rayon::current_thread_index().is_none() {
+        2
+    } else {
+        1
+    }
+}
+
 /// Softmax regression under mini-batch SGD, holding the weights, the momentum buffer and the
 /// per-step scratch (nothing is allocated by [`SoftmaxSgd::step`]).
 #[derive(Debug, Clone)]
@@ -116,6 +140,7 @@ pub struct SoftmaxSgd {
     dw: Aligned,
     offsets: Vec<usize>,
     simd: Simd,
+    threads: usize,
 }
 
 /// One step's input: `x` holds rows of `stride` values; `rows` picks the batch, `labels` is
@@ -159,6 +184,7 @@ impl SoftmaxSgd {
             g: vec![0.0; max_batch * classes],
             offsets: Vec::with_capacity(max_batch),
             simd: Simd::best(),
+            threads: 1,
         }
     }
 
@@ -171,6 +197,14 @@ impl SoftmaxSgd {
     /// The kernels it runs.
     pub fn simd(&self) -> Simd {
         self.simd
+    }
+
+    /// Run each [`SoftmaxSgd::pass`] on `threads` threads (1 or 2; more count as 2). The bits
+    /// are the same either way: each thread computes the logits, gradient and update of half
+    /// of the classes, and every value is summed in the order one thread sums it.
+    pub fn with_threads(mut self, threads: usize) -> Self {
+        self.threads = threads.clamp(1, 2);
+        self
     }
 
     /// The weights, `classes` rows of `stride` values.
@@ -192,6 +226,58 @@ impl SoftmaxSgd {
     /// One SGD step on the batch's mean cross-entropy.
     pub fn step(&mut self, batch: Batch<'_>) {
         self.run(batch, true);
+        self.started = true;
+    }
+
+    /// One pass over `order`: a step on each `batch_size` rows of it in turn (the last batch
+    /// may be shorter), on the threads [`SoftmaxSgd::with_threads`] set.
+    pub fn pass(&mut self, x: &[f32], order: &[u32], batch_size: usize, labels: &[u32]) {
+        assert!(batch_size > 0, "batches of 0 rows");
+        let s = self.stride;
+        // One class, or batches of one row, leave nothing to share.
+        if self.threads == 1 || self.classes < 2 || batch_size < 2 {
+            for rows in order.chunks(batch_size) {
+                self.step(Batch { x, rows, labels });
+            }
+            return;
+        }
+        assert!(
+            batch_size.min(order.len()) * self.classes <= self.g.len(),
+            "batches of {batch_size} rows"
+        );
+        for &r in order {
+            let r = r as usize;
+            assert!((r + 1) * s <= x.len() && r < labels.len());
+            assert!((labels[r] as usize) < self.classes);
+        }
+        if order.is_empty() {
+            return;
+        }
+        let b = batch_size.min(order.len());
+        let half = self.classes / 2;
+        let mut logits = [vec![0f32; b * half], vec![0f32; b * (self.classes - half)]];
+        let shared = Shared {
+            w: self.w.as_mut_ptr(),
+            buf: self.buf.as_mut_ptr(),
+            g: self.g.as_mut_ptr(),
+            logits: logits.each_mut().map(|l| l.as_mut_ptr()),
+            classes: self.classes,
+            stride: s,
+            lr: self.lr,
+            momentum: self.momentum,
+            weight_decay: self.weight_decay,
+            started: self.started,
+            x,
+            order,
+            batch_size,
+            labels,
+            barrier: pair::Barrier::default(),
+        };
+        let simd = self.simd;
+        std::thread::scope(|scope| {
+            scope.spawn(|| pass_on(simd, &shared, 1));
+            pass_on(simd, &shared, 0);
+        });
         self.started = true;
     }
 
@@ -312,76 +398,106 @@ fn dot_tile<V: Lanes, const R: usize, const K: usize>(
     out
 }
 
+/// Logits of `R` rows (offsets `xs` into `x`) for the classes `classes`, into `g` (`R` rows of
+/// `c`, the first for `classes.start`).
 #[inline(always)]
 fn logits_rows<V: Lanes, const R: usize>(
-    m: &SoftmaxSgd,
+    (w, s): (&[f32], usize),
     x: &[f32],
-    offsets: &[usize],
-    i0: usize,
-    g: &mut [f32],
+    xs: [usize; R],
+    classes: std::ops::Range<usize>,
+    (g, c): (&mut [f32], usize),
 ) {
-    let (s, c) = (m.stride, m.classes);
-    let xs: [usize; R] = std::array::from_fn(|r| offsets[i0 + r]);
-    let mut k0 = 0;
-    while k0 + CLASS_TILE <= c {
-        let ws = std::array::from_fn(|k| (k0 + k) * s);
-        let t = dot_tile::<V, R, CLASS_TILE>(x, xs, &m.w, ws, s);
-        for r in 0..R {
-            g[(i0 + r) * c + k0..][..CLASS_TILE].copy_from_slice(&t[r]);
-        }
+    let mut k0 = classes.start;
+    while k0 + CLASS_TILE <= classes.end {
+        logits_tile::<V, R, CLASS_TILE>(w, s, c, x, xs, k0, classes.start, g);
         k0 += CLASS_TILE;
     }
-    match c - k0 {
+    let k = classes.start;
+    match classes.end - k0 {
         0 => {}
-        1 => logits_tail::<V, R, 1>(m, x, xs, k0, i0, g),
-        2 => logits_tail::<V, R, 2>(m, x, xs, k0, i0, g),
-        _ => logits_tail::<V, R, 3>(m, x, xs, k0, i0, g),
+        1 => logits_tile::<V, R, 1>(w, s, c, x, xs, k0, k, g),
+        2 => logits_tile::<V, R, 2>(w, s, c, x, xs, k0, k, g),
+        _ => logits_tile::<V, R, 3>(w, s, c, x, xs, k0, k, g),
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn logits_tail<V: Lanes, const R: usize, const K: usize>(
-    m: &SoftmaxSgd,
+fn logits_tile<V: Lanes, const R: usize, const K: usize>(
+    w: &[f32],
+    s: usize,
+    c: usize,
     x: &[f32],
     xs: [usize; R],
     k0: usize,
-    i0: usize,
+    first: usize,
     g: &mut [f32],
 ) {
-    let (s, c) = (m.stride, m.classes);
     let ws = std::array::from_fn(|k| (k0 + k) * s);
-    let t = dot_tile::<V, R, K>(x, xs, &m.w, ws, s);
+    let t = dot_tile::<V, R, K>(x, xs, w, ws, s);
     for r in 0..R {
-        g[(i0 + r) * c + k0..][..K].copy_from_slice(&t[r]);
+        g[r * c + k0 - first..][..K].copy_from_slice(&t[r]);
     }
 }
 
-/// `dw[k] += Σ_r g[i0 + r][k] x_{i0 + r}` for `K` classes from `k0`: the rows are still in
-/// L1 from their logits, and `dw` (classes x stride) stays there too.
+/// `dw[k] += Σ_r g[r][k0 + k] x_r` for the `K` class rows in `dw`, over `R` rows at offsets
+/// `xs` into `x`; `g` holds the rows' gradients, `c` a row. Each value sums its rows in their
+/// order, whatever the tile.
 #[inline(always)]
 fn accumulate<V: Lanes, const R: usize, const K: usize>(
-    m: &mut SoftmaxSgd,
+    dw: [&mut [f32]; K],
     x: &[f32],
     xs: [usize; R],
-    i0: usize,
+    g: &[f32],
+    c: usize,
     k0: usize,
 ) {
-    let (s, c) = (m.stride, m.classes);
     let gk: [[V; K]; R] =
-        std::array::from_fn(|r| std::array::from_fn(|k| V::splat(m.g[(i0 + r) * c + k0 + k])));
-    let dw = &mut m.dw[k0 * s..(k0 + K) * s];
+        std::array::from_fn(|r| std::array::from_fn(|k| V::splat(g[r * c + k0 + k])));
+    let width = dw[0].len();
     let mut o = 0;
-    while o < s {
+    while o < width {
         let xv: [V; R] = std::array::from_fn(|r| V::load(x, xs[r] + o));
         for k in 0..K {
-            let at = k * s + o;
-            let mut d = V::load(dw, at);
+            let mut d = V::load(dw[k], o);
             for (g, xr) in gk.iter().zip(&xv) {
                 d = V::madd(g[k], *xr, d);
             }
-            d.store(dw, at);
+            d.store(dw[k], o);
         }
         o += V::N;
+    }
+}
+
+/// The `K` rows of `dw` (rows of `s` values) from row `k0`.
+#[inline(always)]
+fn class_rows<const K: usize>(dw: &mut [f32], k0: usize, s: usize) -> [&mut [f32]; K] {
+    let mut it = dw[k0 * s..(k0 + K) * s].chunks_exact_mut(s);
+    std::array::from_fn(|_| it.next().expect("K class rows"))
+}
+
+/// The gradient's accumulation for `R` rows (offsets `xs` into `x`) and the classes
+/// `classes`: `g` holds the rows' gradients, `c` a row; `dw` one row of `s` values per class
+/// from `classes.start`.
+#[inline(always)]
+fn accumulate_rows<V: Lanes, const R: usize>(
+    x: &[f32],
+    xs: [usize; R],
+    (g, c): (&[f32], usize),
+    classes: std::ops::Range<usize>,
+    dw: &mut [f32],
+    s: usize,
+) {
+    let mut k0 = classes.start;
+    while k0 + ACC_CLASSES <= classes.end {
+        let rows = class_rows::<ACC_CLASSES>(dw, k0 - classes.start, s);
+        accumulate::<V, R, ACC_CLASSES>(rows, x, xs, g, c, k0);
+        k0 += ACC_CLASSES;
+    }
+    if k0 < classes.end {
+        let rows = class_rows::<1>(dw, k0 - classes.start, s);
+        accumulate::<V, R, 1>(rows, x, xs, g, c, k0);
     }
 }
 
@@ -409,6 +525,26 @@ fn exp(x: f32) -> f32 {
     e * f32::from_bits(((n as i32 + 127) as u32) << 23)
 }
 
+/// `(softmax(z) - onehot(y)) / b` in place for the logits `g` of `rows` (of a batch of `b`):
+/// each row less its largest logit, then one `exp` pass over all of them (which the compiler
+/// vectorises), then the rows' sums. Every value is computed alone, so any split of a batch's
+/// rows gives the same bits.
+#[inline(always)]
+fn softmax_gradient(g: &mut [f32], c: usize, rows: &[u32], labels: &[u32], b: usize) {
+    for z in g.chunks_exact_mut(c) {
+        let top = z.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+        z.iter_mut().for_each(|v| *v -= top);
+    }
+    g.iter_mut().for_each(|v| *v = exp(*v));
+    for (z, &r) in g.chunks_exact_mut(c).zip(rows) {
+        let sum: f32 = z.iter().sum();
+        let y = labels[r as usize] as usize;
+        for (k, v) in z.iter_mut().enumerate() {
+            *v = (*v / sum - if k == y { 1.0 } else { 0.0 }) / b as f32;
+        }
+    }
+}
+
 /// Logits, softmax gradient and the gradient's accumulation for rows `i0..i0 + R`.
 #[inline(always)]
 fn rows<V: Lanes, const R: usize>(
@@ -417,45 +553,22 @@ fn rows<V: Lanes, const R: usize>(
     offsets: &[usize],
     i0: usize,
 ) {
-    let (c, b) = (m.classes, offsets.len());
-    let mut g = std::mem::take(&mut m.g);
+    let (c, s, b) = (m.classes, m.stride, offsets.len());
+    let g = &mut m.g[i0 * c..(i0 + R) * c];
     if R.is_multiple_of(ROW_TILE) {
         for p in (0..R).step_by(ROW_TILE) {
-            logits_rows::<V, ROW_TILE>(m, batch.x, offsets, i0 + p, &mut g);
+            let xs = std::array::from_fn(|r| offsets[i0 + p + r]);
+            logits_rows::<V, ROW_TILE>((&m.w, s), batch.x, xs, 0..c, (&mut g[p * c..], c));
         }
     } else {
         for p in 0..R {
-            logits_rows::<V, 1>(m, batch.x, offsets, i0 + p, &mut g);
+            let xs = [offsets[i0 + p]];
+            logits_rows::<V, 1>((&m.w, s), batch.x, xs, 0..c, (&mut g[p * c..], c));
         }
     }
-    // (softmax(z) - onehot(y)) / b: each row less its largest logit, then one `exp` pass over
-    // the R rows (which the compiler vectorises), then the rows' sums.
-    for i in i0..i0 + R {
-        let z = &mut g[i * c..(i + 1) * c];
-        let top = z.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
-        z.iter_mut().for_each(|v| *v -= top);
-    }
-    g[i0 * c..(i0 + R) * c]
-        .iter_mut()
-        .for_each(|v| *v = exp(*v));
-    for i in i0..i0 + R {
-        let z = &mut g[i * c..(i + 1) * c];
-        let sum: f32 = z.iter().sum();
-        let y = batch.labels[batch.rows[i] as usize] as usize;
-        for (k, v) in z.iter_mut().enumerate() {
-            *v = (*v / sum - if k == y { 1.0 } else { 0.0 }) / b as f32;
-        }
-    }
-    m.g = g;
+    softmax_gradient(g, c, &batch.rows[i0..i0 + R], batch.labels, b);
     let xs: [usize; R] = std::array::from_fn(|r| offsets[i0 + r]);
-    let mut k0 = 0;
-    while k0 + ACC_CLASSES <= c {
-        accumulate::<V, R, ACC_CLASSES>(m, batch.x, xs, i0, k0);
-        k0 += ACC_CLASSES;
-    }
-    if k0 < c {
-        accumulate::<V, R, 1>(m, batch.x, xs, i0, k0);
-    }
+    accumulate_rows::<V, R>(batch.x, xs, (g, c), 0..c, &mut m.dw, s);
 }
 
 /// Cache lines of each of the next group's rows prefetched (8 measured best: 16 and the whole row
@@ -501,32 +614,182 @@ fn body<V: Lanes>(m: &mut SoftmaxSgd, batch: Batch<'_>, update: bool) {
     if !update {
         return;
     }
-    // d = dw + wd w; buf = d at the first step, else mu buf + d; w -= lr buf (buf = d when mu
-    // is 0), block by block.
-    let (lr, mu, wd, first) = (m.lr, m.momentum, m.weight_decay, !m.started);
+    apply_update::<V>(
+        &mut m.w,
+        &m.dw,
+        &mut m.buf,
+        (m.lr, m.momentum, m.weight_decay),
+        !m.started,
+    );
+}
+
+/// `d = dw + wd w`; `buf = d` at the first step, else `mu buf + d`; `w -= lr buf` (`buf = d`
+/// when `mu` is 0), block by block: each value alone, so any split of the columns gives the
+/// same bits.
+#[inline(always)]
+fn apply_update<V: Lanes>(
+    w: &mut [f32],
+    dw: &[f32],
+    buf: &mut [f32],
+    (lr, mu, wd): (f32, f32, f32),
+    first: bool,
+) {
     let (vlr, vmu, vwd) = (V::splat(-lr), V::splat(mu), V::splat(wd));
     let mut o = 0;
-    while o < m.w.len() {
-        let w = V::load(&m.w, o);
-        let d = V::madd(w, vwd, V::load(&m.dw, o));
+    while o < w.len() {
+        let wv = V::load(w, o);
+        let d = V::madd(wv, vwd, V::load(dw, o));
         let dir = if mu == 0.0 {
             d
         } else if first {
-            d.store(&mut m.buf, o);
+            d.store(buf, o);
             d
         } else {
-            let b = V::madd(V::load(&m.buf, o), vmu, d);
-            b.store(&mut m.buf, o);
+            let b = V::madd(V::load(buf, o), vmu, d);
+            b.store(buf, o);
             b
         };
-        V::madd(dir, vlr, w).store(&mut m.w, o);
+        V::madd(dir, vlr, wv).store(w, o);
         o += V::N;
+    }
+}
+
+/// What the two threads of a [`SoftmaxSgd::pass`] share: the model's buffers and each
+/// thread's logits as pointers (each thread makes slices only of what it may touch in the phase
+/// it is in), and the pass.
+struct Shared<'a> {
+    w: *mut f32,
+    buf: *mut f32,
+    g: *mut f32,
+    logits: [*mut f32; 2],
+    classes: usize,
+    stride: usize,
+    lr: f32,
+    momentum: f32,
+    weight_decay: f32,
+    started: bool,
+    x: &'a [f32],
+    order: &'a [u32],
+    batch_size: usize,
+    labels: &'a [u32],
+    barrier: pair::Barrier,
+}
+
+// SAFETY: the threads touch the buffers behind the pointers as `two_threads` describes: in
+// each phase every value is written by one thread at most, and read by none other.
+unsafe impl Sync for Shared<'_> {}
+
+fn pass_on(simd: Simd, shared: &Shared<'_>, t: usize) {
+    #[cfg(target_arch = "x86_64")]
+    match simd {
+        // SAFETY: `simd` is never wider than the CPU has; `pass` checked every row index.
+        Simd::Avx512 => return unsafe { simd::pass_avx512(shared, t) },
+        Simd::Avx2 => return unsafe { simd::pass_avx2(shared, t) },
+        Simd::Portable => {}
+    }
+    let _ = simd;
+    two_threads::<Portable>(shared, t);
+}
+
+/// The classes of thread `t` of a two-thread pass: thread 0 the first half.
+fn classes_of(t: usize, c: usize) -> std::ops::Range<usize> {
+    if t == 0 {
+        0..c / 2
+    } else {
+        c / 2..c
+    }
+}
+
+/// Thread `t` (0 or 1) of a two-thread pass. Each thread owns half of the classes: their rows
+/// of `w` and `buf`, which no other thread reads. For each batch, three phases:
+/// 1. the logits of its classes for all the batch's rows, into its own buffer (thread 1 starts
+///    halfway through the batch, so the two first read different rows);
+/// 2. after a barrier, the softmax gradients of half of the rows (thread 0 the first half),
+///    from both threads' logits, into the shared `g`;
+/// 3. after a barrier, the gradient of its classes over all the rows in their order, then the
+///    update of its classes' weights.
+///
+/// No barrier follows phase 3: the other thread writes `g` again only after the next phase 1's
+/// barrier, which this thread reaches after it has finished with `g`.
+#[inline(always)]
+fn two_threads<V: Lanes>(sh: &Shared<'_>, t: usize) {
+    let (c, s) = (sh.classes, sh.stride);
+    let mine = classes_of(t, c);
+    let own = mine.len();
+    debug_assert!(own > 0, "`pass` shares only two classes or more");
+    let mut dw = vec![0f32; own * s];
+    let mut first = !sh.started;
+    for rows in sh.order.chunks(sh.batch_size) {
+        let b = rows.len();
+        {
+            // SAFETY: only this thread touches its classes' rows of `w`, and writes its logits
+            // buffer, which the other thread reads only in phase 2.
+            let w = unsafe { std::slice::from_raw_parts(sh.w.add(mine.start * s), own * s) };
+            let logits = unsafe { std::slice::from_raw_parts_mut(sh.logits[t], b * own) };
+            let start = if t == 0 { 0 } else { b / 2 };
+            let mut done = 0;
+            while done < b {
+                let i = (start + done) % b;
+                if done + ROW_TILE <= b && i + ROW_TILE <= b {
+                    let xs = std::array::from_fn(|r| rows[i + r] as usize * s);
+                    let g = (&mut logits[i * own..], own);
+                    logits_rows::<V, ROW_TILE>((w, s), sh.x, xs, 0..own, g);
+                    done += ROW_TILE;
+                } else {
+                    let xs = [rows[i] as usize * s];
+                    let g = (&mut logits[i * own..], own);
+                    logits_rows::<V, 1>((w, s), sh.x, xs, 0..own, g);
+                    done += 1;
+                }
+            }
+        }
+        sh.barrier.wait();
+        {
+            let (r0, r1) = if t == 0 { (0, b / 2) } else { (b / 2, b) };
+            // SAFETY: rows r0..r1 of `g` are this thread's in this phase; both logits buffers
+            // are written only in phase 1.
+            let g = unsafe { std::slice::from_raw_parts_mut(sh.g.add(r0 * c), (r1 - r0) * c) };
+            let (h, rest) = (c / 2, c - c / 2);
+            let l0 = unsafe { std::slice::from_raw_parts(sh.logits[0], b * h) };
+            let l1 = unsafe { std::slice::from_raw_parts(sh.logits[1], b * rest) };
+            for (i, z) in (r0..r1).zip(g.chunks_exact_mut(c)) {
+                z[..h].copy_from_slice(&l0[i * h..(i + 1) * h]);
+                z[h..].copy_from_slice(&l1[i * rest..(i + 1) * rest]);
+            }
+            softmax_gradient(g, c, &rows[r0..r1], sh.labels, b);
+        }
+        sh.barrier.wait();
+        {
+            // SAFETY: nobody writes `g` in this phase; only this thread touches its classes'
+            // rows of `w` and `buf`.
+            let g = unsafe { std::slice::from_raw_parts(sh.g, b * c) };
+            dw.fill(0.0);
+            let mut i = 0;
+            while i + ACC_ROWS <= b {
+                let xs = std::array::from_fn(|r| rows[i + r] as usize * s);
+                let g = (&g[i * c..], c);
+                accumulate_rows::<V, ACC_ROWS>(sh.x, xs, g, mine.clone(), &mut dw, s);
+                i += ACC_ROWS;
+            }
+            while i < b {
+                let xs = [rows[i] as usize * s];
+                let g = (&g[i * c..], c);
+                accumulate_rows::<V, 1>(sh.x, xs, g, mine.clone(), &mut dw, s);
+                i += 1;
+            }
+            let at = mine.start * s;
+            let w = unsafe { std::slice::from_raw_parts_mut(sh.w.add(at), own * s) };
+            let buf = unsafe { std::slice::from_raw_parts_mut(sh.buf.add(at), own * s) };
+            let hyper = (sh.lr, sh.momentum, sh.weight_decay);
+            apply_update::<V>(w, &dw, buf, hyper, first);
+        }
+        first = false;
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 mod simd {
-    use super::{body, Batch, Lanes, Simd, SoftmaxSgd};
+    use super::{body, two_threads, Batch, Lanes, Shared, Simd, SoftmaxSgd};
     use std::arch::x86_64::*;
     use std::sync::OnceLock;
 
@@ -637,6 +900,16 @@ mod simd {
     #[target_feature(enable = "avx512f,avx2,fma")]
     pub unsafe fn run_avx512(m: &mut SoftmaxSgd, batch: Batch<'_>, update: bool) {
         body::<Avx512>(m, batch, update)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn pass_avx2(shared: &Shared<'_>, t: usize) {
+        two_threads::<Avx>(shared, t)
+    }
+
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    pub unsafe fn pass_avx512(shared: &Shared<'_>, t: usize) {
+        two_threads::<Avx512>(shared, t)
     }
 }
 

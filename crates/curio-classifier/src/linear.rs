@@ -9,7 +9,7 @@ use rand::seq::SliceRandom;
 use rand::{Rng, RngCore};
 use serde::{Deserialize, Serialize};
 
-use crate::fused::{self, Aligned, Batch, SoftmaxSgd};
+use crate::fused::{self, Aligned, SoftmaxSgd};
 use crate::ops::{gemm_into, matmul_nt, matmul_tn, softmax_grad, SgdStep};
 use crate::{tensor_err, SgdMomentumConfig};
 
@@ -296,17 +296,12 @@ impl LinearHead {
         }
         let labels: Vec<u32> = data.y.iter().map(|&y| y as u32).collect();
         let p = &self.params;
-        let mut model = SoftmaxSgd::new(wb, c, s, p.batch_size.min(n), self.sgd_config());
+        let mut model = SoftmaxSgd::new(wb, c, s, p.batch_size.min(n), self.sgd_config())
+            .with_threads(fused::threads_for(n));
         let mut order: Vec<u32> = (0..n as u32).collect();
         for _ in 0..epochs {
             order.shuffle(rng);
-            for rows in order.chunks(p.batch_size) {
-                model.step(Batch {
-                    x,
-                    rows,
-                    labels: &labels,
-                });
-            }
+            model.pass(x, &order, p.batch_size, &labels);
         }
         let wb = model.weights();
         let w: Vec<f32> = wb

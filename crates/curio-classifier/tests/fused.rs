@@ -193,6 +193,57 @@ fn updates_with_momentum_and_decay_match_the_reference_within_1e5() {
     }
 }
 
+#[test]
+fn a_pass_on_two_threads_gives_the_bits_of_one() {
+    // The shapes above, plus odd class counts on either side of the split and a batch of 2.
+    let shapes =
+        SHAPES
+            .iter()
+            .copied()
+            .chain([(300, 40, 2, 2), (257, 100, 5, 16), (129, 17, 7, 64)]);
+    for (seed, (n, d, c, batch)) in shapes.enumerate() {
+        let p = problem(n, d, c, 30 + seed as u64);
+        for cfg in [
+            SgdMomentumConfig::default(),
+            SgdMomentumConfig {
+                lr: 0.05,
+                momentum: 0.0,
+                weight_decay: 0.01,
+            },
+        ] {
+            for simd in kernels() {
+                let model = |threads| {
+                    SoftmaxSgd::new(pad(&p.w, c, d), c, stride(d), batch, cfg)
+                        .with_simd(simd)
+                        .with_threads(threads)
+                };
+                let (mut one, mut two) = (model(1), model(2));
+                let mut rng = ChaCha8Rng::seed_from_u64(seed as u64);
+                let mut order: Vec<u32> = (0..n as u32).collect();
+                // Three passes: the first step starts the momentum buffer, the rest use it.
+                for _ in 0..3 {
+                    rand::seq::SliceRandom::shuffle(order.as_mut_slice(), &mut rng);
+                    one.pass(&p.padded, &order, batch, &p.labels);
+                    two.pass(&p.padded, &order, batch, &p.labels);
+                    let differ = one
+                        .weights()
+                        .iter()
+                        .zip(two.weights())
+                        .position(|(a, b)| a.to_bits() != b.to_bits());
+                    assert_eq!(
+                        differ, None,
+                        "{simd:?}, shape {n}x{d}x{c}, batch {batch}, {cfg:?}: the first weight that differs"
+                    );
+                }
+                assert!(
+                    c == 1 || max_diff(&unpad(two.weights(), c, d), &p.w) > 1e-3,
+                    "the weights moved"
+                );
+            }
+        }
+    }
+}
+
 fn training_set(seed: u64) -> TrainingSet {
     let p = problem(300, 20, 4, seed);
     let x = Array2::from_shape_fn((p.n, p.d), |(i, j)| {
@@ -240,6 +291,48 @@ fn a_fitted_head_matches_the_reference_training_and_reruns_bit_for_bit() {
         "a rerun gives the same bits"
     );
     assert_ne!(w, fit(2).0, "another seed, other weights");
+}
+
+#[test]
+fn a_large_head_fitted_on_two_threads_has_the_bits_of_one_fitted_inside_rayon() {
+    // Enough rows for two threads outside rayon's workers; inside them, one.
+    let n = curio_classifier::fused::TWO_THREADS_FROM + 1000;
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let data = TrainingSet {
+        x: Array2::from_shape_fn((n, 24), |_| rng.gen_range(-2.0f32..2.0)),
+        y: (0..n).map(|i| i % 5).collect(),
+        n_classes: 5,
+    };
+    let memory = ClusterMemory {
+        dim: 24,
+        classes: Vec::new(),
+    };
+    let params = LinearHeadParams {
+        epochs: 2,
+        ..Default::default()
+    };
+    let fit = || {
+        let mut head = params.check().unwrap();
+        head.fit(&data, &memory, &mut ChaCha8Rng::seed_from_u64(1))
+            .unwrap();
+        let l = head.layer().unwrap();
+        (flat(l.weight()), flat(l.bias().unwrap()))
+    };
+    assert_eq!(curio_classifier::fused::threads_for(n), 2.min(cores()));
+    let here = fit();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    let (threads, inside) = pool.install(|| (curio_classifier::fused::threads_for(n), fit()));
+    assert_eq!(threads, 1);
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&here.0), bits(&inside.0), "weights");
+    assert_eq!(bits(&here.1), bits(&inside.1), "biases");
+}
+
+fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
 /// A head fitted for one epoch on the first rows of `n` random `d`-d rows of `c` classes,

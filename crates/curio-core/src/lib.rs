@@ -14,6 +14,7 @@ pub mod fsio;
 pub mod kernels;
 mod memory;
 mod params;
+pub mod prefault;
 mod rng;
 mod roles;
 pub mod text;

@@ -207,13 +207,15 @@ impl Learner {
             .classifier
             .rows_capacity(caps.iter().sum::<usize>() + new_rows, dim);
         rows.reserve(capacity);
-        for (i, class) in self.memory.classes.iter().enumerate() {
-            let at_most = (caps[i] < represented[i]).then_some(caps[i]);
-            let n = self
-                .rehearsal
-                .generate_into(class, dim, at_most, rng, &mut rows);
-            y.extend(std::iter::repeat_n(i, n));
-        }
+        // A fresh buffer's pages are faulted in on a second thread while the draws fill it.
+        let drawn: usize = caps.iter().sum();
+        curio_core::prefault::filling(&mut rows, drawn * dim, |rows| {
+            for (i, class) in self.memory.classes.iter().enumerate() {
+                let at_most = (caps[i] < represented[i]).then_some(caps[i]);
+                let n = self.rehearsal.generate_into(class, dim, at_most, rng, rows);
+                y.extend(std::iter::repeat_n(i, n));
+            }
+        });
         let drawn = std::time::Instant::now();
         // 2. Cluster the new features; 4. they are trained on as they are.
         let increment = self.increments as u64 + 1;
