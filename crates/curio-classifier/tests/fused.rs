@@ -148,18 +148,23 @@ fn gradients_match_the_reference_within_1e5() {
     }
 }
 
+/// The default (momentum 0.9), and plain SGD with a larger weight decay.
+fn configs() -> [SgdMomentumConfig; 2] {
+    [
+        SgdMomentumConfig::default(),
+        SgdMomentumConfig {
+            lr: 0.05,
+            momentum: 0.0,
+            weight_decay: 0.01,
+        },
+    ]
+}
+
 #[test]
 fn updates_with_momentum_and_decay_match_the_reference_within_1e5() {
     let dev = Device::Cpu;
     for (seed, &(n, d, c, batch)) in SHAPES.iter().enumerate() {
-        for cfg in [
-            SgdMomentumConfig::default(),
-            SgdMomentumConfig {
-                lr: 0.05,
-                momentum: 0.0,
-                weight_decay: 0.01,
-            },
-        ] {
+        for cfg in configs() {
             for simd in kernels() {
                 let p = problem(n, d, c, 10 + seed as u64);
                 let mut w = Tensor::from_slice(&p.w, (c, d + 1), &dev).unwrap();
@@ -203,14 +208,7 @@ fn a_pass_on_two_threads_gives_the_bits_of_one() {
             .chain([(300, 40, 2, 2), (257, 100, 5, 16), (129, 17, 7, 64)]);
     for (seed, (n, d, c, batch)) in shapes.enumerate() {
         let p = problem(n, d, c, 30 + seed as u64);
-        for cfg in [
-            SgdMomentumConfig::default(),
-            SgdMomentumConfig {
-                lr: 0.05,
-                momentum: 0.0,
-                weight_decay: 0.01,
-            },
-        ] {
+        for cfg in configs() {
             for simd in kernels() {
                 let model = |threads| {
                     SoftmaxSgd::new(pad(&p.w, c, d), c, stride(d), batch, cfg)
