@@ -206,10 +206,17 @@ impl Learner {
         let capacity = self
             .classifier
             .rows_capacity(caps.iter().sum::<usize>() + new_rows, dim);
+        let had = rows.capacity();
         rows.reserve(capacity);
-        // A fresh buffer's pages are faulted in on a second thread while the draws fill it.
+        // A buffer just allocated has its pages mapped on a second thread while the draws fill
+        // it; one kept from the last increment was mapped then.
         let drawn: usize = caps.iter().sum();
-        curio_core::prefault::filling(&mut rows, drawn * dim, |rows| {
+        let fresh = if rows.capacity() != had {
+            drawn * dim
+        } else {
+            0
+        };
+        curio_core::prefault::filling(&mut rows, fresh, |rows| {
             for (i, class) in self.memory.classes.iter().enumerate() {
                 let at_most = (caps[i] < represented[i]).then_some(caps[i]);
                 let n = self.rehearsal.generate_into(class, dim, at_most, rng, rows);
