@@ -116,8 +116,11 @@ pub const TWO_THREADS_FROM: usize = 16_384;
 /// workers (a parallel evaluation already keeps every core busy with its runs); else one. The
 /// bits are the same either way ([`SoftmaxSgd::with_threads`]).
 pub fn threads_for(rows: usize) -> usize {
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    if rows >= TWO_THREADS_FROM && cores >= 2 && rayon::current_thread_index().is_none() {
+    static CORES: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    let two = rows >= TWO_THREADS_FROM
+        && rayon::current_thread_index().is_none()
+        && *CORES.get_or_init(|| std::thread::available_parallelism().map_or(1, |n| n.get())) >= 2;
+    if two {
         2
     } else {
         1
@@ -245,11 +248,7 @@ impl SoftmaxSgd {
             batch_size.min(order.len()) * self.classes <= self.g.len(),
             "batches of {batch_size} rows"
         );
-        for &r in order {
-            let r = r as usize;
-            assert!((r + 1) * s <= x.len() && r < labels.len());
-            assert!((labels[r] as usize) < self.classes);
-        }
+        self.check_rows(x, order, labels);
         if order.is_empty() {
             return;
         }
@@ -263,9 +262,7 @@ impl SoftmaxSgd {
             logits: logits.each_mut().map(|l| l.as_mut_ptr()),
             classes: self.classes,
             stride: s,
-            lr: self.lr,
-            momentum: self.momentum,
-            weight_decay: self.weight_decay,
+            hyper: (self.lr, self.momentum, self.weight_decay),
             started: self.started,
             x,
             order,
@@ -287,13 +284,18 @@ impl SoftmaxSgd {
             b > 0 && b * self.classes <= self.g.len(),
             "batch of {b} rows"
         );
-        let s = self.stride;
-        for &r in batch.rows {
-            let r = r as usize;
-            assert!((r + 1) * s <= batch.x.len() && r < batch.labels.len());
-            assert!((batch.labels[r] as usize) < self.classes);
-        }
+        self.check_rows(batch.x, batch.rows, batch.labels);
         self.dispatch(batch, update);
+    }
+
+    /// Every row of `rows` lies inside `x` and has a label below `classes`: what the kernels'
+    /// unchecked loads rely on.
+    fn check_rows(&self, x: &[f32], rows: &[u32], labels: &[u32]) {
+        for &r in rows {
+            let r = r as usize;
+            assert!((r + 1) * self.stride <= x.len() && r < labels.len());
+            assert!((labels[r] as usize) < self.classes);
+        }
     }
 
     fn dispatch(&mut self, batch: Batch<'_>, update: bool) {
@@ -664,9 +666,8 @@ struct Shared<'a> {
     logits: [*mut f32; 2],
     classes: usize,
     stride: usize,
-    lr: f32,
-    momentum: f32,
-    weight_decay: f32,
+    /// Learning rate, momentum and weight decay.
+    hyper: (f32, f32, f32),
     started: bool,
     x: &'a [f32],
     order: &'a [u32],
@@ -780,8 +781,7 @@ fn two_threads<V: Lanes>(sh: &Shared<'_>, t: usize) {
             let at = mine.start * s;
             let w = unsafe { std::slice::from_raw_parts_mut(sh.w.add(at), own * s) };
             let buf = unsafe { std::slice::from_raw_parts_mut(sh.buf.add(at), own * s) };
-            let hyper = (sh.lr, sh.momentum, sh.weight_decay);
-            apply_update::<V>(w, &dw, buf, hyper, first);
+            apply_update::<V>(w, &dw, buf, sh.hyper, first);
         }
         first = false;
     }

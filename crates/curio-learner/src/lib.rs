@@ -210,9 +210,9 @@ impl Learner {
         rows.reserve(capacity);
         // A buffer just allocated has its pages mapped on a second thread while the draws fill
         // it; one kept from the last increment was mapped then.
-        let drawn: usize = caps.iter().sum();
+        let pseudo: usize = caps.iter().sum();
         let fresh = if rows.capacity() != had {
-            drawn * dim
+            pseudo * dim
         } else {
             0
         };
