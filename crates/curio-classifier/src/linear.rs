@@ -36,6 +36,10 @@ pub struct LinearHeadParams {
     pub warm_start: bool,
     /// Passes over the training set per increment when `warm_start` continues a fitted head.
     pub warm_epochs: usize,
+    /// With `warm_start`, the share of the previous weights a continued head starts from:
+    /// `keep` x previous + (1 - `keep`) x a fresh initialisation ("shrink and perturb"). 1
+    /// continues the previous weights as they are; 0 starts as the rebuild does.
+    pub warm_keep: f64,
 }
 
 /// The implementation of the head's training step; both compute the same SGD update and differ
@@ -60,7 +64,8 @@ impl Default for LinearHeadParams {
             batch_size: 64,
             step: HeadStep::Fused,
             warm_start: false,
-            warm_epochs: 2,
+            warm_epochs: 5,
+            warm_keep: 0.25,
         }
     }
 }
@@ -81,6 +86,7 @@ impl Checked for LinearHeadParams {
         if self.warm_epochs == 0 {
             return Err(ParamError::new(c, "warm_epochs", 0, "an integer >= 1"));
         }
+        check_range(c, "warm_keep", self.warm_keep, 0.0, 1.0)?;
         Ok(LinearHead {
             params: self.clone(),
             layer: None,
@@ -192,8 +198,8 @@ impl LinearHead {
 
     /// The weights training starts from and the passes it makes: a fresh initialisation for
     /// `epochs`, or with `warm_start` and a fitted head of `d` inputs, its rows for the classes
-    /// it knows (the first ones: classes are appended) and fresh rows for the rest, for
-    /// `warm_epochs`.
+    /// it knows (the first ones: classes are appended), mixed with the fresh ones as
+    /// `warm_keep` says, and fresh rows for the rest, for `warm_epochs`.
     fn start(&self, c: usize, d: usize, rng: &mut dyn RngCore) -> (Vec<f32>, Vec<f32>, usize) {
         let (mut w, mut b) = self.init(c, d, rng);
         let prev = self.layer.as_ref().filter(|_| self.params.warm_start);
@@ -210,8 +216,18 @@ impl LinearHead {
         if known > c || pw.len() != known * d {
             return (w, b, self.params.epochs);
         }
-        w[..known * d].copy_from_slice(&pw);
-        b[..known].copy_from_slice(&pb);
+        let keep = self.params.warm_keep as f32;
+        let mix = |to: &mut [f32], from: &[f32]| {
+            if keep == 1.0 {
+                to.copy_from_slice(from);
+            } else {
+                for (t, f) in to.iter_mut().zip(from) {
+                    *t = keep * f + (1.0 - keep) * *t;
+                }
+            }
+        };
+        mix(&mut w[..known * d], &pw);
+        mix(&mut b[..known], &pb);
         (w, b, self.params.warm_epochs)
     }
 

@@ -438,6 +438,7 @@ fn a_warm_start_continues_from_the_last_weights_and_a_rebuild_does_not() {
         epochs: 3,
         warm_start,
         warm_epochs: 1,
+        warm_keep: 1.0,
         ..Default::default()
     };
     let weights = |h: &LinearHead| flat(h.layer().unwrap().weight());
@@ -487,6 +488,65 @@ fn a_warm_start_continues_from_the_last_weights_and_a_rebuild_does_not() {
     .unwrap_err()
     .to_string();
     assert!(e.contains("warm_epochs"), "{e}");
+}
+
+#[test]
+fn a_warm_start_keeps_the_share_of_the_last_weights_that_warm_keep_says() {
+    let all = training_set(5);
+    let first: Vec<usize> = (0..all.y.len()).filter(|&i| all.y[i] < 3).collect();
+    let three = TrainingSet {
+        x: all.x.select(ndarray::Axis(0), &first),
+        y: first.iter().map(|&i| all.y[i]).collect(),
+        n_classes: 3,
+    };
+    let memory = ClusterMemory::default();
+    // Training barely moves the weights, so each head ends where it started.
+    let fitted = |warm_start, warm_keep| {
+        let mut head = LinearHeadParams {
+            lr: 1e-9,
+            epochs: 3,
+            warm_start,
+            warm_epochs: 1,
+            warm_keep,
+            ..Default::default()
+        }
+        .check()
+        .unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        head.fit(&three, &memory, &mut rng).unwrap();
+        let before = flat(head.layer().unwrap().weight());
+        head.fit(&all, &memory, &mut rng).unwrap();
+        (before, flat(head.layer().unwrap().weight()))
+    };
+    // The rebuild's second start is the fresh initialisation the warm start mixes in.
+    let (last, fresh) = fitted(false, 1.0);
+    let (before, mixed) = fitted(true, 0.25);
+    assert_eq!(before, last);
+    let expected: Vec<f32> = (0..4 * 20)
+        .map(|i| match i < 3 * 20 {
+            true => 0.25 * last[i] + 0.75 * fresh[i],
+            false => fresh[i],
+        })
+        .collect();
+    let off = max_diff(&expected, &mixed);
+    assert!(off < 1e-6, "0.25 x last + 0.75 x fresh: {off}");
+    assert!(
+        max_diff(&last, &mixed[..3 * 20]) > 1e-2,
+        "the last weights were shrunk"
+    );
+    // warm_keep = 0 starts the known classes as the rebuild does.
+    let (_, zero) = fitted(true, 0.0);
+    assert!(max_diff(&fresh, &zero) < 1e-6);
+    for bad in [-0.1, 1.5, f64::NAN] {
+        let e = LinearHeadParams {
+            warm_keep: bad,
+            ..Default::default()
+        }
+        .check()
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("warm_keep"), "{e}");
+    }
 }
 
 #[test]

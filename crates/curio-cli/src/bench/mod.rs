@@ -308,9 +308,11 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
     l.restore(memory, &Default::default(), 399)?;
     l.learn(prep.instances[399].view(), prep.labels[399], &mut rng)?;
     let timed = timed_increment(&mut l, &prep, strat.as_ref(), &[399], &mut rng)?;
+    let head = curio_classifier::LinearHeadParams::default();
     println!(
-        "increment 401, head warm start ({} passes instead of 25): {:.2} s (target <= 0.5 s)\n  {}",
-        curio_classifier::LinearHeadParams::default().warm_epochs,
+        "increment 401, head warm start ({} passes instead of 25, from {} x the last weights): {:.2} s (target <= 0.5 s)\n  {}",
+        head.warm_epochs,
+        head.warm_keep,
         timed.seconds,
         timed.parts,
     );
