@@ -421,9 +421,8 @@ fn logits_equal_candle_and_predictions_follow_the_probabilities() {
     }
 }
 
-#[test]
-fn a_warm_start_continues_from_the_last_weights_and_a_rebuild_does_not() {
-    // Increment 1: classes 0-2; increment 2: all four classes.
+/// Increment 1's training set (classes 0-2) and increment 2's (all four classes).
+fn two_increments() -> (TrainingSet, TrainingSet) {
     let all = training_set(5);
     let first: Vec<usize> = (0..all.y.len()).filter(|&i| all.y[i] < 3).collect();
     let three = TrainingSet {
@@ -431,6 +430,12 @@ fn a_warm_start_continues_from_the_last_weights_and_a_rebuild_does_not() {
         y: first.iter().map(|&i| all.y[i]).collect(),
         n_classes: 3,
     };
+    (three, all)
+}
+
+#[test]
+fn a_warm_start_continues_from_the_last_weights_and_a_rebuild_does_not() {
+    let (three, all) = two_increments();
     let memory = ClusterMemory::default();
     // A learning rate so small that training barely moves the weights it starts from.
     let params = |warm_start| LinearHeadParams {
@@ -492,13 +497,7 @@ fn a_warm_start_continues_from_the_last_weights_and_a_rebuild_does_not() {
 
 #[test]
 fn a_warm_start_keeps_the_share_of_the_last_weights_that_warm_keep_says() {
-    let all = training_set(5);
-    let first: Vec<usize> = (0..all.y.len()).filter(|&i| all.y[i] < 3).collect();
-    let three = TrainingSet {
-        x: all.x.select(ndarray::Axis(0), &first),
-        y: first.iter().map(|&i| all.y[i]).collect(),
-        n_classes: 3,
-    };
+    let (three, all) = two_increments();
     let memory = ClusterMemory::default();
     // Training barely moves the weights, so each head ends where it started.
     let fitted = |warm_start, warm_keep| {
