@@ -139,6 +139,41 @@ fn mobilenet_v2_engine_matches_candle_layers() {
     engine_matches_candle_layers(BackboneKind::MobilenetV2);
 }
 
+/// The engine runs the late blocks of a batch's images together (one matrix product over all
+/// of their pixels); each image must still get the bits it gets alone.
+fn a_batch_gives_each_image_its_bits_alone(kind: BackboneKind) {
+    let net = backbone(kind);
+    for (n, h, w) in [(11, 128, 128), (5, 97, 83), (2, 64, 64)] {
+        let x = Tensor::randn(0f32, 1.0, (n, 3, h, w), &Device::Cpu).unwrap();
+        let batch: Vec<Vec<f32>> = net.features_tensor(&x).unwrap().to_vec2().unwrap();
+        for (i, row) in batch.iter().enumerate() {
+            let one = x.narrow(0, i, 1).unwrap();
+            let alone: Vec<f32> = net
+                .features_tensor(&one)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            let same = row
+                .iter()
+                .zip(&alone)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(same, "{} {n}x{h}x{w}: image {i} differs", kind.name());
+        }
+    }
+}
+
+#[test]
+fn efficientnet_lite0_batch_gives_each_image_its_bits_alone() {
+    a_batch_gives_each_image_its_bits_alone(BackboneKind::EfficientnetLite0);
+}
+
+#[test]
+fn mobilenet_v2_batch_gives_each_image_its_bits_alone() {
+    a_batch_gives_each_image_its_bits_alone(BackboneKind::MobilenetV2);
+}
+
 /// The portable kernels (`CURIO_KERNELS=portable`, the scalar depthwise paths) against the
 /// candle layers: this test binary run again in a process of its own with the variable set.
 #[test]

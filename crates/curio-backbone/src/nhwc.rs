@@ -1,9 +1,10 @@
 //! The channels-last (NHWC) inference engine of the two mobile backbones.
 //!
-//! Each image runs through the whole network on one thread (images are spread over rayon's
-//! threads), so no layer waits on a thread pool. In NHWC a 1x1 convolution is one matrix
-//! product over the image's pixels (the `gemm` crate, single-threaded), followed by one pass
-//! that adds the bias, the activation and the residual. Depthwise convolutions are
+//! A group of images runs through the whole network on one thread (groups are spread over
+//! rayon's threads), so no layer waits on a thread pool. In NHWC a 1x1 convolution is one matrix
+//! product over the pixels (the `gemm` crate, single-threaded), followed by one pass that adds
+//! the bias, the activation and the residual. The early, large maps run one image at a time;
+//! the small late ones run on the whole group, so that one product covers every image's pixels. Depthwise convolutions are
 //! channel-vectorised: each output pixel sums its taps in registers, 32 channels at a time.
 //! The candle layers in [`crate::layers`] are the reference this engine is tested against.
 
@@ -13,13 +14,33 @@ use rayon::prelude::*;
 use crate::layers::{Act, ConvBn, Padding};
 use crate::ops::Pad;
 
-/// A feature map of one image: `h * w` pixels of `c` channels, channel fastest.
+/// The feature maps of `n` images, one after the other: each `h * w` pixels of `c` channels,
+/// channel fastest.
 #[derive(Debug, Clone)]
 struct Map {
+    n: usize,
     h: usize,
     w: usize,
     c: usize,
     data: Buf,
+}
+
+impl Map {
+    /// Image `i`'s pixels.
+    fn plane(&self, i: usize) -> Plane<'_> {
+        let len = self.h * self.w * self.c;
+        Plane {
+            w: self.w,
+            data: &self.data[i * len..][..len],
+        }
+    }
+}
+
+/// One image's map, borrowed: `data` holds its rows of `w` pixels.
+#[derive(Debug, Clone, Copy)]
+struct Plane<'a> {
+    w: usize,
+    data: &'a [f32],
 }
 
 thread_local! {
@@ -209,14 +230,16 @@ impl Pointwise {
         })
     }
 
+    /// One matrix product over the pixels of all of `x`'s images.
     fn run(&self, x: &Map, residual: Option<&Map>) -> Map {
         debug_assert_eq!(x.c, self.cin);
-        let p = x.h * x.w;
+        let p = x.n * x.h * x.w;
         let mut data = Buf::new(p * self.cout);
         let residual = residual.map(|r| &*r.data);
         matmul(&mut data, &x.data, &self.f.w, p, self.cin, self.cout);
         bias_act(&mut data, &self.f.bias, self.f.act, residual);
         Map {
+            n: x.n,
             h: x.h,
             w: x.w,
             c: self.cout,
@@ -289,6 +312,7 @@ impl Dense {
         matmul(&mut data, &cols, &self.f.w, oh * ow, depth, self.cout);
         bias_act(&mut data, &self.f.bias, self.f.act, None);
         Map {
+            n: 1,
             h: oh,
             w: ow,
             c: self.cout,
@@ -327,13 +351,29 @@ impl Depthwise {
         let p = pad_for(self.padding, x.h, x.w, k, s);
         let oh = Pad::out_len(x.h, k, s, p.top, p.bottom);
         let ow = Pad::out_len(x.w, k, s, p.left, p.right);
-        let mut data = Buf::new(oh * ow * self.c);
         let c = self.c;
+        let mut data = Buf::new(x.n * oh * ow * c);
+        for (i, image) in data.chunks_exact_mut(oh * ow * c).enumerate() {
+            self.image(x.plane(i), x.h, p, image);
+        }
+        Map {
+            n: x.n,
+            h: oh,
+            w: ow,
+            c,
+            data,
+        }
+    }
+
+    /// The convolution of one image of `h` rows, padded as `p`, into `data`.
+    fn image(&self, x: Plane<'_>, h: usize, p: Pad, data: &mut [f32]) {
+        let (k, s, c) = (self.k, self.stride, self.c);
+        let ow = Pad::out_len(x.w, k, s, p.left, p.right);
         for (oy, out) in data.chunks_exact_mut(ow * c).enumerate() {
             // In-bounds kernel rows: input row oy * s + ky - top.
             let y0 = oy * s;
             let ky0 = p.top.saturating_sub(y0);
-            let ky1 = k.min((x.h + p.top).saturating_sub(y0));
+            let ky1 = k.min((h + p.top).saturating_sub(y0));
             let rows = ky0..ky1;
             // Columns whose taps are all in bounds: ox * s >= left and ox * s + k <= w + left.
             let lo = p.left.div_ceil(s).min(ow);
@@ -368,19 +408,13 @@ impl Depthwise {
                 self.pixel::<false>(x, p, oy, ox, rows.clone(), &mut out[ox * c..][..c]);
             }
         }
-        Map {
-            h: oh,
-            w: ow,
-            c,
-            data,
-        }
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn pixel_fma(
         &self,
-        x: &Map,
+        x: Plane<'_>,
         p: Pad,
         oy: usize,
         ox: usize,
@@ -394,7 +428,7 @@ impl Depthwise {
     #[target_feature(enable = "avx512f,avx2,fma")]
     unsafe fn pixel_avx512(
         &self,
-        x: &Map,
+        x: Plane<'_>,
         p: Pad,
         oy: usize,
         ox: usize,
@@ -409,7 +443,7 @@ impl Depthwise {
     #[inline(always)]
     fn pixel<const FMA: bool>(
         &self,
-        x: &Map,
+        x: Plane<'_>,
         p: Pad,
         oy: usize,
         ox: usize,
@@ -448,7 +482,7 @@ impl Depthwise {
     #[target_feature(enable = "avx2,fma")]
     unsafe fn interior_avx2(
         &self,
-        x: &Map,
+        x: Plane<'_>,
         p: Pad,
         oy: usize,
         cols: std::ops::Range<usize>,
@@ -468,7 +502,7 @@ impl Depthwise {
     #[target_feature(enable = "avx512f,avx2,fma")]
     unsafe fn interior_avx512(
         &self,
-        x: &Map,
+        x: Plane<'_>,
         p: Pad,
         oy: usize,
         cols: std::ops::Range<usize>,
@@ -488,7 +522,7 @@ impl Depthwise {
     #[inline(always)]
     unsafe fn interior<V: lanes::Lanes, const PIXELS: usize>(
         &self,
-        x: &Map,
+        x: Plane<'_>,
         p: Pad,
         oy: usize,
         cols: std::ops::Range<usize>,
@@ -655,6 +689,12 @@ impl Block {
     }
 }
 
+/// Maps of at most this many pixels run on a group of images at once ([`Engine::group`]).
+const GROUP_FROM_PIXELS: usize = 256;
+
+/// Images per group at most.
+const GROUP: usize = 8;
+
 /// Stem, inverted residual blocks, 1x1 head and global average pooling, channels-last.
 #[derive(Debug, Clone)]
 pub struct Engine {
@@ -701,21 +741,65 @@ impl Engine {
         self.head.cout
     }
 
-    /// Pooled features of one CHW image.
-    fn image(&self, chw: &[f32], h: usize, w: usize) -> Vec<f32> {
-        let mut x = self.stem.run_chw(chw, h, w);
-        for b in &self.blocks {
+    /// Pooled features of CHW images of `h x w`, one row of [`Engine::dim`] after the other.
+    /// Each image runs alone until the maps have at most [`GROUP_FROM_PIXELS`] pixels (its
+    /// maps stay in this core's cache); the rest of the network runs on all the images at once,
+    /// so each 1x1 convolution there is one matrix product over every image's pixels and its
+    /// weights are read once, not once per image. A row of a matrix product sums in the same
+    /// order either way, so the features are the same bits.
+    fn group(&self, chw: &[f32], h: usize, w: usize) -> Vec<f32> {
+        let size = self.stem.cin * h * w;
+        let n = chw.len() / size;
+        let mut split = self.blocks.len();
+        let mut maps: Vec<Map> = Vec::with_capacity(n);
+        for img in chw.chunks_exact(size) {
+            let mut x = self.stem.run_chw(img, h, w);
+            for (i, b) in self.blocks.iter().enumerate() {
+                if x.h * x.w <= GROUP_FROM_PIXELS {
+                    split = i;
+                    break;
+                }
+                x = b.run(&x);
+            }
+            maps.push(x);
+        }
+        let mut x = match maps.len() {
+            1 => maps.pop().expect("one map"),
+            _ => {
+                let (mh, mw, mc) = (maps[0].h, maps[0].w, maps[0].c);
+                let mut data = Buf::new(maps.iter().map(|m| m.data.len()).sum());
+                let mut at = 0;
+                for m in maps.drain(..) {
+                    data[at..at + m.data.len()].copy_from_slice(&m.data);
+                    at += m.data.len();
+                }
+                Map {
+                    n,
+                    h: mh,
+                    w: mw,
+                    c: mc,
+                    data,
+                }
+            }
+        };
+        for b in &self.blocks[split..] {
             x = b.run(&x);
         }
         let y = self.head.run(&x, None);
-        let mut pooled = vec![0f32; y.c];
-        for row in y.data.chunks_exact(y.c) {
-            for (s, v) in pooled.iter_mut().zip(row) {
-                *s += v;
+        let mut pooled = vec![0f32; n * y.c];
+        let pixels = y.h * y.w;
+        for (sum, image) in pooled
+            .chunks_exact_mut(y.c)
+            .zip(y.data.chunks_exact(pixels * y.c))
+        {
+            for row in image.chunks_exact(y.c) {
+                for (s, v) in sum.iter_mut().zip(row) {
+                    *s += v;
+                }
             }
+            let count = pixels as f32;
+            sum.iter_mut().for_each(|s| *s /= count);
         }
-        let n = (y.h * y.w) as f32;
-        pooled.iter_mut().for_each(|s| *s /= n);
         pooled
     }
 
@@ -729,12 +813,16 @@ impl Engine {
             );
         }
         let input: Vec<f32> = x.flatten_all()?.to_vec1()?;
+        // As many images per group as keep every thread busy, at most GROUP.
+        let group = n
+            .div_ceil(rayon::current_num_threads().max(1))
+            .clamp(1, GROUP);
         let rows: Vec<Vec<f32>> = if n == 0 {
             Vec::new()
         } else {
             input
-                .par_chunks(c * h * w)
-                .map(|img| self.image(img, h, w))
+                .par_chunks(group * c * h * w)
+                .map(|g| self.group(g, h, w))
                 .collect()
         };
         let d = self.dim();
