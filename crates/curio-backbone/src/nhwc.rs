@@ -3,8 +3,10 @@
 //! A group of images runs through the whole network on one thread (groups are spread over
 //! rayon's threads), so no layer waits on a thread pool. In NHWC a 1x1 convolution is one matrix
 //! product over the pixels (the `gemm` crate, single-threaded), followed by one pass that adds
-//! the bias, the activation and the residual. The early, large maps run one image at a time;
-//! the small late ones run on the whole group, so that one product covers every image's pixels. Depthwise convolutions are
+//! the bias, the activation and the residual. The early, large maps run one image at a time,
+//! each block's expansion and depthwise convolution a band of rows at a time (the expanded band
+//! stays in cache); the small late ones run on the whole group, so that one product covers
+//! every image's pixels. Depthwise convolutions are
 //! channel-vectorised: each output pixel sums its taps in registers, 32 channels at a time.
 //! The candle layers in [`crate::layers`] are the reference this engine is tested against.
 
@@ -31,15 +33,17 @@ impl Map {
         let len = self.h * self.w * self.c;
         Plane {
             w: self.w,
+            r0: 0,
             data: &self.data[i * len..][..len],
         }
     }
 }
 
-/// One image's map, borrowed: `data` holds its rows of `w` pixels.
+/// Rows of one image's map, borrowed: `data` holds its rows of `w` pixels from row `r0` on.
 #[derive(Debug, Clone, Copy)]
 struct Plane<'a> {
     w: usize,
+    r0: usize,
     data: &'a [f32],
 }
 
@@ -354,7 +358,7 @@ impl Depthwise {
         let c = self.c;
         let mut data = Buf::new(x.n * oh * ow * c);
         for (i, image) in data.chunks_exact_mut(oh * ow * c).enumerate() {
-            self.image(x.plane(i), x.h, p, image);
+            self.rows(x.plane(i), x.h, p, 0, image);
         }
         Map {
             n: x.n,
@@ -365,11 +369,13 @@ impl Depthwise {
         }
     }
 
-    /// The convolution of one image of `h` rows, padded as `p`, into `data`.
-    fn image(&self, x: Plane<'_>, h: usize, p: Pad, data: &mut [f32]) {
+    /// Output rows `o0..` of one image of `h` rows, padded as `p`, into `data` (whole output
+    /// rows): `x` must hold every input row they read.
+    fn rows(&self, x: Plane<'_>, h: usize, p: Pad, o0: usize, data: &mut [f32]) {
         let (k, s, c) = (self.k, self.stride, self.c);
         let ow = Pad::out_len(x.w, k, s, p.left, p.right);
         for (oy, out) in data.chunks_exact_mut(ow * c).enumerate() {
+            let oy = o0 + oy;
             // In-bounds kernel rows: input row oy * s + ky - top.
             let y0 = oy * s;
             let ky0 = p.top.saturating_sub(y0);
@@ -457,7 +463,7 @@ impl Depthwise {
         let kx1 = k.min((x.w + p.left).saturating_sub(x0));
         out.copy_from_slice(&self.f.bias);
         for ky in rows {
-            let row = (oy * s + ky - p.top) * x.w;
+            let row = (oy * s + ky - p.top - x.r0) * x.w;
             for kx in kx0..kx1 {
                 let at = (row + x0 + kx - p.left) * c;
                 let xin = &x.data[at..at + c];
@@ -533,8 +539,10 @@ impl Depthwise {
         assert!(c.is_multiple_of(V::N));
         assert!(cols.end * c <= out.len() && self.f.w.len() == k * k * c);
         if !rows.is_empty() && !cols.is_empty() {
-            let last =
-                ((oy * s + rows.end - 1 - p.top) * x.w + (cols.end - 1) * s + k - 1 - p.left) * c;
+            let last = ((oy * s + rows.end - 1 - p.top - x.r0) * x.w + (cols.end - 1) * s + k
+                - 1
+                - p.left)
+                * c;
             assert!(last + c <= x.data.len());
         }
         let (xp, wp, op) = (x.data.as_ptr(), self.f.w.as_ptr(), out.as_mut_ptr());
@@ -545,7 +553,7 @@ impl Depthwise {
                 let n = PIXELS.min(cols.end - ox);
                 let mut acc = [bias; PIXELS];
                 for ky in rows.clone() {
-                    let row = (oy * s + ky - p.top) * x.w;
+                    let row = (oy * s + ky - p.top - x.r0) * x.w;
                     for kx in 0..k {
                         let wv = V::load(wp.add((ky * k + kx) * c + cb));
                         let base = (row + ox * s + kx - p.left) * c + cb;
@@ -681,11 +689,57 @@ struct Block {
 
 impl Block {
     fn run(&self, x: &Map) -> Map {
-        let h = self.depthwise.run(&match &self.expand {
-            Some(e) => e.run(x, None),
-            None => x.clone(),
-        });
+        let h = match &self.expand {
+            Some(e) if x.n == 1 && x.h * x.w > GROUP_FROM_PIXELS => self.banded(e, x),
+            Some(e) => self.depthwise.run(&e.run(x, None)),
+            None => self.depthwise.run(x),
+        };
         self.project.run(&h, self.residual.then_some(x))
+    }
+
+    /// Expansion and depthwise convolution of one image, a band of [`BAND`] output rows at a
+    /// time: the band's input rows are expanded into a buffer that stays in cache, instead of
+    /// the whole expanded map going out to memory and back. Rows shared by two bands are
+    /// expanded twice, to the same values; each value is computed as in the unbanded path.
+    fn banded(&self, e: &Pointwise, x: &Map) -> Map {
+        let d = &self.depthwise;
+        let (k, s, c) = (d.k, d.stride, d.c);
+        let p = pad_for(d.padding, x.h, x.w, k, s);
+        let oh = Pad::out_len(x.h, k, s, p.top, p.bottom);
+        let ow = Pad::out_len(x.w, k, s, p.left, p.right);
+        let mut data = Buf::new(oh * ow * c);
+        let row_in = x.w * x.c;
+        for (b, out) in data.chunks_mut(BAND * ow * c).enumerate() {
+            let o0 = b * BAND;
+            let o1 = o0 + out.len() / (ow * c);
+            // Input rows o0 s - top ..= (o1 - 1) s + k - 1 - top, inside the image.
+            let r0 = (o0 * s).saturating_sub(p.top);
+            let r1 = ((o1 - 1) * s + k).saturating_sub(p.top).min(x.h);
+            let m = (r1 - r0) * x.w;
+            let mut band = Buf::new(m * c);
+            matmul(
+                &mut band,
+                &x.data[r0 * row_in..r1 * row_in],
+                &e.f.w,
+                m,
+                e.cin,
+                e.cout,
+            );
+            bias_act(&mut band, &e.f.bias, e.f.act, None);
+            let rows = Plane {
+                w: x.w,
+                r0,
+                data: &band,
+            };
+            d.rows(rows, x.h, p, o0, out);
+        }
+        Map {
+            n: 1,
+            h: oh,
+            w: ow,
+            c,
+            data,
+        }
     }
 }
 
@@ -694,6 +748,9 @@ const GROUP_FROM_PIXELS: usize = 256;
 
 /// Images per group at most.
 const GROUP: usize = 8;
+
+/// Output rows per band of [`Block::banded`].
+const BAND: usize = 8;
 
 /// Stem, inverted residual blocks, 1x1 head and global average pooling, channels-last.
 #[derive(Debug, Clone)]
@@ -827,5 +884,85 @@ impl Engine {
         };
         let d = self.dim();
         Tensor::from_vec(rows.concat(), (n, d), x.device())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::layers::ConvSpec;
+    use candle_core::{DType, Device};
+    use std::collections::HashMap;
+
+    /// A ConvBn with random weights and batch-norm statistics.
+    fn conv(cin: usize, cout: usize, k: usize, stride: usize, dw: bool, pad: Padding) -> ConvBn {
+        let dev = Device::Cpu;
+        let g = if dw { 1 } else { cin };
+        let pos = |n: usize| Tensor::rand(0.5f32, 1.5, n, &dev).unwrap();
+        let mut t = HashMap::new();
+        t.insert(
+            "c.weight".to_string(),
+            Tensor::randn(0f32, 0.3, (cout, g, k, k), &dev).unwrap(),
+        );
+        t.insert("b.weight".to_string(), pos(cout));
+        t.insert(
+            "b.bias".to_string(),
+            Tensor::randn(0f32, 0.5, cout, &dev).unwrap(),
+        );
+        t.insert(
+            "b.running_mean".to_string(),
+            Tensor::randn(0f32, 0.5, cout, &dev).unwrap(),
+        );
+        t.insert("b.running_var".to_string(), pos(cout));
+        let vb = candle_nn::VarBuilder::from_tensors(t, DType::F32, &dev);
+        let spec = ConvSpec {
+            cin,
+            cout,
+            k,
+            stride,
+            depthwise: dw,
+            padding: pad,
+            act: Act::Relu6,
+            eps: 1e-3,
+        };
+        ConvBn::load(vb.pp("c"), vb.pp("b"), spec).unwrap()
+    }
+
+    #[test]
+    fn a_banded_block_gives_the_bits_of_the_whole_maps() {
+        // Stride 1 and 2, both paddings, maps of several bands with a short last one.
+        for (cin, exp, k, stride, pad, h, w) in [
+            (16, 96, 3, 2, Padding::TfSame, 33, 29),
+            (24, 144, 5, 1, Padding::Symmetric, 20, 19),
+            (8, 48, 5, 2, Padding::TfSame, 18, 40),
+            (24, 72, 3, 1, Padding::Symmetric, 9, 7),
+        ] {
+            let e = Pointwise::from_conv(&conv(cin, exp, 1, 1, false, Padding::TfSame)).unwrap();
+            let block = Block {
+                expand: Some(e.clone()),
+                depthwise: Depthwise::from_conv(&conv(exp, exp, k, stride, true, pad)).unwrap(),
+                project: Pointwise::from_conv(&conv(exp, cin, 1, 1, false, pad)).unwrap(),
+                residual: stride == 1,
+            };
+            let values = Tensor::randn(0f32, 1.0, h * w * cin, &Device::Cpu).unwrap();
+            let mut data = Buf::new(h * w * cin);
+            data.copy_from_slice(&values.to_vec1::<f32>().unwrap());
+            let x = Map {
+                n: 1,
+                h,
+                w,
+                c: cin,
+                data,
+            };
+            let banded = block.banded(&e, &x);
+            let whole = block.depthwise.run(&e.run(&x, None));
+            assert_eq!((banded.h, banded.w, banded.c), (whole.h, whole.w, whole.c));
+            let same = banded
+                .data
+                .iter()
+                .zip(whole.data.iter())
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(same, "k {k}, stride {stride}, {h}x{w}: the bands differ");
+        }
     }
 }
