@@ -131,6 +131,18 @@ fn pad_for(padding: Padding, h: usize, w: usize, k: usize, stride: usize) -> Pad
 /// `act(v + bias)` (plus the residual) over the rows of `out`, one row per pixel.
 fn bias_act(out: &mut [f32], bias: &[f32], act: Act, residual: Option<&[f32]>) {
     let c = bias.len();
+    assert!(out.len().is_multiple_of(c.max(1)) && residual.is_none_or(|r| r.len() == out.len()));
+    #[cfg(target_arch = "x86_64")]
+    if !matches!(act, Act::Relu) {
+        if avx512() {
+            // SAFETY: the CPU has AVX-512F (checked by `avx512`); the lengths are checked above.
+            return unsafe { bias_act_avx512(out, bias, act, residual) };
+        }
+        if fma() {
+            // SAFETY: the CPU has AVX2 (checked by `fma`); the lengths are checked above.
+            return unsafe { bias_act_avx2(out, bias, act, residual) };
+        }
+    }
     match residual {
         Some(r) => {
             for (row, rr) in out.chunks_exact_mut(c).zip(r.chunks_exact(c)) {
@@ -145,6 +157,60 @@ fn bias_act(out: &mut [f32], bias: &[f32], act: Act, residual: Option<&[f32]>) {
                     *v = activate(*v + b, act);
                 }
             }
+        }
+    }
+}
+
+/// [`bias_act`] in AVX-512 registers.
+///
+/// # Safety
+/// The CPU has AVX-512F; `out` (and `residual`, as long) holds whole rows of `bias.len()`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn bias_act_avx512(out: &mut [f32], bias: &[f32], act: Act, residual: Option<&[f32]>) {
+    bias_act_lanes::<lanes::Avx512>(out, bias, act, residual)
+}
+
+/// [`bias_act`] in AVX2 registers.
+///
+/// # Safety
+/// As for [`bias_act_avx512`], with AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn bias_act_avx2(out: &mut [f32], bias: &[f32], act: Act, residual: Option<&[f32]>) {
+    bias_act_lanes::<lanes::Avx>(out, bias, act, residual)
+}
+
+/// The body of the vector [`bias_act`]s: the same additions and the same clamp as the scalar
+/// loop ([`lanes::Lanes::clamp_as_scalar`]), so the same bits; a row's last channels that fill
+/// no register go through the scalar loop.
+///
+/// # Safety
+/// As for the callers.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn bias_act_lanes<V: lanes::Lanes>(
+    out: &mut [f32],
+    bias: &[f32],
+    act: Act,
+    residual: Option<&[f32]>,
+) {
+    let c = bias.len();
+    let full = c / V::N * V::N;
+    let bp = bias.as_ptr();
+    for (r, row) in out.chunks_exact_mut(c).enumerate() {
+        let res = residual.map(|x| &x[r * c..][..c]);
+        let op = row.as_mut_ptr();
+        for j in (0..full).step_by(V::N) {
+            let mut v = V::add(V::load(op.add(j)), V::load(bp.add(j))).clamp_as_scalar(act);
+            if let Some(x) = res {
+                v = V::add(v, V::load(x.as_ptr().add(j)));
+            }
+            v.store(op.add(j));
+        }
+        for j in full..c {
+            let v = activate(row[j] + bias[j], act);
+            row[j] = res.map_or(v, |x| v + x[j]);
         }
     }
 }
@@ -325,6 +391,15 @@ impl Dense {
     }
 }
 
+/// The in-bounds taps of one output pixel: kernel rows and columns, and its first input column
+/// before padding (`ox * stride`).
+#[cfg(target_arch = "x86_64")]
+struct Taps {
+    rows: std::ops::Range<usize>,
+    cols: std::ops::Range<usize>,
+    x0: usize,
+}
+
 /// A depthwise k x k convolution: weights `(k * k) x c`, tap-major.
 #[derive(Debug, Clone)]
 struct Depthwise {
@@ -427,7 +502,7 @@ impl Depthwise {
         rows: std::ops::Range<usize>,
         out: &mut [f32],
     ) {
-        self.pixel::<true>(x, p, oy, ox, rows, out)
+        self.border::<lanes::Avx>(x, p, oy, ox, rows, out)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -441,7 +516,86 @@ impl Depthwise {
         rows: std::ops::Range<usize>,
         out: &mut [f32],
     ) {
-        self.pixel::<true>(x, p, oy, ox, rows, out)
+        self.border::<lanes::Avx512>(x, p, oy, ox, rows, out)
+    }
+
+    /// [`Self::pixel`] with its channels in registers, four blocks of `V::N` at a time: the
+    /// same sums in the same order, then the same scalar activation, so the same bits.
+    ///
+    /// # Safety
+    /// The CPU has `V`'s instructions, `c` is a multiple of `V::N`, and `rows` are the in-bounds
+    /// kernel rows of output row `oy`.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn border<V: lanes::Lanes>(
+        &self,
+        x: Plane<'_>,
+        p: Pad,
+        oy: usize,
+        ox: usize,
+        rows: std::ops::Range<usize>,
+        out: &mut [f32],
+    ) {
+        let (k, s, c) = (self.k, self.stride, self.c);
+        assert!(c.is_multiple_of(V::N) && out.len() == c && self.f.w.len() == k * k * c);
+        let x0 = ox * s;
+        let cols = p.left.saturating_sub(x0)..k.min((x.w + p.left).saturating_sub(x0));
+        if !rows.is_empty() && !cols.is_empty() {
+            let last =
+                ((oy * s + rows.end - 1 - p.top - x.r0) * x.w + x0 + cols.end - 1 - p.left) * c;
+            assert!(last + c <= x.data.len());
+        }
+        let taps = Taps { rows, cols, x0 };
+        let mut cb = 0;
+        while cb + 4 * V::N <= c {
+            self.border_block::<V, 4>(x, p, oy, &taps, cb, out);
+            cb += 4 * V::N;
+        }
+        while cb < c {
+            self.border_block::<V, 1>(x, p, oy, &taps, cb, out);
+            cb += V::N;
+        }
+        for v in out.iter_mut() {
+            *v = activate(*v, self.f.act);
+        }
+    }
+
+    /// Channels `cb..cb + B * V::N` of one border pixel, before the activation.
+    ///
+    /// # Safety
+    /// As for [`Self::border`], which has checked the bounds.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn border_block<V: lanes::Lanes, const B: usize>(
+        &self,
+        x: Plane<'_>,
+        p: Pad,
+        oy: usize,
+        taps: &Taps,
+        cb: usize,
+        out: &mut [f32],
+    ) {
+        let (k, s, c) = (self.k, self.stride, self.c);
+        let (xp, wp) = (x.data.as_ptr(), self.f.w.as_ptr());
+        let bp = self.f.bias.as_ptr().add(cb);
+        let mut acc = [V::load(bp); B];
+        for (j, a) in acc.iter_mut().enumerate() {
+            *a = V::load(bp.add(j * V::N));
+        }
+        for ky in taps.rows.clone() {
+            let row = (oy * s + ky - p.top - x.r0) * x.w;
+            for kx in taps.cols.clone() {
+                let xi = xp.add((row + taps.x0 + kx - p.left) * c + cb);
+                let wi = wp.add((ky * k + kx) * c + cb);
+                for (j, a) in acc.iter_mut().enumerate() {
+                    *a = V::madd(V::load(xi.add(j * V::N)), V::load(wi.add(j * V::N)), *a);
+                }
+            }
+        }
+        let op = out.as_mut_ptr().add(cb);
+        for (j, a) in acc.iter().enumerate() {
+            a.store(op.add(j * V::N));
+        }
     }
 
     /// One output pixel, any position: its in-bounds taps summed in (ky, kx) order after the
@@ -577,9 +731,10 @@ impl Depthwise {
     }
 }
 
-/// Registers of 8 (AVX2) or 16 (AVX-512) f32 lanes for the depthwise kernels. Their methods
-/// are only called from functions that enable the instructions (`interior_avx2`,
-/// `interior_avx512`), into which they are inlined.
+/// Registers of 8 (AVX2) or 16 (AVX-512) f32 lanes for the depthwise kernels and the bias pass.
+/// Their methods are only called from functions that enable the instructions (`interior_avx2`,
+/// `interior_avx512`, `pixel_fma`, `pixel_avx512`, `bias_act_avx2`, `bias_act_avx512`), into
+/// which they are inlined.
 #[cfg(target_arch = "x86_64")]
 mod lanes {
     use super::Act;
@@ -600,6 +755,15 @@ mod lanes {
         /// # Safety
         /// The CPU has the instructions.
         unsafe fn activate(self, act: Act) -> Self;
+        /// `a + b`.
+        /// # Safety
+        /// The CPU has the instructions.
+        unsafe fn add(a: Self, b: Self) -> Self;
+        /// What the scalar `activate` gives, bit for bit, for `None` and `Relu6` (`-0.0` and
+        /// NaN pass through as in `f32::clamp`: the comparisons return their second operand).
+        /// # Safety
+        /// The CPU has the instructions; `act` is not `Relu`.
+        unsafe fn clamp_as_scalar(self, act: Act) -> Self;
     }
 
     #[derive(Clone, Copy)]
@@ -628,6 +792,20 @@ mod lanes {
                 Act::Relu => _mm256_max_ps(self.0, zero),
             })
         }
+        #[inline(always)]
+        unsafe fn add(a: Self, b: Self) -> Self {
+            Avx(_mm256_add_ps(a.0, b.0))
+        }
+        #[inline(always)]
+        unsafe fn clamp_as_scalar(self, act: Act) -> Self {
+            match act {
+                Act::Relu6 => Avx(_mm256_min_ps(
+                    _mm256_set1_ps(6.0),
+                    _mm256_max_ps(_mm256_setzero_ps(), self.0),
+                )),
+                _ => self,
+            }
+        }
     }
 
     #[derive(Clone, Copy)]
@@ -655,6 +833,20 @@ mod lanes {
                 Act::Relu6 => _mm512_min_ps(_mm512_max_ps(self.0, zero), _mm512_set1_ps(6.0)),
                 Act::Relu => _mm512_max_ps(self.0, zero),
             })
+        }
+        #[inline(always)]
+        unsafe fn add(a: Self, b: Self) -> Self {
+            Avx512(_mm512_add_ps(a.0, b.0))
+        }
+        #[inline(always)]
+        unsafe fn clamp_as_scalar(self, act: Act) -> Self {
+            match act {
+                Act::Relu6 => Avx512(_mm512_min_ps(
+                    _mm512_set1_ps(6.0),
+                    _mm512_max_ps(_mm512_setzero_ps(), self.0),
+                )),
+                _ => self,
+            }
         }
     }
 }
@@ -963,6 +1155,83 @@ mod tests {
                 .zip(whole.data.iter())
                 .all(|(a, b)| a.to_bits() == b.to_bits());
             assert!(same, "k {k}, stride {stride}, {h}x{w}: the bands differ");
+        }
+    }
+
+    fn map(h: usize, w: usize, c: usize) -> Map {
+        let values = Tensor::randn(0f32, 1.0, h * w * c, &Device::Cpu).unwrap();
+        let mut data = Buf::new(h * w * c);
+        data.copy_from_slice(&values.to_vec1::<f32>().unwrap());
+        Map {
+            n: 1,
+            h,
+            w,
+            c,
+            data,
+        }
+    }
+
+    #[test]
+    fn the_vector_kernels_give_the_bits_of_the_scalar_sums() {
+        // Depthwise: maps of border pixels only (4x4, 5x5 kernel) and of both kinds.
+        for (c, k, stride, pad, h, w) in [
+            (1152, 5, 1, Padding::TfSame, 4, 4),
+            (48, 3, 2, Padding::TfSame, 7, 9),
+            (80, 5, 1, Padding::Symmetric, 9, 8),
+            (32, 5, 2, Padding::Symmetric, 8, 8),
+        ] {
+            let d = Depthwise::from_conv(&conv(c, c, k, stride, true, pad)).unwrap();
+            let x = map(h, w, c);
+            let fast = d.run(&x);
+            let p = pad_for(pad, h, w, k, stride);
+            let mut want = vec![0f32; fast.data.len()];
+            for (i, out) in want.chunks_exact_mut(c).enumerate() {
+                let (oy, ox) = (i / fast.w, i % fast.w);
+                let y0 = oy * stride;
+                let rows = p.top.saturating_sub(y0)..k.min((h + p.top).saturating_sub(y0));
+                d.pixel::<true>(x.plane(0), p, oy, ox, rows, out);
+            }
+            let same = want
+                .iter()
+                .zip(fast.data.iter())
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(same, "depthwise {c} channels, k {k}, {h}x{w}");
+        }
+        // The bias pass: two registers and a tail per row, with a residual, on values at the
+        // clamp's edges, -0.0 and NaN.
+        let c = 40;
+        let edge = [-0.0f32, 0.0, -1.0, 6.0, 7.5, f32::NAN, 3.25, -0.0];
+        let bias: Vec<f32> = (0..c)
+            .map(|j| {
+                if j % 3 == 0 {
+                    0.0
+                } else {
+                    j as f32 * 0.1 - 2.0
+                }
+            })
+            .collect();
+        let rows: Vec<f32> = (0..5 * c)
+            .map(|i| edge[i % edge.len()] + (i % 7) as f32 * 0.5 * ((i % 2) as f32))
+            .collect();
+        let residual: Vec<f32> = (0..5 * c).map(|i| edge[(i + 3) % edge.len()]).collect();
+        for act in [Act::Relu6, Act::None] {
+            for res in [None, Some(&residual[..])] {
+                let mut fast = rows.clone();
+                bias_act(&mut fast, &bias, act, res);
+                let want: Vec<f32> = rows
+                    .iter()
+                    .enumerate()
+                    .map(|(i, v)| {
+                        let a = activate(v + bias[i % c], act);
+                        res.map_or(a, |r| a + r[i])
+                    })
+                    .collect();
+                let same = want
+                    .iter()
+                    .zip(&fast)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "bias pass, {act:?}, residual {}", res.is_some());
+            }
         }
     }
 }
