@@ -465,22 +465,16 @@ impl Depthwise {
             };
             #[cfg(target_arch = "x86_64")]
             if c.is_multiple_of(16) && avx512() {
-                for ox in (0..lo).chain(hi..ow) {
-                    // SAFETY (both calls): the CPU has AVX-512F (checked by `avx512`).
-                    unsafe {
-                        self.pixel_avx512(x, p, oy, ox, rows.clone(), &mut out[ox * c..][..c])
-                    };
-                }
+                // SAFETY (both calls): the CPU has AVX-512F (checked by `avx512`).
+                unsafe { self.border_avx512(x, p, oy, [0..lo, hi..ow], rows.clone(), out) };
                 // SAFETY: as above; `lo..hi` are columns whose taps are all in bounds.
                 unsafe { self.interior_avx512(x, p, oy, lo..hi, rows, out) };
                 continue;
             }
             #[cfg(target_arch = "x86_64")]
             if c.is_multiple_of(8) && fma() {
-                for ox in (0..lo).chain(hi..ow) {
-                    // SAFETY (both calls): the CPU has AVX2 and FMA (checked by `fma`).
-                    unsafe { self.pixel_fma(x, p, oy, ox, rows.clone(), &mut out[ox * c..][..c]) };
-                }
+                // SAFETY (both calls): the CPU has AVX2 and FMA (checked by `fma`).
+                unsafe { self.border_avx2(x, p, oy, [0..lo, hi..ow], rows.clone(), out) };
                 // SAFETY: as above; `lo..hi` are columns whose taps are all in bounds.
                 unsafe { self.interior_avx2(x, p, oy, lo..hi, rows, out) };
                 continue;
@@ -491,36 +485,47 @@ impl Depthwise {
         }
     }
 
+    /// The border pixels `spans` of output row `oy` (`out`: the whole row) in AVX2 registers.
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA; `c` is a multiple of 8; `rows` are the row's in-bounds kernel
+    /// rows.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn pixel_fma(
+    unsafe fn border_avx2(
         &self,
         x: Plane<'_>,
         p: Pad,
         oy: usize,
-        ox: usize,
+        spans: [std::ops::Range<usize>; 2],
         rows: std::ops::Range<usize>,
         out: &mut [f32],
     ) {
-        self.border::<lanes::Avx>(x, p, oy, ox, rows, out)
+        self.border::<lanes::Avx>(x, p, oy, spans, rows, out)
     }
 
+    /// [`Self::border_avx2`] in AVX-512 registers (`c` a multiple of 16).
+    ///
+    /// # Safety
+    /// As for [`Self::border_avx2`], with AVX-512F.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx2,fma")]
-    unsafe fn pixel_avx512(
+    unsafe fn border_avx512(
         &self,
         x: Plane<'_>,
         p: Pad,
         oy: usize,
-        ox: usize,
+        spans: [std::ops::Range<usize>; 2],
         rows: std::ops::Range<usize>,
         out: &mut [f32],
     ) {
-        self.border::<lanes::Avx512>(x, p, oy, ox, rows, out)
+        self.border::<lanes::Avx512>(x, p, oy, spans, rows, out)
     }
 
-    /// [`Self::pixel`] with its channels in registers, four blocks of `V::N` at a time: the
-    /// same sums in the same order, then the same scalar activation, so the same bits.
+    /// [`Self::pixel`] for the pixels `spans` of output row `oy`, their channels in registers:
+    /// four blocks of `V::N` channels at a time for every pixel, so that a block's weights
+    /// stay in L1 across the row. The same sums in the same order, then the scalar
+    /// activation's results, so the same bits.
     ///
     /// # Safety
     /// The CPU has `V`'s instructions, `c` is a multiple of `V::N`, and `rows` are the in-bounds
@@ -532,35 +537,53 @@ impl Depthwise {
         x: Plane<'_>,
         p: Pad,
         oy: usize,
-        ox: usize,
+        spans: [std::ops::Range<usize>; 2],
         rows: std::ops::Range<usize>,
         out: &mut [f32],
     ) {
         let (k, s, c) = (self.k, self.stride, self.c);
-        assert!(c.is_multiple_of(V::N) && out.len() == c && self.f.w.len() == k * k * c);
-        let x0 = ox * s;
-        let cols = p.left.saturating_sub(x0)..k.min((x.w + p.left).saturating_sub(x0));
-        if !rows.is_empty() && !cols.is_empty() {
-            let last =
-                ((oy * s + rows.end - 1 - p.top - x.r0) * x.w + x0 + cols.end - 1 - p.left) * c;
-            assert!(last + c <= x.data.len());
+        assert!(c.is_multiple_of(V::N) && self.f.w.len() == k * k * c);
+        let pixels = || spans[0].clone().chain(spans[1].clone());
+        let taps = |ox: usize| {
+            let x0 = ox * s;
+            let cols = p.left.saturating_sub(x0)..k.min((x.w + p.left).saturating_sub(x0));
+            Taps {
+                rows: rows.clone(),
+                cols,
+                x0,
+            }
+        };
+        for ox in pixels() {
+            let t = taps(ox);
+            assert!((ox + 1) * c <= out.len());
+            if !t.rows.is_empty() && !t.cols.is_empty() {
+                let last = (oy * s + t.rows.end - 1 - p.top - x.r0) * x.w + t.x0 + t.cols.end - 1;
+                assert!((last - p.left + 1) * c <= x.data.len());
+            }
         }
-        let taps = Taps { rows, cols, x0 };
         let mut cb = 0;
         while cb + 4 * V::N <= c {
-            self.border_block::<V, 4>(x, p, oy, &taps, cb, out);
+            for ox in pixels() {
+                self.border_block::<V, 4>(x, p, oy, &taps(ox), cb, &mut out[ox * c..][..c]);
+            }
             cb += 4 * V::N;
         }
         while cb < c {
-            self.border_block::<V, 1>(x, p, oy, &taps, cb, out);
+            for ox in pixels() {
+                self.border_block::<V, 1>(x, p, oy, &taps(ox), cb, &mut out[ox * c..][..c]);
+            }
             cb += V::N;
         }
-        for v in out.iter_mut() {
-            *v = activate(*v, self.f.act);
+        if matches!(self.f.act, Act::Relu) {
+            for ox in pixels() {
+                for v in &mut out[ox * c..][..c] {
+                    *v = activate(*v, self.f.act);
+                }
+            }
         }
     }
 
-    /// Channels `cb..cb + B * V::N` of one border pixel, before the activation.
+    /// Channels `cb..cb + B * V::N` of one border pixel, activated unless by `Relu`.
     ///
     /// # Safety
     /// As for [`Self::border`], which has checked the bounds.
@@ -593,8 +616,14 @@ impl Depthwise {
             }
         }
         let op = out.as_mut_ptr().add(cb);
+        let act = self.f.act;
         for (j, a) in acc.iter().enumerate() {
-            a.store(op.add(j * V::N));
+            // Relu is left to the caller's scalar loop.
+            let v = match act {
+                Act::Relu => *a,
+                _ => a.clamp_as_scalar(act),
+            };
+            v.store(op.add(j * V::N));
         }
     }
 
@@ -733,7 +762,7 @@ impl Depthwise {
 
 /// Registers of 8 (AVX2) or 16 (AVX-512) f32 lanes for the depthwise kernels and the bias pass.
 /// Their methods are only called from functions that enable the instructions (`interior_avx2`,
-/// `interior_avx512`, `pixel_fma`, `pixel_avx512`, `bias_act_avx2`, `bias_act_avx512`), into
+/// `interior_avx512`, `border_avx2`, `border_avx512`, `bias_act_avx2`, `bias_act_avx512`), into
 /// which they are inlined.
 #[cfg(target_arch = "x86_64")]
 mod lanes {
