@@ -1165,26 +1165,18 @@ mod tests {
                 project: Pointwise::from_conv(&conv(exp, cin, 1, 1, false, pad)).unwrap(),
                 residual: stride == 1,
             };
-            let values = Tensor::randn(0f32, 1.0, h * w * cin, &Device::Cpu).unwrap();
-            let mut data = Buf::new(h * w * cin);
-            data.copy_from_slice(&values.to_vec1::<f32>().unwrap());
-            let x = Map {
-                n: 1,
-                h,
-                w,
-                c: cin,
-                data,
-            };
+            let x = map(h, w, cin);
             let banded = block.banded(&e, &x);
             let whole = block.depthwise.run(&e.run(&x, None));
             assert_eq!((banded.h, banded.w, banded.c), (whole.h, whole.w, whole.c));
-            let same = banded
-                .data
-                .iter()
-                .zip(whole.data.iter())
-                .all(|(a, b)| a.to_bits() == b.to_bits());
+            let same = same_bits(&banded.data, &whole.data);
             assert!(same, "k {k}, stride {stride}, {h}x{w}: the bands differ");
         }
+    }
+
+    /// The same values, bit for bit (NaN included), and as many.
+    fn same_bits(a: &[f32], b: &[f32]) -> bool {
+        a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
     }
 
     fn map(h: usize, w: usize, c: usize) -> Map {
@@ -1220,10 +1212,7 @@ mod tests {
                 let rows = p.top.saturating_sub(y0)..k.min((h + p.top).saturating_sub(y0));
                 d.pixel::<true>(x.plane(0), p, oy, ox, rows, out);
             }
-            let same = want
-                .iter()
-                .zip(fast.data.iter())
-                .all(|(a, b)| a.to_bits() == b.to_bits());
+            let same = same_bits(&want, &fast.data);
             assert!(same, "depthwise {c} channels, k {k}, {h}x{w}");
         }
         // The bias pass: two registers and a tail per row, with a residual, on values at the
@@ -1255,10 +1244,7 @@ mod tests {
                         res.map_or(a, |r| a + r[i])
                     })
                     .collect();
-                let same = want
-                    .iter()
-                    .zip(&fast)
-                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                let same = same_bits(&want, &fast);
                 assert!(same, "bias pass, {act:?}, residual {}", res.is_some());
             }
         }
