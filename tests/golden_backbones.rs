@@ -174,6 +174,21 @@ fn mobilenet_v2_batch_gives_each_image_its_bits_alone() {
     a_batch_gives_each_image_its_bits_alone(BackboneKind::MobilenetV2);
 }
 
+/// Runs test `name` of this binary again in a process of its own with `CURIO_KERNELS` set to
+/// `kernels`, and returns what it printed once it has passed.
+fn rerun(name: &str, kernels: &str) -> String {
+    let out = std::process::Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", name, "--nocapture", "--test-threads", "1"])
+        .env(curio_core::kernels::VAR, kernels)
+        .output()
+        .unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{kernels}: {text}");
+    assert!(text.contains("1 passed"), "{kernels}: {text}");
+    text
+}
+
 /// The portable kernels (`CURIO_KERNELS=portable`, the scalar depthwise paths) against the
 /// candle layers: this test binary run again in a process of its own with the variable set.
 #[test]
@@ -182,15 +197,24 @@ fn portable_kernels_match_candle_layers() {
         "efficientnet_lite0_engine_matches_candle_layers",
         "mobilenet_v2_engine_matches_candle_layers",
     ] {
-        let out = std::process::Command::new(std::env::current_exe().unwrap())
-            .args(["--exact", name, "--nocapture", "--test-threads", "1"])
-            .env(curio_core::kernels::VAR, "portable")
-            .output()
-            .unwrap();
-        let text = String::from_utf8_lossy(&out.stdout).into_owned()
-            + &String::from_utf8_lossy(&out.stderr);
-        assert!(out.status.success(), "{text}");
-        assert!(text.contains("1 passed"), "{text}");
+        let text = rerun(name, "portable");
         assert!(text.contains("curio portable): max abs diff"), "{text}");
+    }
+}
+
+/// The AVX2 paths (`CURIO_KERNELS=avx2`; on a CPU without AVX-512 they are what runs anyway)
+/// against the candle layers, and a batch against its images alone, bit for bit.
+#[test]
+fn avx2_kernels_match_candle_layers_and_keep_a_batch_s_bits() {
+    for name in [
+        "efficientnet_lite0_engine_matches_candle_layers",
+        "mobilenet_v2_engine_matches_candle_layers",
+        "efficientnet_lite0_batch_gives_each_image_its_bits_alone",
+        "mobilenet_v2_batch_gives_each_image_its_bits_alone",
+    ] {
+        let text = rerun(name, "avx2");
+        if name.contains("engine") {
+            assert!(text.contains("curio avx2): max abs diff"), "{text}");
+        }
     }
 }

@@ -880,12 +880,16 @@ mod lanes {
     }
 }
 
-/// The AVX-512 paths may run: the CPU has AVX-512F and FMA and `CURIO_KERNELS=portable` is not
-/// set.
+/// The AVX-512 paths may run: the CPU has AVX-512F and FMA, and `CURIO_KERNELS` is neither
+/// `avx2` nor `portable`.
 #[cfg(target_arch = "x86_64")]
 fn avx512() -> bool {
     static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *HAS.get_or_init(|| fma() && std::arch::is_x86_feature_detected!("avx512f"))
+    *HAS.get_or_init(|| {
+        fma()
+            && curio_core::kernels::avx512_allowed()
+            && std::arch::is_x86_feature_detected!("avx512f")
+    })
 }
 
 /// The AVX2 and FMA paths may run: the CPU has both and `CURIO_KERNELS=portable` is not set.
@@ -1248,5 +1252,20 @@ mod tests {
                 assert!(same, "bias pass, {act:?}, residual {}", res.is_some());
             }
         }
+    }
+
+    /// [`the_vector_kernels_give_the_bits_of_the_scalar_sums`] with `CURIO_KERNELS=avx2`, in a
+    /// process of its own: the AVX2 paths, which an AVX-512 CPU does not otherwise run.
+    #[test]
+    fn the_avx2_kernels_give_the_bits_of_the_scalar_sums() {
+        let name = "nhwc::tests::the_vector_kernels_give_the_bits_of_the_scalar_sums";
+        let out = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", name, "--test-threads", "1"])
+            .env(curio_core::kernels::VAR, "avx2")
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).into_owned()
+            + &String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success() && text.contains("1 passed"), "{text}");
     }
 }

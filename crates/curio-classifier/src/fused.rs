@@ -798,7 +798,10 @@ mod simd {
         *BEST.get_or_init(|| {
             let avx2 = std::arch::is_x86_feature_detected!("avx2")
                 && std::arch::is_x86_feature_detected!("fma");
-            if avx2 && std::arch::is_x86_feature_detected!("avx512f") {
+            if avx2
+                && curio_core::kernels::avx512_allowed()
+                && std::arch::is_x86_feature_detected!("avx512f")
+            {
                 Simd::Avx512
             } else if avx2 {
                 Simd::Avx2

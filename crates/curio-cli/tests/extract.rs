@@ -153,12 +153,18 @@ fn an_unknown_kernel_setting_is_refused_before_any_work() {
         !out.status.success() && err.contains("CURIO_KERNELS = \"fastest\""),
         "{err}"
     );
-    let out = Command::new(env!("CARGO_BIN_EXE_curio"))
-        .arg("list")
-        .env("CURIO_KERNELS", "portable")
-        .output()
-        .unwrap();
-    assert!(out.status.success());
+    assert!(
+        err.contains("`avx2`"),
+        "the accepted values are named: {err}"
+    );
+    for ok in ["portable", "avx2", "native"] {
+        let out = Command::new(env!("CARGO_BIN_EXE_curio"))
+            .arg("list")
+            .env("CURIO_KERNELS", ok)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{ok}");
+    }
 }
 
 #[test]
