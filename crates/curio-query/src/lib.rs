@@ -3,7 +3,8 @@
 //! - [`Curiosity`] — the paper's `A_j = m_j / Σ_i p_j^i`, with p (the probability of an image
 //!   belonging to its most probable cluster) chosen by [`Probability`]; computed in log space.
 //! - [`Uncertainty`] — classifier-based scores: least confidence (the paper's softmax baseline,
-//!   or its literal "highest average" reading), entropy, margin.
+//!   or its literal "highest average" reading), entropy, margin, and the disagreement of the
+//!   candidate's images.
 //! - [`RandomQuery`] — uniform.
 //! - [`OracleGate`] — diagnostics that read the true labels (`oracle-novel`, `oracle-gate`): an
 //!   unseen-class candidate whenever one is offered, else another strategy. They bound what

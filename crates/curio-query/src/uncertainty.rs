@@ -16,6 +16,9 @@ pub enum UncertaintyKind {
     Entropy,
     /// Ask about the smallest mean top-1 minus top-2 margin.
     Margin,
+    /// Ask about the candidate whose images the head disagrees on most: the entropy of their
+    /// mean softmax minus their mean entropy (the images as a committee; 0 when they agree).
+    Disagreement,
 }
 
 /// Parameters of [`Uncertainty`].
@@ -53,13 +56,28 @@ fn per_image(kind: UncertaintyKind, p: ndarray::ArrayView1<'_, f32>) -> f64 {
     match kind {
         UncertaintyKind::LeastConfident => -sorted[0],
         UncertaintyKind::MostConfident => sorted[0],
-        UncertaintyKind::Entropy => -sorted
-            .iter()
-            .filter(|&&v| v > 0.0)
-            .map(|v| v * v.ln())
-            .sum::<f64>(),
+        UncertaintyKind::Entropy => entropy(sorted.iter().copied()),
         UncertaintyKind::Margin => -(sorted[0] - sorted.get(1).copied().unwrap_or(0.0)),
+        UncertaintyKind::Disagreement => unreachable!("a candidate-level score"),
     }
+}
+
+fn entropy(p: impl Iterator<Item = f64>) -> f64 {
+    -p.filter(|&v| v > 0.0).map(|v| v * v.ln()).sum::<f64>()
+}
+
+/// `H(mean_i p_i) − mean_i H(p_i)` over the rows of `p` (the Jensen–Shannon divergence of the
+/// images' predictions; never below 0 up to rounding).
+fn disagreement(p: ndarray::ArrayView2<'_, f32>) -> f64 {
+    let n = p.nrows().max(1) as f64;
+    let mean = p.mapv(|v| v as f64).sum_axis(ndarray::Axis(0)) / n;
+    let mean_h = p
+        .rows()
+        .into_iter()
+        .map(|r| entropy(r.iter().map(|&v| v as f64)))
+        .sum::<f64>()
+        / n;
+    (entropy(mean.iter().copied()) - mean_h).max(0.0)
 }
 
 impl QueryStrategy for Uncertainty {
@@ -69,6 +87,7 @@ impl QueryStrategy for Uncertainty {
             UncertaintyKind::MostConfident => "softmax-highest",
             UncertaintyKind::Entropy => "entropy",
             UncertaintyKind::Margin => "margin",
+            UncertaintyKind::Disagreement => "disagreement",
         }
     }
 
@@ -83,6 +102,10 @@ impl QueryStrategy for Uncertainty {
         let mut out = Vec::with_capacity(candidates.len());
         for c in candidates {
             let p = learner.predict_proba(c.features)?;
+            if self.kind == UncertaintyKind::Disagreement {
+                out.push(disagreement(p.view()));
+                continue;
+            }
             let s: f64 = p
                 .rows()
                 .into_iter()
@@ -189,6 +212,33 @@ mod tests {
             .select(&v, &c, 2, &mut rng)
             .unwrap();
         assert_eq!(two.chosen, vec![1, 2]);
+    }
+
+    #[test]
+    fn disagreement_asks_about_the_images_the_head_splits_on() {
+        // Unsure but of one mind, against images that are each sure of a different class.
+        let unsure = ndarray::array![[0.4f32, 0.3, 0.3], [0.4, 0.3, 0.3]];
+        let split = ndarray::array![[0.9f32, 0.05, 0.05], [0.05, 0.9, 0.05]];
+        let sure = ndarray::array![[0.9f32, 0.05, 0.05], [0.9, 0.05, 0.05]];
+        let c = [
+            Candidate::new(0, unsure.view()),
+            Candidate::new(1, split.view()),
+            Candidate::new(2, sure.view()),
+        ];
+        let s = Uncertainty::new(UncertaintyKind::Disagreement)
+            .select(&two_classes(), &c, 3, &mut rand::thread_rng())
+            .unwrap();
+        assert_eq!(s.chosen[0], 1);
+        let scores = s.scores.unwrap();
+        assert!(
+            scores[0].abs() < 1e-6 && scores[2].abs() < 1e-6,
+            "{scores:?}"
+        );
+        // Entropy ranks the unsure candidate first instead.
+        let e = Uncertainty::new(UncertaintyKind::Entropy)
+            .select(&two_classes(), &c, 1, &mut rand::thread_rng())
+            .unwrap();
+        assert_eq!(e.chosen[0], 0);
     }
 
     #[test]

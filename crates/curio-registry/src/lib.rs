@@ -409,6 +409,7 @@ impl Registry {
         for (kind, k) in [
             ("entropy", curio_query::UncertaintyKind::Entropy),
             ("margin", curio_query::UncertaintyKind::Margin),
+            ("disagreement", curio_query::UncertaintyKind::Disagreement),
         ] {
             r.queries.ctors.insert(
                 kind.into(),
@@ -657,6 +658,7 @@ mod tests {
             ("random", "random"),
             ("entropy", "entropy"),
             ("margin", "margin"),
+            ("disagreement", "disagreement"),
         ] {
             assert_eq!(r.query(&Component::kind(k)).unwrap().name(), name);
         }
