@@ -6,8 +6,8 @@ prints JSON lines for xtask to read:
 - forward pass: the same preprocessed batches (raw f32 files written by xtask) through
   torchvision's MobileNetV2 with our converted weights, and EfficientNet-Lite0 written below;
   PyTorch's default layout (NCHW), channels-last, and the TorchScript model frozen and
-  optimised for inference (`torch.jit.freeze` + `optimize_for_inference`) are all timed, in
-  inference mode;
+  optimised for inference (`torch.jit.freeze` + `optimize_for_inference`; on a PyTorch without
+  them, `torch.compile` with Inductor's freezing) are all timed, in inference mode;
 - the agreement of PyTorch's features with ours on those images, and with the golden
   features in `--golden` when given;
 - the whole job: decode, resize, normalise, batch and run every image of a list, then write
@@ -177,6 +177,21 @@ def timed_forward(model, batches, repeats):
     return seconds, torch.cat(out)
 
 
+def freeze(model, example):
+    """PyTorch's inference mode with BatchNorm folded into the convolutions, and its name:
+    the traced model frozen and optimised for inference where this PyTorch has TorchScript's
+    `freeze` and `optimize_for_inference`; otherwise (PyTorch 2.16 dropped both) `torch.compile`
+    with Inductor's freezing, which folds the weights as constants (compiled on first call)."""
+    jit = torch.jit
+    if hasattr(jit, "freeze") and hasattr(jit, "optimize_for_inference"):
+        frozen = jit.optimize_for_inference(jit.freeze(jit.trace(model, example)))
+        return frozen, "torch.jit.freeze + optimize_for_inference"
+    import torch._inductor.config as inductor
+
+    inductor.freezing = True
+    return torch.compile(model), "torch.compile, Inductor freezing"
+
+
 def main():
     ap = arguments()
     ap.add_argument("--golden")
@@ -207,10 +222,9 @@ def main():
     say(kind=a.kind, channels_last_seconds=seconds)
     model = model.to(memory_format=torch.contiguous_format)
     with torch.inference_mode():
-        frozen = torch.jit.optimize_for_inference(
-            torch.jit.freeze(torch.jit.trace(model, batches[0])))
+        frozen, mode = freeze(model, batches[0])
         seconds, got = timed_forward(frozen, batches, a.repeats)
-    say(kind=a.kind, frozen_seconds=seconds,
+    say(kind=a.kind, frozen_seconds=seconds, frozen_mode=mode,
         frozen_max_abs_diff_from_ours=float(np.abs(got.numpy() - ours).max()))
 
     paths = [p for p in open(a.images).read().splitlines() if p]

@@ -10,6 +10,9 @@ then, on the threads, batches and size that xtask gives, prints JSON lines for x
 - the agreement of its features with ours on those images;
 - the whole job: decode, resize, normalise, batch and run every image of a list, then write
   the features, with one thread decoding the next batch beside the model.
+
+With `--forward-only` it times the forward pass of the graph it wrote before, and stops: xtask
+runs it between its own timings, so that the two sides are timed in alternation.
 """
 
 import concurrent.futures
@@ -145,10 +148,13 @@ def mobilenet_v2(w):
 def main():
     ap = arguments()
     ap.add_argument("--model-out", required=True, help="where to write the .onnx graph")
+    ap.add_argument("--forward-only", action="store_true",
+                    help="time the forward pass of the graph already at --model-out, no job")
     a = ap.parse_args()
-    weights = {k: v.astype(np.float32) for k, v in load_file(a.weights).items()}
-    model = (mobilenet_v2 if a.kind == "mobilenet-v2" else efficientnet_lite0)(weights)
-    onnx.save(model, a.model_out)
+    if not a.forward_only:
+        weights = {k: v.astype(np.float32) for k, v in load_file(a.weights).items()}
+        model = (mobilenet_v2 if a.kind == "mobilenet-v2" else efficientnet_lite0)(weights)
+        onnx.save(model, a.model_out)
     opts = ort.SessionOptions()
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
@@ -170,6 +176,8 @@ def main():
     ours = np.fromfile(a.ours, "<f4").reshape(feats.shape)
     say(kind=a.kind, onnxruntime=ort.__version__, images=len(x), seconds=seconds,
         max_abs_diff_from_ours=float(np.abs(feats - ours).max()))
+    if a.forward_only:
+        return
 
     paths = [p for p in open(a.images).read().splitlines() if p]
     chunks = [paths[i:i + a.batch] for i in range(0, len(paths), a.batch)]

@@ -1,6 +1,6 @@
 //! `cargo xtask bench extract [--against-pytorch | --against-onnxruntime]`: the backbones'
 //! forward-pass rate on 320 ETH-80 images and the whole `curio extract` job on all of ETH-80,
-//! optionally beside PyTorch (eager NCHW, channels-last, frozen + optimize_for_inference;
+//! optionally beside PyTorch (eager NCHW, channels-last, frozen or compiled for inference;
 //! `harness/extract_bench.py`) and ONNX Runtime (graphs built from our weights, every graph
 //! optimisation on; `harness/onnx_bench.py`) on the same images, threads, batch and size. Both
 //! harnesses are built into the binary; their packages are installed with pip into the cache.
@@ -104,7 +104,11 @@ fn run_harness(
     let mut cmd = Command::new(python());
     cmd.arg(&path).env("PYTHONPATH", env);
     for (k, v) in args {
-        cmd.arg(format!("--{k}")).arg(v);
+        // An empty value is a flag.
+        cmd.arg(format!("--{k}"));
+        if !v.is_empty() {
+            cmd.arg(v);
+        }
     }
     let out = cmd
         .output()
@@ -123,6 +127,42 @@ fn run_harness(
         }
     }
     Ok(merged)
+}
+
+/// Rounds of [`paired_rounds`].
+const ROUNDS: usize = 5;
+
+/// `ROUNDS` ratios `theirs / ours` of forward-pass seconds, the two timed back to back in each
+/// round and in turn first, so that a machine whose speed drifts over seconds or minutes (a
+/// shared VM) slows both sides of a ratio alike.
+fn paired_rounds(
+    mut ours: impl FnMut() -> Result<f64>,
+    mut theirs: impl FnMut() -> Result<f64>,
+) -> Result<Vec<f64>> {
+    (0..ROUNDS)
+        .map(|round| {
+            let (o, t) = if round % 2 == 0 {
+                let o = ours()?;
+                (o, theirs()?)
+            } else {
+                let t = theirs()?;
+                (ours()?, t)
+            };
+            Ok(t / o)
+        })
+        .collect()
+}
+
+/// The median of `v` (the mean of the middle two for an even length); `v` is not empty.
+fn median(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let m = s.len() / 2;
+    if s.len() % 2 == 1 {
+        s[m]
+    } else {
+        (s[m - 1] + s[m]) / 2.0
+    }
 }
 
 fn num(m: &serde_json::Map<String, Value>, k: &str) -> Result<f64> {
@@ -174,15 +214,18 @@ pub fn run(cache: &Path, root: &Path, against_pytorch: bool, against_ort: bool) 
             .map(|s| x.narrow(0, s, BATCH.min(n - s)))
             .collect::<candle_core::Result<_>>()?;
         net.features_tensor(&batches[0])?;
-        let t = Instant::now();
-        let mut ours = Vec::new();
-        for _ in 0..REPEATS {
-            ours = batches
-                .iter()
-                .map(|b| net.features_tensor(b))
-                .collect::<curio_core::Result<Vec<_>>>()?;
-        }
-        let forward = t.elapsed().as_secs_f64() / REPEATS as f64;
+        let time_ours = || -> Result<(f64, Vec<Tensor>)> {
+            let t = Instant::now();
+            let mut ours = Vec::new();
+            for _ in 0..REPEATS {
+                ours = batches
+                    .iter()
+                    .map(|b| net.features_tensor(b))
+                    .collect::<curio_core::Result<Vec<_>>>()?;
+            }
+            Ok((t.elapsed().as_secs_f64() / REPEATS as f64, ours))
+        };
+        let (forward, ours) = time_ours()?;
         let job = curio_features::Job::new(&index, &net, "bench");
         let t = Instant::now();
         curio_features::extract(
@@ -266,6 +309,21 @@ pub fn run(cache: &Path, root: &Path, against_pytorch: bool, against_ort: bool) 
             if diff > 1e-4 {
                 bail!("{}: ONNX Runtime's features differ from ours by {diff:.1e} (> 1e-4): the graph is not our model", kind.name());
             }
+            a.push(("forward-only", String::new()));
+            let ratios = paired_rounds(
+                || Ok(time_ours()?.0),
+                || {
+                    num(
+                        &run_harness(ort_env, "onnx_bench.py", ORT_SCRIPT, &a)?,
+                        "seconds",
+                    )
+                },
+            )?;
+            println!(
+                "  forward pass, {ROUNDS} paired rounds (the two sides timed in alternation): curio {} x ONNX Runtime, median {:.2}x (target >= 1.0)",
+                ratios.iter().map(|r| format!("{r:.2}")).collect::<Vec<_>>().join(" / "),
+                median(&ratios)
+            );
         }
         let Some(env) = &env else { continue };
         args.push(("out", tmp.join("pytorch.npy").display().to_string()));
@@ -289,7 +347,8 @@ pub fn run(cache: &Path, root: &Path, against_pytorch: bool, against_ort: bool) 
         );
         let frozen = num(&py, "frozen_seconds")?;
         println!(
-            "  forward pass, PyTorch frozen (torch.jit.freeze + optimize_for_inference): {:.1} images/s -> curio {:.2}x",
+            "  forward pass, PyTorch frozen ({}): {:.1} images/s -> curio {:.2}x",
+            py.get("frozen_mode").and_then(Value::as_str).unwrap_or("?"),
             rate(n, frozen),
             frozen / forward
         );
@@ -310,4 +369,30 @@ pub fn run(cache: &Path, root: &Path, against_pytorch: bool, against_ort: bool) 
     }
     let _ = std::fs::remove_dir_all(&tmp);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::cell::RefCell;
+
+    #[test]
+    fn paired_rounds_take_turns_going_first_and_divide_theirs_by_ours() {
+        let log = RefCell::new(String::new());
+        let ours = || {
+            log.borrow_mut().push('o');
+            Ok(2.0)
+        };
+        let mut t = 0.0;
+        let theirs = || {
+            log.borrow_mut().push('t');
+            t += 1.0;
+            Ok(t)
+        };
+        let r = paired_rounds(ours, theirs).unwrap();
+        assert_eq!(*log.borrow(), "ottoottoot");
+        assert_eq!(r, vec![0.5, 1.0, 1.5, 2.0, 2.5]);
+        assert_eq!(median(&r), 1.5);
+        assert_eq!(median(&[3.0, 1.0, 2.0, 10.0]), 2.5);
+    }
 }
