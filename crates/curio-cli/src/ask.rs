@@ -50,8 +50,13 @@ pub fn run(
         }
         write!(out, "> ")?;
         out.flush()?;
+        // While the person reads and types, the answer's pseudo-exemplars are drawn.
         let mut line = String::new();
-        if answers.read_line(&mut line)? == 0 {
+        let read = std::thread::scope(|s| {
+            s.spawn(|| session.draw_ahead(q.id));
+            answers.read_line(&mut line)
+        });
+        if read? == 0 {
             writeln!(out)?;
             writeln!(
                 out,

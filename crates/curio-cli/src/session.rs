@@ -70,6 +70,9 @@ pub struct Session<'a> {
     ids: curio_eval::CandidateIds,
     /// IDX files read for [`Session::open_image`].
     idx: curio_data::IdxCache,
+    /// The open question's id and its round's learning generator after
+    /// [`Session::draw_ahead`] drew the pseudo-exemplars with it.
+    ahead: Option<(u64, curio_core::CurioRng)>,
 }
 
 fn extra_u64(s: &LearnerState, key: &str) -> Option<u64> {
@@ -201,6 +204,7 @@ impl<'a> Session<'a> {
             candidates: cfg.protocol.candidates,
             ids: curio_eval::CandidateIds::new(prep.instances.len(), seed),
             idx: Default::default(),
+            ahead: None,
         })
     }
 
@@ -259,6 +263,19 @@ impl<'a> Session<'a> {
         Ok(Some(q))
     }
 
+    /// Draw the pseudo-exemplars that learning an answer to the open question `id` needs, e.g.
+    /// while the person considers it, so that [`Session::answer`] only clusters and trains. The
+    /// learned state is the same, bit for bit, as without it; a skip leaves it unused.
+    pub fn draw_ahead(&mut self, id: u64) {
+        let Some(q) = self.open.as_ref().filter(|q| q.id == id) else {
+            return;
+        };
+        let rows = self.prep.instances[q.instance].nrows();
+        let mut rng = seeded_rng(self.seed, LEARN_STREAM + self.round);
+        self.learner.draw_ahead(rows, &mut rng);
+        self.ahead = Some((id, rng));
+    }
+
     /// Answer question `id` with a class name (a new name makes a new class), or skip it
     /// (`None`). The answer is learned and the state file written before this returns; it
     /// returns whether the name was a new class.
@@ -272,6 +289,15 @@ impl<'a> Session<'a> {
         let mut names = self.state.class_names.clone();
         let mut asked = self.asked.clone();
         let mut new = false;
+        // Draws made ahead for this question are learned with the generator that made them;
+        // any others are dropped, so that no answer is learned from another round's draws.
+        let ahead = match self.ahead.take() {
+            Some((open, rng)) if open == id && answer.is_some() => Some(rng),
+            _ => {
+                self.learner.discard_ahead();
+                None
+            }
+        };
         if let Some(name) = answer {
             let label = match names.iter().position(|c| c == name) {
                 Some(l) => l,
@@ -281,11 +307,13 @@ impl<'a> Session<'a> {
                     names.len() - 1
                 }
             };
-            self.learner.learn(
-                self.prep.instances[q.instance].view(),
-                label,
-                &mut seeded_rng(self.seed, LEARN_STREAM + self.round),
-            )?;
+            let mut rng = ahead.unwrap_or_else(|| seeded_rng(self.seed, LEARN_STREAM + self.round));
+            let features = self.prep.instances[q.instance].view();
+            if let Err(e) = self.learner.learn(features, label, &mut rng) {
+                // A retry starts the round's generator afresh: it must draw afresh too.
+                self.learner.discard_ahead();
+                return Err(e.into());
+            }
             asked.push(self.prep.names[q.instance].clone());
         }
         let round = self.round + 1;
@@ -413,6 +441,43 @@ kind = "random"
             labels,
             n_classes: 2,
             features: None,
+        }
+    }
+
+    #[test]
+    fn drawing_ahead_learns_the_same_bits_through_answers_and_skips() {
+        let dir = tempfile::tempdir().unwrap();
+        let prep = prepared();
+        let registry = Registry::with_builtins();
+        // Answer, skip, answer, answer, drawing ahead before the questions that `ahead` says:
+        // the skipped question's draws must not serve the next answer.
+        let teach = |ahead: [bool; 4], file: &str| {
+            let mut cfg = curio_eval::EvalConfig::parse(CONFIG, "t.toml".as_ref()).unwrap();
+            let path = dir.path().join(file);
+            let mut s = Session::open(&mut cfg, &prep, &path, 3, &registry).unwrap();
+            let answers = [Some("cup"), None, Some("pen"), Some("cup")];
+            let mut after = Vec::new();
+            for (answer, ahead) in answers.into_iter().zip(ahead) {
+                let q = s.question().unwrap().unwrap();
+                if ahead {
+                    s.draw_ahead(q.id);
+                }
+                s.answer(q.id, answer).unwrap();
+                // The head is rebuilt each time: compare it after every answer.
+                after.push((s.learner.memory().clone(), s.learner.classifier().state()));
+            }
+            after
+        };
+        let plain = teach([false; 4], "plain.json");
+        for (k, ahead) in [[true; 4], [true, true, false, false]]
+            .into_iter()
+            .enumerate()
+        {
+            let got = teach(ahead, &format!("ahead{k}.json"));
+            for (round, (p, g)) in plain.iter().zip(&got).enumerate() {
+                assert!(p.0 == g.0, "{ahead:?}: the memories differ after {round}");
+                assert!(p.1 == g.1, "{ahead:?}: the heads differ after {round}");
+            }
         }
     }
 

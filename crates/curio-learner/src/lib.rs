@@ -71,7 +71,20 @@ pub struct Learner {
     /// The training set's rows, kept between increments: the set grows with every increment,
     /// and a fresh allocation of it each time costs page faults as large as the copy.
     rows: Vec<f32>,
+    /// Pseudo-exemplars drawn ahead into `rows` ([`Learner::draw_ahead`]).
+    ahead: Option<Ahead>,
     times: IncrementTimes,
+}
+
+/// What [`Learner::draw_ahead`] left in the row buffer.
+#[derive(Debug)]
+struct Ahead {
+    /// The increment count they were drawn at: they are used only while it is unchanged.
+    at: usize,
+    /// The class position of each row.
+    y: Vec<usize>,
+    /// How long drawing them took.
+    took: std::time::Duration,
 }
 
 /// How long the parts of the last successful increment took (wall time), for benchmarks and
@@ -84,6 +97,9 @@ pub struct IncrementTimes {
     pub clustering: std::time::Duration,
     /// Fitting the classifier.
     pub fit: std::time::Duration,
+    /// The pseudo-exemplars had been drawn ahead ([`Learner::draw_ahead`]); `rehearsal` is then
+    /// what drawing them took then.
+    pub drawn_ahead: bool,
 }
 
 impl Learner {
@@ -103,6 +119,7 @@ impl Learner {
             threshold: None,
             increments: 0,
             rows: Vec::new(),
+            ahead: None,
             times: IncrementTimes::default(),
         }
     }
@@ -138,6 +155,29 @@ impl Learner {
         rng: &mut dyn RngCore,
     ) -> Result<()> {
         self.learn_increment(&[Labeled { features, label }], rng)
+    }
+
+    /// Draw the next increment's pseudo-exemplars now, e.g. while a person considers the
+    /// question, so that the increment that follows only clusters and trains. They depend only
+    /// on what is learned already and on `rng`, so with the same generator passed on to the
+    /// next [`Learner::learn_increment`] the result is the same, bit for bit, as drawing them
+    /// there. `rows_to_come` is the number of feature rows the increment is expected to bring
+    /// (room is kept for them). Anything that changes the learner first (an increment,
+    /// [`Learner::restore`]) discards the draws, and the increment draws afresh.
+    pub fn draw_ahead(&mut self, rows_to_come: usize, rng: &mut dyn RngCore) {
+        let start = std::time::Instant::now();
+        let y = self.draw_rows(rows_to_come, rng);
+        self.ahead = Some(Ahead {
+            at: self.increments,
+            y,
+            took: start.elapsed(),
+        });
+    }
+
+    /// Forget the draws of [`Learner::draw_ahead`], e.g. when the increment they were for will
+    /// not be learned with the generator that drew them.
+    pub fn discard_ahead(&mut self) {
+        self.ahead = None;
     }
 
     /// Learn several labeled instances as one increment.
@@ -187,42 +227,14 @@ impl Learner {
             self.memory.dim = dim;
         }
         // 1. Pseudo-exemplars of what every class held before this increment, drawn straight
-        // into the training-row buffer kept from the last increment.
+        // into the training-row buffer kept from the last increment (or drawn there ahead).
         let start = std::time::Instant::now();
-        let mut rows = std::mem::take(&mut self.rows);
-        rows.clear();
-        let mut y: Vec<usize> = Vec::new();
-        let represented: Vec<usize> = self
-            .memory
-            .classes
-            .iter()
-            .map(|c| c.represented() as usize)
-            .collect();
-        let caps = match &self.rehearsal_budget {
-            Some(b) => b.caps(&represented),
-            None => represented.clone(),
-        };
         let new_rows: usize = batch.iter().map(|b| b.features.nrows()).sum();
-        let capacity = self
-            .classifier
-            .rows_capacity(caps.iter().sum::<usize>() + new_rows, dim);
-        let had = rows.capacity();
-        rows.reserve(capacity);
-        // A buffer just allocated has its pages mapped on a second thread while the draws fill
-        // it; one kept from the last increment was mapped then.
-        let pseudo: usize = caps.iter().sum();
-        let fresh = if rows.capacity() != had {
-            pseudo * dim
-        } else {
-            0
+        let (mut y, ahead) = match self.ahead.take() {
+            Some(a) if a.at == self.increments => (a.y, Some(a.took)),
+            _ => (self.draw_rows(new_rows, rng), None),
         };
-        curio_core::prefault::filling(&mut rows, fresh, |rows| {
-            for (i, class) in self.memory.classes.iter().enumerate() {
-                let at_most = (caps[i] < represented[i]).then_some(caps[i]);
-                let n = self.rehearsal.generate_into(class, dim, at_most, rng, rows);
-                y.extend(std::iter::repeat_n(i, n));
-            }
-        });
+        let mut rows = std::mem::take(&mut self.rows);
         let drawn = std::time::Instant::now();
         // 2. Cluster the new features; 4. they are trained on as they are.
         let increment = self.increments as u64 + 1;
@@ -262,12 +274,54 @@ impl Learner {
         self.rows = data.x.into_raw_vec_and_offset().0;
         fitted?;
         self.times = IncrementTimes {
-            rehearsal: drawn - start,
+            rehearsal: ahead.unwrap_or(drawn - start),
             clustering: clustered - drawn,
             fit: clustered.elapsed(),
+            drawn_ahead: ahead.is_some(),
         };
         self.increments += 1;
         Ok(())
+    }
+
+    /// Clear the kept row buffer and draw every learned class's pseudo-exemplars into it, with
+    /// room for `new_rows` more rows; their class positions.
+    fn draw_rows(&mut self, new_rows: usize, rng: &mut dyn RngCore) -> Vec<usize> {
+        let dim = self.memory.dim;
+        let mut rows = std::mem::take(&mut self.rows);
+        rows.clear();
+        let mut y: Vec<usize> = Vec::new();
+        let represented: Vec<usize> = self
+            .memory
+            .classes
+            .iter()
+            .map(|c| c.represented() as usize)
+            .collect();
+        let caps = match &self.rehearsal_budget {
+            Some(b) => b.caps(&represented),
+            None => represented.clone(),
+        };
+        let capacity = self
+            .classifier
+            .rows_capacity(caps.iter().sum::<usize>() + new_rows, dim);
+        let had = rows.capacity();
+        rows.reserve(capacity);
+        // A buffer just allocated has its pages mapped on a second thread while the draws fill
+        // it; one kept from the last increment was mapped then.
+        let pseudo: usize = caps.iter().sum();
+        let fresh = if rows.capacity() != had {
+            pseudo * dim
+        } else {
+            0
+        };
+        curio_core::prefault::filling(&mut rows, fresh, |rows| {
+            for (i, class) in self.memory.classes.iter().enumerate() {
+                let at_most = (caps[i] < represented[i]).then_some(caps[i]);
+                let n = self.rehearsal.generate_into(class, dim, at_most, rng, rows);
+                y.extend(std::iter::repeat_n(i, n));
+            }
+        });
+        self.rows = rows;
+        y
     }
 
     /// Class probabilities; columns follow [`Learner::labels`].
@@ -336,6 +390,7 @@ impl Learner {
         self.classifier.load_state(classifier)?;
         self.memory = memory;
         self.increments = increments;
+        self.ahead = None;
         Ok(())
     }
 
@@ -601,6 +656,87 @@ mod tests {
         fn load_state(&mut self, _state: &curio_core::ClassifierState) -> Result<()> {
             Ok(())
         }
+    }
+
+    fn linear_learner() -> Learner {
+        Learner::new(
+            Box::new(AggVarParams { threshold: 0.5 }.check().unwrap()),
+            Box::new(GaussianParams::default().check().unwrap()),
+            Box::new(
+                curio_classifier::LinearHeadParams::default()
+                    .check()
+                    .unwrap(),
+            ),
+        )
+    }
+
+    fn four_d_blob(c: f32, n: usize) -> Array2<f32> {
+        Array2::from_shape_fn((n, 4), |(i, j)| {
+            c * 3.0 + ((i * 7 + j * 3) % 5) as f32 * 0.1
+        })
+    }
+
+    /// Bits of the learner's memory, head and probabilities on a few points.
+    fn fingerprint(l: &Learner) -> (ClusterMemory, curio_core::ClassifierState, Vec<u32>) {
+        let p = l.predict_proba(four_d_blob(1.0, 3).view()).unwrap();
+        (
+            l.memory().clone(),
+            l.classifier().state(),
+            p.iter().map(|v| v.to_bits()).collect(),
+        )
+    }
+
+    #[test]
+    fn drawing_ahead_gives_the_bits_of_drawing_in_the_increment() {
+        let teach = |ahead: bool| {
+            let mut l = linear_learner();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+            let mut used = Vec::new();
+            for (label, n) in [(0, 6), (1, 5), (0, 4), (2, 6), (1, 3)] {
+                let x = four_d_blob(label as f32, n);
+                if ahead {
+                    l.draw_ahead(x.nrows(), &mut rng);
+                }
+                l.learn(x.view(), label, &mut rng).unwrap();
+                used.push(l.last_increment_times().drawn_ahead);
+            }
+            (fingerprint(&l), used)
+        };
+        let (inline, not_used) = teach(false);
+        let (ahead, used) = teach(true);
+        assert_eq!(not_used, vec![false; 5]);
+        assert_eq!(used, vec![true; 5]);
+        assert!(inline == ahead, "drawing ahead changed the learner");
+    }
+
+    #[test]
+    fn draws_made_before_a_restore_are_not_used() {
+        // Two learners with as many increments but different memories.
+        let (mut a, mut b) = (linear_learner(), linear_learner());
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        for label in [0, 1] {
+            a.learn(four_d_blob(label as f32, 4).view(), label, &mut rng)
+                .unwrap();
+            b.learn(four_d_blob(label as f32 + 0.5, 6).view(), label, &mut rng)
+                .unwrap();
+        }
+        let x = four_d_blob(2.0, 3);
+        let mut want = linear_learner();
+        want.restore(b.memory().clone(), &b.classifier().state(), 2)
+            .unwrap();
+        want.learn(x.view(), 2, &mut rand_chacha::ChaCha8Rng::seed_from_u64(5))
+            .unwrap();
+        // `a` draws ahead from its own memory, then is restored to `b`'s.
+        a.draw_ahead(3, &mut rand_chacha::ChaCha8Rng::seed_from_u64(7));
+        a.restore(b.memory().clone(), &b.classifier().state(), 2)
+            .unwrap();
+        a.learn(x.view(), 2, &mut rand_chacha::ChaCha8Rng::seed_from_u64(5))
+            .unwrap();
+        assert!(!a.last_increment_times().drawn_ahead);
+        assert!(
+            fingerprint(&a) == fingerprint(&want),
+            "stale draws were used"
+        );
     }
 
     #[test]

@@ -124,29 +124,38 @@ struct Timed {
 }
 
 /// One increment as a person's answer costs it, timed: 5 candidates drawn from `pool` and
-/// scored, the chosen one learned, the test set predicted.
+/// scored, the chosen one learned, the test set predicted. With `ahead`, the pseudo-exemplars
+/// are drawn once the question is chosen ([`curio_learner::Learner::draw_ahead`], as `curio
+/// ask` does while the person answers), and that time is left out.
 fn timed_increment(
     l: &mut curio_learner::Learner,
     prep: &curio_eval::Prepared,
     strat: &dyn curio_core::QueryStrategy,
     pool: &[usize],
     rng: &mut curio_core::CurioRng,
+    ahead: bool,
 ) -> Result<Timed> {
-    let start = Instant::now();
+    let mut start = Instant::now();
     let ids = curio_eval::CandidateIds::new(prep.instances.len(), 0);
     let (drawn, cands) = curio_eval::draw_candidates(prep, pool, 5, &ids, rng);
     let sel = strat.select(l, &cands, 1, rng)?;
     let chosen = start.elapsed();
     let i = drawn[sel.chosen[0]];
+    if ahead {
+        let answered = Instant::now();
+        l.draw_ahead(prep.instances[i].nrows(), rng);
+        start += answered.elapsed();
+    }
     l.learn(prep.instances[i].view(), prep.labels[i], rng)?;
     let learned = start.elapsed();
     let _acc = l.accuracy(prep.test_x.view(), &prep.test_y)?;
     let seconds = start.elapsed().as_secs_f64();
     let t = l.last_increment_times();
     let parts = format!(
-        "choosing {:.2} s, rehearsal draws {:.2} s, clustering {:.2} s, head {:.2} s, test accuracy {:.2} s",
+        "choosing {:.2} s, rehearsal draws {:.2} s{}, clustering {:.2} s, head {:.2} s, test accuracy {:.2} s",
         chosen.as_secs_f64(),
         t.rehearsal.as_secs_f64(),
+        if t.drawn_ahead { " (ahead)" } else { "" },
         t.clustering.as_secs_f64(),
         t.fit.as_secs_f64(),
         seconds - learned.as_secs_f64(),
@@ -273,7 +282,7 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
             let mut l = registry.learner(&cfg)?;
             l.restore(memory.clone(), &Default::default(), t - 1)?;
             let pool: Vec<usize> = (t - 1..400).collect();
-            let timed = timed_increment(&mut l, &prep, strat.as_ref(), &pool, &mut rng)?;
+            let timed = timed_increment(&mut l, &prep, strat.as_ref(), &pool, &mut rng, false)?;
             let rehearsed = match budget {
                 None => memory.represented(),
                 Some(b) => {
@@ -294,6 +303,15 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
             );
             if t == 400 && budget.is_none() {
                 println!("  {}", timed.parts);
+                // One training-row buffer at a time, as in a session.
+                drop(l);
+                let mut l = registry.learner(&cfg)?;
+                l.restore(memory.clone(), &Default::default(), t - 1)?;
+                let timed = timed_increment(&mut l, &prep, strat.as_ref(), &pool, &mut rng, true)?;
+                println!(
+                    "increment {t}, the draws made while the person answers (not counted): {:.2} s\n  {}",
+                    timed.seconds, timed.parts
+                );
             }
         }
     }
@@ -304,18 +322,25 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
         classifier: learner.classifier.clone().with("warm_start", true),
         ..learner.clone()
     };
-    let mut l = registry.learner(&warm)?;
-    l.restore(memory, &Default::default(), 399)?;
-    l.learn(prep.instances[399].view(), prep.labels[399], &mut rng)?;
-    let timed = timed_increment(&mut l, &prep, strat.as_ref(), &[399], &mut rng)?;
     let head = curio_classifier::LinearHeadParams::default();
-    println!(
-        "increment 401, head warm start ({} passes instead of 25, from {} x the last weights): {:.2} s (target <= 0.5 s)\n  {}",
-        head.warm_epochs,
-        head.warm_keep,
-        timed.seconds,
-        timed.parts,
-    );
+    for ahead in [false, true] {
+        let mut l = registry.learner(&warm)?;
+        l.restore(memory.clone(), &Default::default(), 399)?;
+        l.learn(prep.instances[399].view(), prep.labels[399], &mut rng)?;
+        let timed = timed_increment(&mut l, &prep, strat.as_ref(), &[399], &mut rng, ahead)?;
+        println!(
+            "increment 401, head warm start ({} passes instead of 25, from {} x the last weights){}: {:.2} s (target <= 0.5 s)\n  {}",
+            head.warm_epochs,
+            head.warm_keep,
+            if ahead {
+                ", the draws made while the person answers (not counted)"
+            } else {
+                ""
+            },
+            timed.seconds,
+            timed.parts,
+        );
+    }
     println!(
         "peak memory of the process (protocol and increments): {}",
         curio_eval::peak_memory_bytes().map_or("unknown".into(), |b| format!(
