@@ -70,9 +70,10 @@ pub struct Session<'a> {
     ids: curio_eval::CandidateIds,
     /// IDX files read for [`Session::open_image`].
     idx: curio_data::IdxCache,
-    /// The open question's id and its round's learning generator after
-    /// [`Session::draw_ahead`] drew the pseudo-exemplars with it.
-    ahead: Option<(u64, curio_core::CurioRng)>,
+    /// The open question's learning generator after [`Session::draw_ahead`] drew the
+    /// pseudo-exemplars with it (only the open question is drawn for, and answering it takes
+    /// this).
+    ahead: Option<curio_core::CurioRng>,
 }
 
 fn extra_u64(s: &LearnerState, key: &str) -> Option<u64> {
@@ -271,9 +272,14 @@ impl<'a> Session<'a> {
             return;
         };
         let rows = self.prep.instances[q.instance].nrows();
-        let mut rng = seeded_rng(self.seed, LEARN_STREAM + self.round);
+        let mut rng = self.learn_rng();
         self.learner.draw_ahead(rows, &mut rng);
-        self.ahead = Some((id, rng));
+        self.ahead = Some(rng);
+    }
+
+    /// The generator this round's answer is learned with.
+    fn learn_rng(&self) -> curio_core::CurioRng {
+        seeded_rng(self.seed, LEARN_STREAM + self.round)
     }
 
     /// Answer question `id` with a class name (a new name makes a new class), or skip it
@@ -289,10 +295,10 @@ impl<'a> Session<'a> {
         let mut names = self.state.class_names.clone();
         let mut asked = self.asked.clone();
         let mut new = false;
-        // Draws made ahead for this question are learned with the generator that made them;
-        // any others are dropped, so that no answer is learned from another round's draws.
+        // Draws made ahead for this question are learned with the generator that made them; a
+        // skip drops them, so that no later answer is learned from this round's draws.
         let ahead = match self.ahead.take() {
-            Some((open, rng)) if open == id && answer.is_some() => Some(rng),
+            Some(rng) if answer.is_some() => Some(rng),
             _ => {
                 self.learner.discard_ahead();
                 None
@@ -307,7 +313,7 @@ impl<'a> Session<'a> {
                     names.len() - 1
                 }
             };
-            let mut rng = ahead.unwrap_or_else(|| seeded_rng(self.seed, LEARN_STREAM + self.round));
+            let mut rng = ahead.unwrap_or_else(|| self.learn_rng());
             let features = self.prep.instances[q.instance].view();
             if let Err(e) = self.learner.learn(features, label, &mut rng) {
                 // A retry starts the round's generator afresh: it must draw afresh too.

@@ -76,11 +76,10 @@ pub struct Learner {
     times: IncrementTimes,
 }
 
-/// What [`Learner::draw_ahead`] left in the row buffer.
+/// What [`Learner::draw_ahead`] left in the row buffer. Only an increment (which takes it) and
+/// [`Learner::restore`] (which drops it) change what it was drawn from.
 #[derive(Debug)]
 struct Ahead {
-    /// The increment count they were drawn at: they are used only while it is unchanged.
-    at: usize,
     /// The class position of each row.
     y: Vec<usize>,
     /// How long drawing them took.
@@ -168,7 +167,6 @@ impl Learner {
         let start = std::time::Instant::now();
         let y = self.draw_rows(rows_to_come, rng);
         self.ahead = Some(Ahead {
-            at: self.increments,
             y,
             took: start.elapsed(),
         });
@@ -231,8 +229,8 @@ impl Learner {
         let start = std::time::Instant::now();
         let new_rows: usize = batch.iter().map(|b| b.features.nrows()).sum();
         let (mut y, ahead) = match self.ahead.take() {
-            Some(a) if a.at == self.increments => (a.y, Some(a.took)),
-            _ => (self.draw_rows(new_rows, rng), None),
+            Some(a) => (a.y, Some(a.took)),
+            None => (self.draw_rows(new_rows, rng), None),
         };
         let mut rows = std::mem::take(&mut self.rows);
         let drawn = std::time::Instant::now();

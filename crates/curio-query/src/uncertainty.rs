@@ -102,17 +102,16 @@ impl QueryStrategy for Uncertainty {
         let mut out = Vec::with_capacity(candidates.len());
         for c in candidates {
             let p = learner.predict_proba(c.features)?;
-            if self.kind == UncertaintyKind::Disagreement {
-                out.push(disagreement(p.view()));
-                continue;
-            }
-            let s: f64 = p
-                .rows()
-                .into_iter()
-                .map(|r| per_image(self.kind, r))
-                .sum::<f64>()
-                / p.nrows().max(1) as f64;
-            out.push(s);
+            out.push(match self.kind {
+                UncertaintyKind::Disagreement => disagreement(p.view()),
+                kind => {
+                    p.rows()
+                        .into_iter()
+                        .map(|r| per_image(kind, r))
+                        .sum::<f64>()
+                        / p.nrows().max(1) as f64
+                }
+            });
         }
         Ok(Some(out))
     }

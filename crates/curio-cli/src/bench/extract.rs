@@ -153,18 +153,6 @@ fn paired_rounds(
         .collect()
 }
 
-/// The median of `v` (the mean of the middle two for an even length); `v` is not empty.
-fn median(v: &[f64]) -> f64 {
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    let m = s.len() / 2;
-    if s.len() % 2 == 1 {
-        s[m]
-    } else {
-        (s[m - 1] + s[m]) / 2.0
-    }
-}
-
 fn num(m: &serde_json::Map<String, Value>, k: &str) -> Result<f64> {
     m.get(k)
         .and_then(Value::as_f64)
@@ -322,7 +310,7 @@ pub fn run(cache: &Path, root: &Path, against_pytorch: bool, against_ort: bool) 
             println!(
                 "  forward pass, {ROUNDS} paired rounds (the two sides timed in alternation): curio {} x ONNX Runtime, median {:.2}x (target >= 1.0)",
                 ratios.iter().map(|r| format!("{r:.2}")).collect::<Vec<_>>().join(" / "),
-                median(&ratios)
+                curio_novelty::quantile(&ratios, 0.5).unwrap_or(f64::NAN)
             );
         }
         let Some(env) = &env else { continue };
@@ -392,7 +380,10 @@ mod tests {
         let r = paired_rounds(ours, theirs).unwrap();
         assert_eq!(*log.borrow(), "ottoottoot");
         assert_eq!(r, vec![0.5, 1.0, 1.5, 2.0, 2.5]);
-        assert_eq!(median(&r), 1.5);
-        assert_eq!(median(&[3.0, 1.0, 2.0, 10.0]), 2.5);
+        assert_eq!(curio_novelty::quantile(&r, 0.5), Some(1.5));
+        assert_eq!(
+            curio_novelty::quantile(&[3.0, 1.0, 2.0, 10.0], 0.5),
+            Some(2.5)
+        );
     }
 }

@@ -264,6 +264,12 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
         Some(curio_learner::RehearsalBudget::PerClass(500)),
         Some(curio_learner::RehearsalBudget::Total(2000)),
     ];
+    // A learner of `cfg` holding the memory of the first `increments` instances.
+    let restored = |cfg: &LearnerConfig, memory: &curio_core::ClusterMemory, increments: usize| {
+        let mut l = registry.learner(cfg)?;
+        l.restore(memory.clone(), &Default::default(), increments)?;
+        anyhow::Ok(l)
+    };
     for t in [10usize, 50, 200, 400] {
         while done < t - 1 {
             let i = done;
@@ -279,8 +285,7 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
                 rehearsal_budget: *budget,
                 ..learner.clone()
             };
-            let mut l = registry.learner(&cfg)?;
-            l.restore(memory.clone(), &Default::default(), t - 1)?;
+            let mut l = restored(&cfg, &memory, t - 1)?;
             let pool: Vec<usize> = (t - 1..400).collect();
             let timed = timed_increment(&mut l, &prep, strat.as_ref(), &pool, &mut rng, false)?;
             let rehearsed = match budget {
@@ -305,8 +310,7 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
                 println!("  {}", timed.parts);
                 // One training-row buffer at a time, as in a session.
                 drop(l);
-                let mut l = registry.learner(&cfg)?;
-                l.restore(memory.clone(), &Default::default(), t - 1)?;
+                let mut l = restored(&cfg, &memory, t - 1)?;
                 let timed = timed_increment(&mut l, &prep, strat.as_ref(), &pool, &mut rng, true)?;
                 println!(
                     "increment {t}, the draws made while the person answers (not counted): {:.2} s\n  {}",
@@ -324,8 +328,7 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
     };
     let head = curio_classifier::LinearHeadParams::default();
     for ahead in [false, true] {
-        let mut l = registry.learner(&warm)?;
-        l.restore(memory.clone(), &Default::default(), 399)?;
+        let mut l = restored(&warm, &memory, 399)?;
         l.learn(prep.instances[399].view(), prep.labels[399], &mut rng)?;
         let timed = timed_increment(&mut l, &prep, strat.as_ref(), &[399], &mut rng, ahead)?;
         println!(
