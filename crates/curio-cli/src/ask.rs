@@ -52,10 +52,7 @@ pub fn run(
         out.flush()?;
         // While the person reads and types, the answer's pseudo-exemplars are drawn.
         let mut line = String::new();
-        let read = std::thread::scope(|s| {
-            s.spawn(|| session.draw_ahead(q.id));
-            answers.read_line(&mut line)
-        });
+        let read = session.draw_ahead_while(q.id, |_| answers.read_line(&mut line));
         if read? == 0 {
             writeln!(out)?;
             writeln!(

@@ -53,6 +53,40 @@ pub enum Refused {
     NotOpen(u64),
 }
 
+/// The open question's images, readable while the learner draws ahead
+/// ([`Session::draw_ahead_while`]).
+pub struct Shown<'s> {
+    open: Option<&'s Question>,
+    idx: &'s curio_data::IdxCache,
+}
+
+impl Shown<'_> {
+    /// Image `k` of question `id` while it is the open one, as the person is shown it: encoded
+    /// bytes and a file extension, never a name (paths carry the class). Only files under
+    /// `root` are read (symlinks resolved); an IDX image (`file#index`) is decoded and given as
+    /// PNG.
+    pub fn open_image(&self, id: u64, k: usize, root: &Path) -> Option<(Vec<u8>, &'static str)> {
+        let src = self.open.filter(|q| q.id == id)?.images.get(k)?;
+        let under = |p: &Path| {
+            let real = std::fs::canonicalize(p).ok()?;
+            (real.starts_with(root) && real.is_file()).then_some(real)
+        };
+        if let Some(real) = under(Path::new(src)) {
+            let ext = match real.extension().and_then(|e| e.to_str()) {
+                Some(e) if e.eq_ignore_ascii_case("png") => "png",
+                _ => "jpg",
+            };
+            return Some((std::fs::read(&real).ok()?, ext));
+        }
+        let (file, index) = src.rsplit_once('#')?;
+        let real = under(Path::new(file))?;
+        let img = self.idx.image(&real, index.parse().ok()?).ok()?;
+        let mut png = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut png, image::ImageFormat::Png).ok()?;
+        Some((png.into_inner(), "png"))
+    }
+}
+
 /// The session.
 pub struct Session<'a> {
     prep: &'a curio_eval::Prepared,
@@ -68,9 +102,9 @@ pub struct Session<'a> {
     candidates: usize,
     /// The ids the strategy sees (fixed by the seed for the whole session).
     ids: curio_eval::CandidateIds,
-    /// IDX files read for [`Session::open_image`].
+    /// IDX files read for [`Shown::open_image`].
     idx: curio_data::IdxCache,
-    /// The open question's learning generator after [`Session::draw_ahead`] drew the
+    /// The open question's learning generator after [`Session::draw_ahead_while`] drew the
     /// pseudo-exemplars with it (only the open question is drawn for, and answering it takes
     /// this).
     ahead: Option<curio_core::CurioRng>,
@@ -264,17 +298,42 @@ impl<'a> Session<'a> {
         Ok(Some(q))
     }
 
-    /// Draw the pseudo-exemplars that learning an answer to the open question `id` needs, e.g.
-    /// while the person considers it, so that [`Session::answer`] only clusters and trains. The
-    /// learned state is the same, bit for bit, as without it; a skip leaves it unused.
-    pub fn draw_ahead(&mut self, id: u64) {
+    /// Draw the pseudo-exemplars that learning an answer to the open question `id` needs, on a
+    /// second thread while `meanwhile` runs on this one (the person reads the question and
+    /// answers, with its images at hand); what `meanwhile` returns, once both are done. Then
+    /// [`Session::answer`] only clusters and trains, and the learned state is the same, bit for
+    /// bit, as without the draws; a skip leaves them unused. When `id` is not the open
+    /// question, only `meanwhile` runs.
+    pub fn draw_ahead_while<R>(&mut self, id: u64, meanwhile: impl FnOnce(&Shown<'_>) -> R) -> R {
         let Some(q) = self.open.as_ref().filter(|q| q.id == id) else {
-            return;
+            return meanwhile(&self.shown());
         };
         let rows = self.prep.instances[q.instance].nrows();
         let mut rng = self.learn_rng();
-        self.learner.draw_ahead(rows, &mut rng);
+        let learner = &mut self.learner;
+        let shown = Shown {
+            open: self.open.as_ref(),
+            idx: &self.idx,
+        };
+        let out = std::thread::scope(|s| {
+            s.spawn(|| learner.draw_ahead(rows, &mut rng));
+            meanwhile(&shown)
+        });
         self.ahead = Some(rng);
+        out
+    }
+
+    /// The open question, while its answer's pseudo-exemplars are not drawn yet.
+    pub fn to_draw(&self) -> Option<u64> {
+        self.open
+            .as_ref()
+            .filter(|_| self.ahead.is_none())
+            .map(|q| q.id)
+    }
+
+    /// What learning the last answer took ([`curio_learner::IncrementTimes`]).
+    pub fn last_increment_times(&self) -> curio_learner::IncrementTimes {
+        self.learner.last_increment_times()
     }
 
     /// The generator this round's answer is learned with.
@@ -343,29 +402,17 @@ impl<'a> Session<'a> {
         Ok(new)
     }
 
-    /// Image `k` of question `id` while it is the open one, as the person is shown it: encoded
-    /// bytes and a file extension, never a name (paths carry the class). Only files under
-    /// `root` are read (symlinks resolved); an IDX image (`file#index`) is decoded and given as
-    /// PNG.
-    pub fn open_image(&self, id: u64, k: usize, root: &Path) -> Option<(Vec<u8>, &'static str)> {
-        let src = self.open.as_ref().filter(|q| q.id == id)?.images.get(k)?;
-        let under = |p: &Path| {
-            let real = std::fs::canonicalize(p).ok()?;
-            (real.starts_with(root) && real.is_file()).then_some(real)
-        };
-        if let Some(real) = under(Path::new(src)) {
-            let ext = match real.extension().and_then(|e| e.to_str()) {
-                Some(e) if e.eq_ignore_ascii_case("png") => "png",
-                _ => "jpg",
-            };
-            return Some((std::fs::read(&real).ok()?, ext));
+    /// What the person is shown of the open question ([`Shown::open_image`]).
+    pub fn shown(&self) -> Shown<'_> {
+        Shown {
+            open: self.open.as_ref(),
+            idx: &self.idx,
         }
-        let (file, index) = src.rsplit_once('#')?;
-        let real = under(Path::new(file))?;
-        let img = self.idx.image(&real, index.parse().ok()?).ok()?;
-        let mut png = std::io::Cursor::new(Vec::new());
-        img.write_to(&mut png, image::ImageFormat::Png).ok()?;
-        Some((png.into_inner(), "png"))
+    }
+
+    /// [`Shown::open_image`] of [`Session::shown`].
+    pub fn open_image(&self, id: u64, k: usize, root: &Path) -> Option<(Vec<u8>, &'static str)> {
+        self.shown().open_image(id, k, root)
     }
 
     /// Rounds so far (answered or skipped).
@@ -466,7 +513,7 @@ kind = "random"
             for (answer, ahead) in answers.into_iter().zip(ahead) {
                 let q = s.question().unwrap().unwrap();
                 if ahead {
-                    s.draw_ahead(q.id);
+                    s.draw_ahead_while(q.id, |_| ());
                 }
                 s.answer(q.id, answer).unwrap();
                 // The head is rebuilt each time: compare it after every answer.

@@ -12,12 +12,12 @@
 
 mod http;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use serde_json::json;
 
-use crate::session::{Refused, Session};
+use crate::session::{Refused, Session, Shown};
 use http::{Call, Method, Server};
 
 /// The page, with its script and style, shipped in the binary.
@@ -82,52 +82,79 @@ pub fn serve(session: &mut Session<'_>, opts: &WebOptions) -> Result<()> {
     // Later lines are best effort: the server keeps serving if its output goes away.
     let _ = writeln!(out, "state file: {}", session.path().display());
     let _ = out.flush();
-    for req in server.calls() {
-        let url = req.url.clone();
-        let path = url.split('?').next().unwrap_or("").to_string();
-        let authorised = query_token(&url).is_some_and(|t| {
-            use subtle::ConstantTimeEq;
-            bool::from(t.as_bytes().ct_eq(token.as_bytes()))
-        });
+    let mut calls = server.calls();
+    let mut next = None;
+    loop {
+        let Some(req) = next.take().or_else(|| calls.next()) else {
+            break;
+        };
+        let Some(req) = serve_shown(req, &session.shown(), &root, &token) else {
+            continue;
+        };
+        let path = req.url.split('?').next().unwrap_or("").to_string();
         match (req.method.clone(), path.as_str()) {
-            (Method::GET, "/") => {
-                req.respond(200, "text/html; charset=utf-8", PAGE.as_bytes().to_vec())
-            }
-            _ if !authorised => {
-                req.respond(403, "text/plain", b"a valid token is required".to_vec())
-            }
             (Method::GET, "/api/question") => match state_json(session) {
                 Ok(v) => json_reply(req, 200, v),
                 Err(e) => json_reply(req, 500, json!({ "error": e.to_string() })),
             },
             (Method::POST, "/api/answer") => answer(session, req),
-            (Method::GET, p) if p.starts_with("/image/") => {
-                // Only the open question's images, by question id: nothing else is browsable.
-                let parts: Vec<&str> = p["/image/".len()..].split('/').collect();
-                let image = match parts.as_slice() {
-                    [q, k] => match (q.parse::<u64>(), k.parse::<usize>()) {
-                        (Ok(q), Ok(k)) => session.open_image(q, k, &root),
-                        _ => None,
-                    },
-                    _ => None,
-                };
-                match image {
-                    Some((bytes, ext)) => req.respond(
-                        200,
-                        if ext == "png" {
-                            "image/png"
-                        } else {
-                            "image/jpeg"
-                        },
-                        bytes,
-                    ),
-                    None => not_found(req),
-                }
-            }
             _ => not_found(req),
+        }
+        // While the person looks at the question, its answer's pseudo-exemplars are drawn; the
+        // page and the question's images are served meanwhile, and the next call that needs the
+        // learner waits for the draws.
+        if let Some(id) = session.to_draw() {
+            next = session.draw_ahead_while(id, |shown| {
+                calls
+                    .by_ref()
+                    .find_map(|req| serve_shown(req, shown, &root, &token))
+            });
         }
     }
     Ok(())
+}
+
+/// Answer what needs no learner: the page, a call without the token, an image of the open
+/// question, an unknown path. The authorised API calls are given back.
+fn serve_shown(req: Call, shown: &Shown<'_>, root: &Path, token: &str) -> Option<Call> {
+    let url = req.url.clone();
+    let path = url.split('?').next().unwrap_or("");
+    let authorised = query_token(&url).is_some_and(|t| {
+        use subtle::ConstantTimeEq;
+        bool::from(t.as_bytes().ct_eq(token.as_bytes()))
+    });
+    match (req.method.clone(), path) {
+        (Method::GET, "/") => {
+            req.respond(200, "text/html; charset=utf-8", PAGE.as_bytes().to_vec())
+        }
+        _ if !authorised => req.respond(403, "text/plain", b"a valid token is required".to_vec()),
+        (_, "/api/question" | "/api/answer") => return Some(req),
+        (Method::GET, p) if p.starts_with("/image/") => {
+            // Only the open question's images, by question id: nothing else is browsable.
+            let parts: Vec<&str> = p["/image/".len()..].split('/').collect();
+            let image = match parts.as_slice() {
+                [q, k] => match (q.parse::<u64>(), k.parse::<usize>()) {
+                    (Ok(q), Ok(k)) => shown.open_image(q, k, root),
+                    _ => None,
+                },
+                _ => None,
+            };
+            match image {
+                Some((bytes, ext)) => req.respond(
+                    200,
+                    if ext == "png" {
+                        "image/png"
+                    } else {
+                        "image/jpeg"
+                    },
+                    bytes,
+                ),
+                None => not_found(req),
+            }
+        }
+        _ => not_found(req),
+    }
+    None
 }
 
 /// The open question and the learner's progress, as the page shows them.
@@ -172,10 +199,19 @@ fn answer(session: &mut Session<'_>, mut req: Call) {
             json!({ "error": "a class name is at most 100 characters" }),
         );
     }
+    let start = std::time::Instant::now();
     match session.answer(id, class) {
         Ok(new) => match state_json(session) {
             Ok(mut s) => {
-                s["learned"] = json!({ "class": class, "new": new });
+                // How long learning and saving took, and whether the pseudo-exemplars had been
+                // drawn while the person answered.
+                let ahead = class.is_some() && session.last_increment_times().drawn_ahead;
+                s["learned"] = json!({
+                    "class": class,
+                    "new": new,
+                    "seconds": start.elapsed().as_secs_f64(),
+                    "drawn_ahead": ahead,
+                });
                 json_reply(req, 200, s)
             }
             Err(e) => json_reply(req, 500, json!({ "error": e.to_string() })),

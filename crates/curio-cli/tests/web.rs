@@ -45,8 +45,19 @@ fn setup(dir: &Path, root: &Path) -> (PathBuf, PathBuf) {
     (cfg, feats)
 }
 
-/// `curio ask --web` on port 0; the child and the URL it prints.
-fn start(cfg: &Path, feats: &Path, state: &Path) -> (Child, String) {
+/// A process the test started: killed by its pid and reaped when dropped, also when the test
+/// panics.
+struct Running(Child);
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// `curio ask --web` on port 0; the server and the URL it prints.
+fn start(cfg: &Path, feats: &Path, state: &Path) -> (Running, String) {
     let mut child = common::curio(cfg.parent().unwrap())
         .args(["ask", "--web", "--port", "0", "--config"])
         .arg(cfg)
@@ -68,7 +79,7 @@ fn start(cfg: &Path, feats: &Path, state: &Path) -> (Child, String) {
         .strip_prefix("curio ask: open ")
         .unwrap_or_else(|| panic!("unexpected first line: {line:?}"))
         .to_string();
-    (child, url)
+    (Running(child), url)
 }
 
 /// `host:port` of a URL.
@@ -138,7 +149,7 @@ fn web_ask_serves_only_the_data_set_and_learns_each_answer_once() {
     common::small_eth80(&eth, &root);
     let (cfg, feats) = setup(dir.path(), &root);
     let state = dir.path().join("state.json");
-    let (mut child, url) = start(&cfg, &feats, &state);
+    let (child, url) = start(&cfg, &feats, &state);
     let t = token_of(&url);
     let api = |p: &str| format!("{p}?token={t}");
 
@@ -203,6 +214,9 @@ fn web_ask_serves_only_the_data_set_and_learns_each_answer_once() {
     let after: serde_json::Value = serde_json::from_str(&after).unwrap();
     assert_eq!(after["progress"]["increments"], 1);
     assert_eq!(after["question"]["id"], id + 1);
+    // The pseudo-exemplars were drawn while the question was shown.
+    assert_eq!(after["learned"]["drawn_ahead"], true, "{after}");
+    assert!(after["learned"]["seconds"].as_f64().is_some(), "{after}");
     // A double click or a second tab: the same answer again is refused, not learned twice.
     let (code, _) = http(&url, "POST", &api("/api/answer"), body.as_bytes());
     assert_eq!(code, 409);
@@ -223,11 +237,10 @@ fn web_ask_serves_only_the_data_set_and_learns_each_answer_once() {
             .increments,
         1
     );
-    child.kill().unwrap();
-    child.wait().unwrap();
+    drop(child);
 
     // Restarted, it continues from the state file with a new token.
-    let (mut child, url2) = start(&cfg, &feats, &state);
+    let (child, url2) = start(&cfg, &feats, &state);
     assert_ne!(token_of(&url2), t);
     let (code, q) = http(
         &url2,
@@ -239,8 +252,7 @@ fn web_ask_serves_only_the_data_set_and_learns_each_answer_once() {
     let q: serde_json::Value = serde_json::from_str(&q).unwrap();
     assert_eq!(q["question"]["id"], id + 2);
     assert_eq!(q["classes"], serde_json::json!(["apple"]));
-    child.kill().unwrap();
-    child.wait().unwrap();
+    drop(child);
 }
 
 /// Chromium's DevTools over a WebSocket.
@@ -329,27 +341,29 @@ fn browser_answers_three_questions_by_typing_and_clicking() {
     let dir = tempfile::tempdir().unwrap();
     let (cfg, feats) = setup(dir.path(), &eth);
     let state = dir.path().join("state.json");
-    let (mut server, url) = start(&cfg, &feats, &state);
+    let (server, url) = start(&cfg, &feats, &state);
     let profile = dir.path().join("chromium-profile");
-    let mut browser = Command::new(chromium())
-        .args([
-            "--headless=new",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--no-first-run",
-            "--remote-debugging-address=127.0.0.1",
-            "--remote-debugging-port=0",
-            "--window-size=1100,900",
-        ])
-        .arg(format!("--user-data-dir={}", profile.display()))
-        .arg(&url)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("chromium starts");
+    let mut browser = Running(
+        Command::new(chromium())
+            .args([
+                "--headless=new",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--no-first-run",
+                "--remote-debugging-address=127.0.0.1",
+                "--remote-debugging-port=0",
+                "--window-size=1100,900",
+            ])
+            .arg(format!("--user-data-dir={}", profile.display()))
+            .arg(&url)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("chromium starts"),
+    );
     // It says where DevTools listen; wait for that line at most 30 s.
     let (tx, rx) = std::sync::mpsc::channel();
-    let stderr = browser.stderr.take().unwrap();
+    let stderr = browser.0.stderr.take().unwrap();
     std::thread::spawn(move || {
         for line in BufReader::new(stderr).lines().map_while(Result::ok) {
             if let Some(ws) = line.split("DevTools listening on ").nth(1) {
@@ -358,8 +372,6 @@ fn browser_answers_three_questions_by_typing_and_clicking() {
         }
     });
     let Ok(browser_ws) = rx.recv_timeout(Duration::from_secs(30)) else {
-        let _ = browser.kill();
-        let _ = server.kill();
         panic!("chromium did not start its DevTools server within 30 s");
     };
     let port = browser_ws
@@ -400,10 +412,21 @@ fn browser_answers_three_questions_by_typing_and_clicking() {
             .all(|w| w.as_u64() == Some(128)),
         "every view is shown at 128 px: {shown}"
     );
+    assert_eq!(
+        dt.eval("document.getElementById('question').textContent"),
+        "Question 1: what is this object? (chosen at random: nothing learned yet)"
+    );
     dt.type_into("#new-class", "mug<b>");
     dt.click("#add");
-    // Question 2: another new class.
+    // Question 2: another new class; the page says what it learned and how long that took.
     dt.wait_for("document.getElementById('question').textContent.startsWith('Question 2')");
+    let said = dt.eval("document.getElementById('learned').textContent");
+    let said = said.as_str().unwrap();
+    assert!(
+        said.starts_with("Learned \u{201c}mug<b>\u{201d} (a new class) in ")
+            && said.ends_with(" s."),
+        "{said}"
+    );
     dt.type_into("#new-class", "horse");
     dt.click("#add");
     // Question 3: a known class, by its button.
@@ -434,10 +457,8 @@ fn browser_answers_three_questions_by_typing_and_clicking() {
     assert!(png.starts_with(b"\x89PNG"));
     eprintln!("screenshot: {}", out.join("ask-web.png").display());
 
-    browser.kill().unwrap();
-    browser.wait().unwrap();
-    server.kill().unwrap();
-    server.wait().unwrap();
+    drop(browser);
+    drop(server);
     let s = curio_registry::LearnerState::load(&state).unwrap();
     assert_eq!(s.increments, 3);
     assert_eq!(
@@ -465,7 +486,7 @@ fn a_burst_of_open_connections_is_served_at_once() {
     let dir = tempfile::tempdir().unwrap();
     let (cfg, feats) = setup(dir.path(), &eth);
     let state = dir.path().join("state.json");
-    let (mut server, url) = start(&cfg, &feats, &state);
+    let (server, url) = start(&cfg, &feats, &state);
     let host = host_of(&url);
     let token = token_of(&url);
     let mut conns: Vec<TcpStream> = (0..24)
@@ -510,8 +531,7 @@ fn a_burst_of_open_connections_is_served_at_once() {
         }
     }
     let waited = start.elapsed();
-    let _ = server.kill();
-    let _ = server.wait();
+    drop(server);
     assert_eq!(
         served, 24,
         "{served} of 24 open connections answered in {waited:?}"
