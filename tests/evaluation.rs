@@ -360,6 +360,15 @@ fn a_diagnostic_is_never_the_baseline() {
     assert_eq!(go, Some(1.0));
     assert!((gx.unwrap() - (b - x) / (b - o)).abs() < 1e-12);
     assert!(report.contains("| gap closed |"), "{report}");
+    // Three seeds do not bound its interval (t(0.975, 2) = 4.3): the report says so.
+    let s = res
+        .summaries
+        .iter()
+        .find(|s| s.strategy == "softmax")
+        .unwrap();
+    assert_eq!(s.gap_closed_ci95, None);
+    let cell = format!("{:.0}% [unbounded] |", 100.0 * gx.unwrap());
+    assert!(report.contains(&cell), "{cell} in {report}");
     let json = std::fs::read_to_string(dir.path().join("results.json")).unwrap();
     assert!(json.contains("\"gap_closed\""));
 }

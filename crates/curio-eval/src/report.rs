@@ -3,7 +3,7 @@
 use curio_core::text::{fixed, signed};
 use sha2::Digest;
 
-use crate::{PairedDifference, Results};
+use crate::{PairedDifference, Results, StrategySummary};
 
 /// One row per (strategy, seed, increment).
 pub fn csv(r: &Results) -> String {
@@ -68,6 +68,18 @@ fn pct(v: Option<f64>) -> String {
     v.map_or("-".into(), |v| format!("{:.0}%", 100.0 * v))
 }
 
+/// The gap closed with its 95% interval (none for the baseline and the bound, whose interval is
+/// a point).
+fn gap(x: &StrategySummary) -> String {
+    match (x.gap_closed, x.gap_closed_ci95) {
+        (Some(g), Some([lo, hi])) if hi > lo => {
+            format!("{} [{}, {}]", pct(Some(g)), pct(Some(lo)), pct(Some(hi)))
+        }
+        (Some(g), None) if x.runs >= 2 => format!("{} [unbounded]", pct(Some(g))),
+        (g, _) => pct(g),
+    }
+}
+
 /// The summary table as markdown.
 pub fn table(r: &Results) -> String {
     let mut s = String::from(
@@ -101,7 +113,7 @@ pub fn table(r: &Results) -> String {
             d.novel_offered,
             pct(d.gate_precision),
             pct(d.gate_recall),
-            pct(x.gap_closed)
+            gap(x)
         ));
     }
     s
@@ -215,7 +227,9 @@ was shown, the share in which the gate fired and asked about one. *Gap closed*: 
 gap in *all classes learned at* between the baseline and the first diagnostic (the oracle-gated
 bound) a strategy closes, `(baseline - strategy) / (baseline - bound)` of the means over all runs
 (a run that never learned every class counts as `increments + 1`); 100% is the bound, 0% the
-baseline. Strategies marked *(diagnostic)* read the candidates' true labels: they are bounds, not strategies.
+baseline. In brackets, its 95% interval over the seeds (Fieller's interval for the ratio of the
+mean paired differences `baseline - strategy` and `baseline - bound`); *unbounded* where the gap
+between the baseline and the bound is itself not different from 0 at that level. Strategies marked *(diagnostic)* read the candidates' true labels: they are bounds, not strategies.
 ";
 
 const PAIRED: &str = "

@@ -61,6 +61,41 @@ pub fn paired_t(a: &[f64], b: &[f64]) -> Option<PairedDifference> {
     })
 }
 
+/// Fieller's 95% interval for the ratio `mean(num) / mean(den)` of `n` paired observations
+/// (`num[i]` and `den[i]` from the same seed): the ratios `r` for which `mean(num) - r mean(den)`
+/// is not different from 0 by a paired t test at that level. `None` for fewer than 2 pairs, and
+/// when `mean(den)` is itself not different from 0 at that level (the set of such `r` is then
+/// unbounded).
+pub fn ratio_ci95(num: &[f64], den: &[f64]) -> Option<[f64; 2]> {
+    let n = num.len().min(den.len());
+    if n < 2 {
+        return None;
+    }
+    let nf = n as f64;
+    let (m1, m2) = (
+        num[..n].iter().sum::<f64>() / nf,
+        den[..n].iter().sum::<f64>() / nf,
+    );
+    // Variances and the covariance of the two means.
+    let moment = |f: &dyn Fn(usize) -> f64| (0..n).map(f).sum::<f64>() / ((n - 1) as f64 * nf);
+    let v11 = moment(&|i| (num[i] - m1).powi(2));
+    let v22 = moment(&|i| (den[i] - m2).powi(2));
+    let v12 = moment(&|i| (num[i] - m1) * (den[i] - m2));
+    let t2 = StudentsT::new(0.0, 1.0, (n - 1) as f64)
+        .expect("n - 1 >= 1 degrees of freedom")
+        .inverse_cdf(0.975)
+        .powi(2);
+    // (m1 - r m2)^2 <= t^2 (v11 - 2 r v12 + r^2 v22), i.e. a r^2 - 2 b r + c <= 0.
+    let a = m2 * m2 - t2 * v22;
+    if a <= 0.0 {
+        return None;
+    }
+    let b = m1 * m2 - t2 * v12;
+    let c = m1 * m1 - t2 * v11;
+    let root = (b * b - a * c).max(0.0).sqrt();
+    Some([(b - root) / a, (b + root) / a])
+}
+
 /// One strategy against the baseline, seed by seed.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Comparison {
@@ -196,7 +231,7 @@ pub fn between(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     #[test]
@@ -218,7 +253,8 @@ mod tests {
         assert_eq!(paired_t(&[], &[]), None);
     }
 
-    fn run(strategy: &str, seed: u64, aia: f64, all: Option<usize>) -> RunRecord {
+    /// A run record with only what the statistics read.
+    pub(crate) fn run(strategy: &str, seed: u64, aia: f64, all: Option<usize>) -> RunRecord {
         RunRecord {
             strategy: strategy.into(),
             diagnostic: false,
@@ -249,5 +285,36 @@ mod tests {
         assert!((c[0].aia.mean - 0.02).abs() < 1e-12); // (0.01 + 0.03) / 2
                                                        // Seed 1 never learned all: 21 - 10 = 11; seed 2: 8 - 12 = -4.
         assert!((c[0].all_classes.mean - 3.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_ratio_interval_holds_the_ratios_a_paired_t_test_does_not_reject() {
+        // Gaps closed per seed: baseline minus strategy, baseline minus bound.
+        let num = [3.0, 5.0, 1.0, 4.0, 6.0, 2.0, 7.0, 5.0];
+        let den = [6.0, 7.0, 4.0, 8.0, 9.0, 5.0, 9.0, 8.0];
+        let [lo, hi] = ratio_ci95(&num, &den).unwrap();
+        let point = num.iter().sum::<f64>() / den.iter().sum::<f64>();
+        assert!(lo < point && point < hi, "{lo} {point} {hi}");
+        // r lies inside exactly when the paired t interval of num - r den holds 0.
+        let holds_zero = |r: f64| {
+            let d: Vec<f64> = num.iter().zip(&den).map(|(a, b)| a - r * b).collect();
+            let [a, b] = paired_t(&d, &[0.0; 8]).unwrap().ci95.unwrap();
+            a <= 0.0 && 0.0 <= b
+        };
+        for (r, inside) in [
+            (lo - 1e-6, false),
+            (lo + 1e-6, true),
+            (hi - 1e-6, true),
+            (hi + 1e-6, false),
+        ] {
+            assert_eq!(holds_zero(r), inside, "r = {r} ({lo}, {hi})");
+        }
+        // The same differences: exactly 1; a denominator not away from 0: unbounded.
+        assert_eq!(ratio_ci95(&den, &den), Some([1.0, 1.0]));
+        assert_eq!(
+            ratio_ci95(&num, &[1.0, -1.0, 2.0, -2.0, 1.0, -1.0, 0.5, -0.5]),
+            None
+        );
+        assert_eq!(ratio_ci95(&[1.0], &[2.0]), None);
     }
 }

@@ -96,6 +96,12 @@ pub struct StrategySummary {
     /// is not sooner.
     #[serde(default)]
     pub gap_closed: Option<f64>,
+    /// Its 95% interval over the seeds that the strategy, the baseline and the bound all ran
+    /// (Fieller's, [`crate::stats::ratio_ci95`]; the baseline's is 0% and the bound's 100%);
+    /// `None` where the gap itself is not different from 0 at that level (the interval is
+    /// unbounded) or fewer than 2 seeds pair.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gap_closed_ci95: Option<[f64; 2]>,
 }
 
 /// Fill in every summary's [`StrategySummary::gap_closed`] against `baseline` and the first
@@ -114,14 +120,41 @@ pub fn close_gaps(
             .collect();
         (!v.is_empty()).then(|| mean_std(&v).0)
     };
-    let b = at(baseline);
-    let o = summaries
+    // Seed -> "all classes learned at" of one strategy's runs.
+    let by_seed = |name: &str| -> std::collections::BTreeMap<u64, f64> {
+        runs.iter()
+            .filter(|r| r.strategy == name)
+            .map(|r| (r.seed, crate::stats::all_at(r, increments + 1)))
+            .collect()
+    };
+    let bound = summaries
         .iter()
         .find(|s| s.diagnostic)
-        .and_then(|s| at(&s.strategy));
+        .map(|s| s.strategy.clone());
+    let b = at(baseline);
+    let o = bound.as_deref().and_then(at);
+    let (b_seeds, o_seeds) = (by_seed(baseline), bound.as_deref().map(by_seed));
     for s in summaries.iter_mut() {
         s.gap_closed = match (b, o, at(&s.strategy)) {
             (Some(b), Some(o), Some(x)) if b > o => Some((b - x) / (b - o)),
+            _ => None,
+        };
+        // Per seed: baseline minus strategy over baseline minus bound.
+        let is_bound = bound.as_deref() == Some(s.strategy.as_str());
+        s.gap_closed_ci95 = match (&o_seeds, s.gap_closed) {
+            // 0% and 100% by definition.
+            (Some(_), Some(_)) if s.strategy == baseline => Some([0.0, 0.0]),
+            (Some(_), Some(_)) if is_bound => Some([1.0, 1.0]),
+            (Some(o_seeds), Some(_)) => {
+                let (num, den): (Vec<f64>, Vec<f64>) = by_seed(&s.strategy)
+                    .iter()
+                    .filter_map(|(seed, x)| {
+                        let (b, o) = (b_seeds.get(seed)?, o_seeds.get(seed)?);
+                        Some((b - x, b - o))
+                    })
+                    .unzip();
+                crate::stats::ratio_ci95(&num, &den)
+            }
             _ => None,
         };
     }
@@ -181,7 +214,53 @@ pub fn summarise(
                 fallback_increments: rs.iter().map(|r| r.fallback_increments).sum(),
                 discovery: Discovery::of(&rs),
                 gap_closed: None,
+                gap_closed_ci95: None,
             }
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stats::tests::run;
+
+    #[test]
+    fn the_gap_closed_comes_with_its_interval_over_the_paired_seeds() {
+        // All classes learned at, per seed: baseline, bound and a strategy (seed 3's strategy
+        // run never learned them all: it counts as 21).
+        let (base, bound, mid) = (
+            [18, 20, 15, 19, 17, 21],
+            [9, 10, 8, 11, 9, 10],
+            [12, 16, 11, 20, 12, 15],
+        );
+        let mut runs = Vec::new();
+        for seed in 0..6 {
+            let i = seed as usize;
+            runs.push(run("margin", seed, 0.7, Some(base[i])));
+            let mut o = run("oracle", seed, 0.8, Some(bound[i]));
+            o.diagnostic = true;
+            runs.push(o);
+            runs.push(run("hybrid", seed, 0.75, (seed != 3).then_some(mid[i])));
+        }
+        let order = ["margin", "oracle", "hybrid"].map(String::from);
+        let mut s = summarise(&runs, &order, None);
+        close_gaps(&mut s, &runs, "margin", 20);
+        let hybrid = &s[2];
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        let at = |v: [usize; 6]| v.map(|x| x as f64);
+        let mut m = at(mid);
+        m[3] = 21.0;
+        let (b, o) = (at(base), at(bound));
+        let want = (mean(&b) - mean(&m)) / (mean(&b) - mean(&o));
+        assert!((hybrid.gap_closed.unwrap() - want).abs() < 1e-12);
+        let num: Vec<f64> = (0..6).map(|i| b[i] - m[i]).collect();
+        let den: Vec<f64> = (0..6).map(|i| b[i] - o[i]).collect();
+        let ci = hybrid.gap_closed_ci95.unwrap();
+        assert_eq!(Some(ci), crate::stats::ratio_ci95(&num, &den));
+        assert!(ci[0] < want && want < ci[1], "{ci:?} around {want}");
+        // The baseline and the bound: points.
+        assert_eq!(s[0].gap_closed_ci95, Some([0.0, 0.0]));
+        assert_eq!(s[1].gap_closed_ci95, Some([1.0, 1.0]));
+    }
 }

@@ -305,6 +305,7 @@ mod tests {
             fallback_increments: 0,
             discovery: Default::default(),
             gap_closed: None,
+            gap_closed_ci95: None,
         }
     }
 
