@@ -24,6 +24,10 @@ class Learner:
         """Learn one instance: `x` is (views, dim); a new label is a new class. float64,
         integer and strided arrays are converted to a float32 copy; NaN, infinity or a wrong
         width raise ValueError."""
+    def draw_ahead(self, rows: int) -> None:
+        """Draw the next `learn`'s pseudo-exemplars now (e.g. on a thread while a person
+        answers; the GIL is released); the learner ends the same, bit for bit. `rows`: the
+        feature rows the next instance is expected to bring."""
     def predict_proba(self, x: ArrayLike) -> npt.NDArray[np.float32]:
         """(rows, classes) probabilities, columns in the order of `classes`."""
     def predict(self, x: ArrayLike) -> npt.NDArray[np.int64]:

@@ -22,6 +22,8 @@ struct Owned {
     seed: u64,
     round: u64,
     extra: serde_json::Map<String, serde_json::Value>,
+    /// This round's learning generator after `draw_ahead` drew with it.
+    ahead: Option<curio_core::CurioRng>,
 }
 
 /// The evaluation's learner, lent to a Python strategy for one call.
@@ -168,6 +170,7 @@ impl Learner {
                 seed,
                 round: 0,
                 extra: Default::default(),
+                ahead: None,
             })),
         })
     }
@@ -199,14 +202,34 @@ impl Learner {
             Some(i) => (i, false),
             None => (o.names.len(), true),
         };
-        let mut rng = seeded_rng(o.seed, LEARN_STREAM + o.round);
+        let mut rng = o
+            .ahead
+            .take()
+            .unwrap_or_else(|| seeded_rng(o.seed, LEARN_STREAM + o.round));
         let learner = &mut o.learner;
-        py.allow_threads(|| learner.learn(rows.view(), index, &mut rng))
-            .map_err(py_err)?;
+        if let Err(e) = py.allow_threads(|| learner.learn(rows.view(), index, &mut rng)) {
+            // A retry starts the round's generator afresh: it must draw afresh too.
+            learner.discard_ahead();
+            return Err(py_err(e));
+        }
         if new {
             o.names.push(name);
         }
         o.round += 1;
+        Ok(())
+    }
+
+    /// draw_ahead(rows): draw now the pseudo-exemplars that the next `learn` needs, e.g. on a
+    /// thread while a person considers the question (the GIL is released). They depend only on
+    /// what is learned and on the seed, so the next `learn` only clusters and trains, and the
+    /// learner is the same, bit for bit, as without it. `rows` is how many feature rows the next
+    /// instance is expected to bring (room is kept for them).
+    fn draw_ahead(&mut self, py: Python<'_>, rows: usize) -> PyResult<()> {
+        let o = self.owned("draw_ahead")?;
+        let mut rng = seeded_rng(o.seed, LEARN_STREAM + o.round);
+        let learner = &mut o.learner;
+        py.allow_threads(|| learner.draw_ahead(rows, &mut rng));
+        o.ahead = Some(rng);
         Ok(())
     }
 
@@ -340,6 +363,7 @@ impl Learner {
                 names: state.class_names.clone(),
                 config: state.learner.clone(),
                 extra: state.extra.clone(),
+                ahead: None,
                 learner,
             })),
         })

@@ -140,6 +140,38 @@ def test_a_learner_taught_from_python_predicts_as_one_loaded_from_curio_ask(tmp_
     assert set(mem["classes"].tolist()) == {0, 1, 2}
 
 
+def test_drawing_ahead_on_a_thread_learns_the_same_bits(tmp_path):
+    import threading
+
+    config = tmp_path / "c.toml"
+    # Clusters of several views, so that the rehearsal draws use the generator.
+    config.write_text(CONFIG.replace("threshold = 10.0", "threshold = 40.0"))
+    f = curio.extract(str(config), cache_dir=CACHE, progress=False)
+    answers = [(0, "cup"), (5, "horse"), (1, "cup"), (9, "pear"), (14, "horse")]
+    plain = curio.Learner(str(config), seed=3)
+    ahead = curio.Learner(str(config), seed=3)
+    for k, (i, answer) in enumerate(answers):
+        x = f["features"][f["instance"] == i]
+        plain.learn(x, answer)
+        # The draws run on a thread while this one waits, as for a person's answer.
+        t = threading.Thread(target=ahead.draw_ahead, args=(len(x),))
+        t.start()
+        t.join()
+        if k == 2:
+            # Refused inputs leave the draws for the next learn, and drawing again redraws.
+            with pytest.raises(ValueError):
+                ahead.learn(x[:, :-1], answer)
+            with pytest.raises(ValueError):
+                ahead.learn(x[:0], answer)
+            ahead.draw_ahead(len(x))
+        ahead.learn(x, answer)
+    test = f["features"][f["test"]]
+    assert np.array_equal(plain.predict_proba(test), ahead.predict_proba(test))
+    a, b = plain.memory(), ahead.memory()
+    assert a["counts"].max() > 1, a["counts"]
+    assert all(np.array_equal(a[k], b[k]) for k in ("means", "variances", "counts"))
+
+
 def test_bad_inputs_are_python_exceptions(tmp_path):
     rng = np.random.default_rng(0)
     x = rng.normal(size=(4, 6)).astype(np.float32)
