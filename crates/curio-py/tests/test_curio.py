@@ -111,7 +111,8 @@ def test_features_from_extract_and_from_a_curio_extract_file_agree(tmp_path):
 
 def test_a_learner_taught_from_python_predicts_as_one_loaded_from_curio_ask(tmp_path):
     config = tmp_path / "ask.toml"
-    config.write_text(CONFIG)
+    # Clusters of several views: the rehearsal draws (made ahead by `curio ask`) use the stream.
+    config.write_text(CONFIG.replace("threshold = 10.0", "threshold = 40.0"))
     answers = ["cup", "horse", "cup", "pear"]
     (tmp_path / "answers.txt").write_text("\n".join(answers) + "\n")
     state = tmp_path / "state.json"
@@ -136,6 +137,7 @@ def test_a_learner_taught_from_python_predicts_as_one_loaded_from_curio_ask(tmp_
     again = curio.Learner.load(tmp_path / "ours.json")
     assert np.array_equal(again.predict(test), ours.predict(test))
     mem = again.memory()
+    assert mem["counts"].max() > 1, mem["counts"]
     assert mem["means"].shape == mem["variances"].shape == (len(mem["counts"]), test.shape[1])
     assert set(mem["classes"].tolist()) == {0, 1, 2}
 
