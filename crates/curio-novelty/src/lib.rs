@@ -147,8 +147,8 @@ mod tests {
             Score::NormalizedDistance,
             Score::KNearest,
         ] {
-            for covariance in [Covariance::Diagonal, Covariance::Full] {
-                if covariance == Covariance::Full
+            for covariance in [Covariance::Diagonal, Covariance::Full, Covariance::PerClass] {
+                if covariance != Covariance::Diagonal
                     && !matches!(score, Score::Mahalanobis | Score::RelativeMahalanobis)
                 {
                     continue;
@@ -163,6 +163,53 @@ mod tests {
         }
         v.push(NoveltyParams::default());
         v
+    }
+
+    #[test]
+    fn a_per_class_spread_tells_a_look_alike_from_a_new_object_of_a_broad_class() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        // Class 0 varies along axis 1 only, class 1 along axis 0 only: the shared variance is
+        // broad on both axes.
+        let mem = memory_at(
+            &mut rng,
+            4,
+            &[
+                &[(0.0, 0.0), (0.0, 2.0), (0.0, 4.0)],
+                &[(6.0, 10.0), (8.0, 10.0), (10.0, 10.0)],
+            ],
+        );
+        // A new object of class 0, further along its own axis; and something beside class 0
+        // along the axis on which class 0 never varies.
+        let new_object = [0.0, 7.0, 0.0, BASE as f64];
+        let look_alike = [2.5, 2.0, 0.0, BASE as f64];
+        let scores = |covariance| {
+            let p = NoveltyParams {
+                covariance,
+                ..Default::default()
+            };
+            let m = NoveltyModel::fit(&mem, &p).unwrap();
+            let s = |x: &[f64]| m.score(&m.point(x), Exclude::Nothing).unwrap();
+            (s(&new_object), s(&look_alike))
+        };
+        let (object, alike) = scores(Covariance::Diagonal);
+        assert!(object > alike, "shared: {object} vs {alike}");
+        let (object, alike) = scores(Covariance::PerClass);
+        assert!(alike > object, "per class: {object} vs {alike}");
+        // With a prior of many vectors, the per-class score is the shared one.
+        let shared = NoveltyModel::fit(&mem, &NoveltyParams::default()).unwrap();
+        let p = NoveltyParams {
+            covariance: Covariance::PerClass,
+            class_prior: 1e12,
+            ..Default::default()
+        };
+        let per_class = NoveltyModel::fit(&mem, &p).unwrap();
+        for x in [new_object, look_alike] {
+            for ex in [Exclude::Nothing, Exclude::Clusters(0, &[1])] {
+                let a = shared.score(&shared.point(&x), ex).unwrap();
+                let b = per_class.score(&per_class.point(&x), ex).unwrap();
+                assert!((a - b).abs() < 1e-6 * a, "{ex:?}: {a} vs {b}");
+            }
+        }
     }
 
     #[test]

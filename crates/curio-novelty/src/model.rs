@@ -32,6 +32,10 @@ pub enum Covariance {
     /// The full matrix (within-cluster diagonal plus between-cluster scatter), shrunk towards a
     /// multiple of the identity; costs a d x d Cholesky factorisation per query.
     Full,
+    /// Per-dimension variances of each class's own spread, each pulled towards the shared
+    /// diagonal by `class_prior` pseudo-vectors (a Gaussian per class, scored with its log
+    /// determinant).
+    PerClass,
 }
 
 /// Parameters of a [`NoveltyModel`].
@@ -50,6 +54,9 @@ pub struct NoveltyParams {
     pub k: usize,
     /// How a candidate's images make one score.
     pub aggregate: Aggregate,
+    /// With `covariance = "per-class"`: how many vectors' worth of the shared variance each
+    /// class's own variance starts from.
+    pub class_prior: f64,
 }
 
 /// How the images of an instance make its novelty score.
@@ -72,6 +79,7 @@ impl Default for NoveltyParams {
             normalize: false,
             k: 3,
             aggregate: Aggregate::MeanVector,
+            class_prior: 10.0,
         }
     }
 }
@@ -81,6 +89,7 @@ impl NoveltyParams {
     pub fn validated(&self) -> Result<NoveltyParams, ParamError> {
         check_range("novelty", "shrinkage", self.shrinkage, 0.0, 1.0)?;
         check_positive("novelty", "k", self.k as f64)?;
+        check_positive("novelty", "class_prior", self.class_prior)?;
         if self.covariance == Covariance::Full && self.shrinkage <= 0.0 {
             return Err(ParamError::new(
                 "novelty",
@@ -247,6 +256,25 @@ impl Whitening {
     }
 }
 
+/// The mean and scatter of a group of `n` values (mean `mean`, sum of squared deviations
+/// `scatter`) once the clusters `out` (count, mean, sum of squared deviations) are taken out.
+fn moments_without(
+    n: f64,
+    mean: f64,
+    scatter: f64,
+    out: impl Iterator<Item = (f64, f64, f64)>,
+) -> (f64, f64) {
+    // Sums of the values and of their squares, less the clusters', about the new mean.
+    let (mut left, mut sum, mut sq) = (n, n * mean, scatter + n * mean * mean);
+    for (nc, m, m2) in out {
+        left -= nc;
+        sum -= nc * m;
+        sq -= m2 + nc * m * m;
+    }
+    let m = sum / left;
+    (m, (sq - left * m * m).max(0.0))
+}
+
 /// A class's statistics in the model's space.
 #[derive(Debug, Clone)]
 struct ClassStat {
@@ -273,6 +301,9 @@ pub struct NoveltyModel {
     white: Option<(Whitening, Array2<f64>, Array2<f64>)>,
     /// Background Gaussian: whitening, whitened cluster means and the whitened global mean.
     background: Option<(Whitening, Array2<f64>, Vec<f64>)>,
+    /// `covariance = "per-class"`: in whitened space, each cluster's `M2`, and each class's
+    /// scatter about its mean (clusters' `M2` plus their counts' deviations).
+    per_class: Option<(Array2<f64>, Array2<f64>)>,
 }
 
 /// A vector prepared for scoring.
@@ -441,6 +472,24 @@ impl NoveltyModel {
             let (zm, zc) = (w.apply(&means), w.apply(&class_means));
             (w, zm, zc)
         });
+        let per_class = match (&white, params.covariance) {
+            (Some((Whitening::Diagonal(w), zm, zc)), Covariance::PerClass) => {
+                let mut m2z = m2.clone();
+                for mut row in m2z.rows_mut() {
+                    row.iter_mut().zip(w).for_each(|(v, s)| *v *= s * s);
+                }
+                let mut scatter = Array2::zeros((classes.len(), d));
+                for (r, &j) in owner.iter().enumerate() {
+                    let mut row = scatter.row_mut(j);
+                    for k in 0..d {
+                        let dev = zm[[r, k]] - zc[[j, k]];
+                        row[k] += m2z[[r, k]] + counts[r] * dev * dev;
+                    }
+                }
+                Some((m2z, scatter))
+            }
+            _ => None,
+        };
         let background = (params.score == Score::RelativeMahalanobis).then(|| {
             let mut g = ndarray::Array1::<f64>::zeros(d);
             for (r, &n) in counts.iter().enumerate() {
@@ -468,6 +517,7 @@ impl NoveltyModel {
             means,
             white,
             background,
+            per_class,
         })
     }
 
@@ -529,6 +579,9 @@ impl NoveltyModel {
 
     /// Mahalanobis score of `z` (whitened) to class `j` with `ex` applied; None if `j` is gone.
     fn class_md(&self, z: &[f64], j: usize, ex: Exclude) -> Option<f64> {
+        if self.per_class.is_some() {
+            return self.class_gaussian(z, j, ex);
+        }
         let (w, zm, zc) = self.white.as_ref()?;
         let d = self.dim as f64;
         match ex {
@@ -552,6 +605,49 @@ impl NoveltyModel {
             }
             _ => Some(w.dist2(z, zc.row(j).iter().copied()) / d),
         }
+    }
+
+    /// `covariance = "per-class"`: `(1/d) Σ_k [(z_k − m_k)² / u_k + ln u_k]` for class `j`'s
+    /// mean `m` and variances `u_k = (S_k + λ) / (N − 1 + λ)` (whitened space, where the shared
+    /// variance is 1; `λ = class_prior`), with `ex`'s clusters taken out of `m`, `S` and `N`.
+    fn class_gaussian(&self, z: &[f64], j: usize, ex: Exclude) -> Option<f64> {
+        let (_, zm, zc) = self.white.as_ref()?;
+        let (m2z, scatter) = self.per_class.as_ref()?;
+        let (d, lambda) = (self.dim, self.params.class_prior);
+        let n = self.classes[j].n;
+        let mut mean: Vec<f64> = zc.row(j).to_vec();
+        let mut s: Vec<f64> = scatter.row(j).to_vec();
+        let mut left = n;
+        match ex {
+            Exclude::Class(e) if e == j => return None,
+            Exclude::Clusters(e, cs) if e == j => {
+                let start = self.classes[j].clusters.start;
+                let out: f64 = cs.iter().map(|&c| self.counts[start + c]).sum();
+                left = n - out;
+                if left <= 0.0 {
+                    return None;
+                }
+                for k in 0..d {
+                    let out = cs.iter().map(|&c| {
+                        (
+                            self.counts[start + c],
+                            zm[[start + c, k]],
+                            m2z[[start + c, k]],
+                        )
+                    });
+                    (mean[k], s[k]) = moments_without(n, mean[k], s[k], out);
+                }
+            }
+            _ => {}
+        }
+        let dof = left - 1.0 + lambda;
+        let mut total = 0.0;
+        for k in 0..d {
+            let u = (s[k] + lambda) / dof;
+            let dev = z[k] - mean[k];
+            total += dev * dev / u + u.ln();
+        }
+        Some(total / d as f64)
     }
 
     /// Is cluster row `r` (class `j`, position `c`) left out by `ex`?
@@ -773,4 +869,41 @@ pub struct References {
     pub known: Vec<f64>,
     /// Clusters scored with their whole class left out: what an unseen class scores.
     pub unseen: Vec<f64>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Count, mean and sum of squared deviations of `v`.
+    fn moments(v: &[f64]) -> (f64, f64, f64) {
+        let n = v.len() as f64;
+        let m = v.iter().sum::<f64>() / n;
+        (n, m, v.iter().map(|x| (x - m) * (x - m)).sum())
+    }
+
+    #[test]
+    fn taking_clusters_out_leaves_the_moments_of_the_rest() {
+        let groups: [&[f64]; 4] = [
+            &[1.0, 2.5, 3.0],
+            &[7.0, 8.0],
+            &[-2.0, 0.5, 1.0, 4.0],
+            &[5.5],
+        ];
+        let all: Vec<f64> = groups.iter().flat_map(|g| g.iter().copied()).collect();
+        let (n, mean, scatter) = moments(&all);
+        for out in [vec![1], vec![0, 3], vec![2]] {
+            let rest: Vec<f64> = (0..4)
+                .filter(|g| !out.contains(g))
+                .flat_map(|g| groups[g].iter().copied())
+                .collect();
+            let (_, want_mean, want_scatter) = moments(&rest);
+            let (m, s) = moments_without(n, mean, scatter, out.iter().map(|&g| moments(groups[g])));
+            assert!((m - want_mean).abs() < 1e-12, "{out:?}: {m} vs {want_mean}");
+            assert!(
+                (s - want_scatter).abs() < 1e-9,
+                "{out:?}: {s} vs {want_scatter}"
+            );
+        }
+    }
 }
