@@ -686,5 +686,25 @@ mod tests {
         assert_eq!(incs(answers(&mem, &p, &one, 50, 29)), vec![11, 12]);
         // The newest is read even when its model alone is over the budget.
         assert_eq!(incs(answers(&mem, &p, &one, 50, 1)), vec![12]);
+        // The models are fitted in parallel: on one thread or four, the same answers, bit for
+        // bit, in the same order.
+        let gate = GateParams::default();
+        let scale = |m: &NoveltyModel| gate.threshold(&m.references(gate.reference, 64));
+        let on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| answers(&mem, &p, &scale, 50, usize::MAX))
+        };
+        let (one_thread, four) = (on(1), on(4));
+        // Before increments 2 and 3 no class has two instances: their models give no threshold.
+        assert_eq!((one_thread.len(), four.len()), (9, 9));
+        for (a, b) in one_thread.iter().zip(&four) {
+            assert_eq!(
+                (a.increment, a.score.to_bits(), a.new),
+                (b.increment, b.score.to_bits(), b.new)
+            );
+        }
     }
 }

@@ -358,21 +358,31 @@ impl NoveltyModel {
         if kept.is_empty() || c == 0 || d == 0 {
             return None;
         }
+        let flat: Vec<&Cluster> = kept.iter().flatten().copied().collect();
         let mut means = Array2::zeros((c, d));
-        let mut m2 = Array2::zeros((c, d));
+        // Each cluster's M2 is read where it is needed, divided by `s2` of its row.
+        let mut s2s = Vec::with_capacity(c);
         let mut counts = Vec::with_capacity(c);
-        for (row, cl) in kept.iter().flatten().enumerate() {
+        for (row, cl) in flat.iter().enumerate() {
             let mut mu = cl.mean.clone();
             // Unit-length vectors: a cluster's mean is put on the sphere and its spread scaled
             // by the same factor (first order).
             let scale = if params.normalize { unit(&mut mu) } else { 1.0 };
-            let s2 = if scale > 0.0 { scale * scale } else { 1.0 };
-            for k in 0..d {
-                means[[row, k]] = mu[k];
-                m2[[row, k]] = cl.m2[k] / s2;
-            }
+            s2s.push(if scale > 0.0 { scale * scale } else { 1.0 });
+            means
+                .row_mut(row)
+                .iter_mut()
+                .zip(&mu)
+                .for_each(|(a, &m)| *a = m);
             counts.push(cl.count as f64);
         }
+        let m2_of = {
+            let (flat, s2s) = (&flat, &s2s);
+            move |r: usize| {
+                let s2 = s2s[r];
+                flat[r].m2.iter().map(move |&v| v / s2)
+            }
+        };
         let origins: Vec<Option<u64>> = kept.iter().flatten().map(|c| c.origin).collect();
         let mut classes = Vec::new();
         let mut class_means = Array2::zeros((kept.len(), d));
@@ -401,9 +411,9 @@ impl NoveltyModel {
                 let rows = means
                     .row(r)
                     .into_iter()
-                    .zip(m2.row(r))
+                    .zip(m2_of(r))
                     .zip(class_means.row(j));
-                for (wk, ((&m, &v2), &c)) in within.iter_mut().zip(rows) {
+                for (wk, ((&m, v2), &c)) in within.iter_mut().zip(rows) {
                     let dev = m - c;
                     let v = v2 + counts[r] * dev * dev;
                     *wk += v;
@@ -430,7 +440,10 @@ impl NoveltyModel {
             params.score,
             Score::Mahalanobis | Score::RelativeMahalanobis
         );
-        let m2sum = column_sums(&m2, |v| v);
+        let mut m2sum = vec![0.0; d];
+        for r in 0..c {
+            m2sum.iter_mut().zip(m2_of(r)).for_each(|(a, v)| *a += v);
+        }
         // Rows sqrt(n_c) (μ_c − centre of c): the between-cluster part of a scatter.
         let deviations = |centres: &Array2<f64>, at: &dyn Fn(usize) -> usize| {
             let mut u = means.clone();
@@ -474,9 +487,11 @@ impl NoveltyModel {
         });
         let per_class = match (&white, params.covariance) {
             (Some((Whitening::Diagonal(w), zm, zc)), Covariance::PerClass) => {
-                let mut m2z = m2.clone();
-                for mut row in m2z.rows_mut() {
-                    row.iter_mut().zip(w).for_each(|(v, s)| *v *= s * s);
+                let mut m2z = Array2::zeros((c, d));
+                for (r, mut row) in m2z.rows_mut().into_iter().enumerate() {
+                    for ((z, v), s) in row.iter_mut().zip(m2_of(r)).zip(w) {
+                        *z = v * (s * s);
+                    }
                 }
                 let mut scatter = Array2::zeros((classes.len(), d));
                 for (r, &j) in owner.iter().enumerate() {
@@ -788,11 +803,13 @@ pub struct Answer {
 /// is approximate. Increments whose model gives no scale are left out.
 ///
 /// The cost is bounded two ways: only the latest `last` increments are read, and only as many
-/// of those, newest first, as fit `budget` clusters over all their models (at least one).
+/// of those, newest first, as fit `budget` clusters over all their models (at least one). The
+/// increments' models are fitted in parallel (rayon) and their answers kept in order, so the
+/// result does not depend on the threads.
 pub fn answers(
     memory: &ClusterMemory,
     params: &NoveltyParams,
-    scale: &dyn Fn(&NoveltyModel) -> Option<f64>,
+    scale: &(dyn Fn(&NoveltyModel) -> Option<f64> + Sync),
     last: usize,
     budget: usize,
 ) -> Vec<Answer> {
@@ -816,47 +833,60 @@ pub fn answers(
         keep += 1;
     }
     let times = times.split_off(times.len() - keep);
+    use rayon::prelude::*;
+    times
+        .par_iter()
+        .map(|&t| answers_of(memory, params, scale, t))
+        .collect::<Vec<_>>()
+        .concat()
+}
+
+/// The answers of increment `t` (see [`answers`]).
+fn answers_of(
+    memory: &ClusterMemory,
+    params: &NoveltyParams,
+    scale: &(dyn Fn(&NoveltyModel) -> Option<f64> + Sync),
+    t: u64,
+) -> Vec<Answer> {
     let mut out = Vec::new();
-    for t in times {
-        // The clusters made before t (untagged ones count as older).
-        let before = |c: &Cluster| c.origin.is_none_or(|o| o < t);
-        let Some(model) = NoveltyModel::fit_where(memory, params, &before) else {
+    // The clusters made before t (untagged ones count as older).
+    let before = |c: &Cluster| c.origin.is_none_or(|o| o < t);
+    let Some(model) = NoveltyModel::fit_where(memory, params, &before) else {
+        return out;
+    };
+    let Some(unit_scale) = scale(&model).filter(|s| *s > 0.0 && s.is_finite()) else {
+        return out;
+    };
+    for class in &memory.classes {
+        let unit: Vec<&Cluster> = class
+            .clusters
+            .iter()
+            .filter(|c| c.origin == Some(t))
+            .collect();
+        if unit.is_empty() {
             continue;
-        };
-        let Some(unit_scale) = scale(&model).filter(|s| *s > 0.0 && s.is_finite()) else {
-            continue;
-        };
-        for class in &memory.classes {
-            let unit: Vec<&Cluster> = class
-                .clusters
-                .iter()
-                .filter(|c| c.origin == Some(t))
+        }
+        let new = class
+            .clusters
+            .iter()
+            .all(|c| c.origin.is_some_and(|o| o >= t));
+        let score_of = |cs: &[&Cluster]| {
+            let n: f64 = cs.iter().map(|c| c.count as f64).sum();
+            let mean: Vec<f64> = (0..memory.dim)
+                .map(|k| cs.iter().map(|c| c.count as f64 * c.mean[k]).sum::<f64>() / n)
                 .collect();
-            if unit.is_empty() {
-                continue;
-            }
-            let new = class
-                .clusters
-                .iter()
-                .all(|c| c.origin.is_some_and(|o| o >= t));
-            let score_of = |cs: &[&Cluster]| {
-                let n: f64 = cs.iter().map(|c| c.count as f64).sum();
-                let mean: Vec<f64> = (0..memory.dim)
-                    .map(|k| cs.iter().map(|c| c.count as f64 * c.mean[k]).sum::<f64>() / n)
-                    .collect();
-                model.score(&model.point(&mean), Exclude::Nothing)
-            };
-            let score = match params.aggregate {
-                Aggregate::MeanVector => score_of(&unit),
-                Aggregate::Min => unit.iter().filter_map(|c| score_of(&[c])).reduce(f64::min),
-            };
-            if let Some(score) = score {
-                out.push(Answer {
-                    increment: t,
-                    score: score / unit_scale,
-                    new,
-                });
-            }
+            model.score(&model.point(&mean), Exclude::Nothing)
+        };
+        let score = match params.aggregate {
+            Aggregate::MeanVector => score_of(&unit),
+            Aggregate::Min => unit.iter().filter_map(|c| score_of(&[c])).reduce(f64::min),
+        };
+        if let Some(score) = score {
+            out.push(Answer {
+                increment: t,
+                score: score / unit_scale,
+                new,
+            });
         }
     }
     out

@@ -117,6 +117,14 @@ fn head_bench() -> Result<()> {
     Ok(())
 }
 
+/// The `hybrid` section of configs/eth80.toml, eth80-mobilenet.toml and default.toml.
+const SHIPPED_HYBRID: &str = r#"
+kind = "hybrid"
+novelty = { score = "mahalanobis" }
+gate = { rule = "known-quantile", quantile = 0.9, reference = "instances", learn = true, miss_cost = 3.0 }
+inner = { kind = "margin" }
+"#;
+
 /// One timed increment: its seconds in all, and where they went.
 struct Timed {
     seconds: f64,
@@ -274,7 +282,14 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
         while done < t - 1 {
             let i = done;
             let c = memory.index_or_insert(prep.labels[i]);
-            clusterer.update(&mut memory.classes[c], prep.instances[i].view(), &mut rng)?;
+            let class = &mut memory.classes[c];
+            let had = class.clusters.len();
+            clusterer.update(class, prep.instances[i].view(), &mut rng)?;
+            // Tagged with the increment that made them, as the learner tags them (the hybrid's
+            // gate reads its past answers from the tags).
+            for cl in class.clusters.iter_mut().skip(had) {
+                cl.origin.get_or_insert(i as u64 + 1);
+            }
             done += 1;
         }
         for budget in budgets
@@ -308,6 +323,17 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
             );
             if t == 400 && budget.is_none() {
                 println!("  {}", timed.parts);
+                // What `curio ask` with the shipped configs chooses with: the hybrid.
+                let hybrid: Component = toml::from_str(SHIPPED_HYBRID)?;
+                let hybrid = registry.query(&hybrid)?;
+                let ids = curio_eval::CandidateIds::new(prep.instances.len(), 0);
+                let (_, cands) = curio_eval::draw_candidates(&prep, &pool, 5, &ids, &mut rng);
+                let start = Instant::now();
+                hybrid.select(&l, &cands, 1, &mut rng)?;
+                println!(
+                    "increment {t}, choosing with the shipped configs' hybrid instead (its gate reads the last answers): {:.2} s",
+                    start.elapsed().as_secs_f64()
+                );
                 // One training-row buffer at a time, as in a session.
                 drop(l);
                 let mut l = restored(&cfg, &memory, t - 1)?;
