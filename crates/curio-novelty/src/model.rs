@@ -295,7 +295,8 @@ pub struct NoveltyModel {
     counts: Vec<f64>,
     /// Each cluster's `origin` (the increment that created it).
     origins: Vec<Option<u64>>,
-    /// Cluster means (one row per cluster, class order), in the model's space.
+    /// Cluster means (one row per cluster, class order), in the model's space; no rows when no
+    /// score reads them after the fit (the diagonal Mahalanobis scores).
     means: Array2<f64>,
     /// Whitened cluster and class means, and the whitening (Mahalanobis scores).
     white: Option<(Whitening, Array2<f64>, Array2<f64>)>,
@@ -359,11 +360,21 @@ impl NoveltyModel {
             return None;
         }
         let flat: Vec<&Cluster> = kept.iter().flatten().copied().collect();
-        let mut means = Array2::zeros((c, d));
+        // A copy of the cluster means only where they change (unit length) or where a score
+        // reads them after the fit: the diagonal Mahalanobis scores read the clusters.
+        let copy = params.normalize
+            || params.score != Score::Mahalanobis
+            || params.covariance == Covariance::Full;
+        let mut means = Array2::zeros((if copy { c } else { 0 }, d));
         // Each cluster's M2 is read where it is needed, divided by `s2` of its row.
         let mut s2s = Vec::with_capacity(c);
         let mut counts = Vec::with_capacity(c);
         for (row, cl) in flat.iter().enumerate() {
+            counts.push(cl.count as f64);
+            if !copy {
+                s2s.push(1.0);
+                continue;
+            }
             let mut mu = cl.mean.clone();
             // Unit-length vectors: a cluster's mean is put on the sphere and its spread scaled
             // by the same factor (first order).
@@ -374,8 +385,13 @@ impl NoveltyModel {
                 .iter_mut()
                 .zip(&mu)
                 .for_each(|(a, &m)| *a = m);
-            counts.push(cl.count as f64);
         }
+        let rows: Vec<&[f64]> = (0..c)
+            .map(|r| match copy {
+                true => means.row(r).to_slice().expect("a standard-layout row"),
+                false => flat[r].mean.as_slice(),
+            })
+            .collect();
         let m2_of = {
             let (flat, s2s) = (&flat, &s2s);
             move |r: usize| {
@@ -392,7 +408,7 @@ impl NoveltyModel {
             let n: f64 = counts[start..end].iter().sum();
             let mut cm = class_means.row_mut(j);
             for (r, &nr) in counts.iter().enumerate().take(end).skip(start) {
-                for (a, &m) in cm.iter_mut().zip(means.row(r)) {
+                for (a, &m) in cm.iter_mut().zip(rows[r]) {
                     *a += nr * m / n.max(1.0);
                 }
             }
@@ -408,12 +424,8 @@ impl NoveltyModel {
         for (j, cs) in classes.iter_mut().enumerate() {
             let mut s = 0.0;
             for r in cs.clusters.clone() {
-                let rows = means
-                    .row(r)
-                    .into_iter()
-                    .zip(m2_of(r))
-                    .zip(class_means.row(j));
-                for (wk, ((&m, v2), &c)) in within.iter_mut().zip(rows) {
+                let terms = rows[r].iter().zip(m2_of(r)).zip(class_means.row(j));
+                for (wk, ((&m, v2), &c)) in within.iter_mut().zip(terms) {
                     let dev = m - c;
                     let v = v2 + counts[r] * dev * dev;
                     *wk += v;
@@ -472,7 +484,7 @@ impl NoveltyModel {
             } else {
                 // The rows of `deviations` squared and summed as they are made, not stored.
                 let mut between = vec![0.0; d];
-                for (r, row) in means.rows().into_iter().enumerate() {
+                for (r, &row) in rows.iter().enumerate() {
                     let w = counts[r].sqrt();
                     for ((b, &m), &c) in between.iter_mut().zip(row).zip(class_means.row(owner[r]))
                     {
@@ -482,7 +494,15 @@ impl NoveltyModel {
                 }
                 Whitening::diagonal(&m2sum, &between, dof, params.shrinkage)
             };
-            let (zm, zc) = (w.apply(&means), w.apply(&class_means));
+            let zm = match (&w, copy) {
+                (_, true) => w.apply(&means),
+                // As `apply` scales a copy, from the clusters themselves.
+                (Whitening::Diagonal(s), false) => {
+                    Array2::from_shape_fn((c, d), |(r, k)| rows[r][k] * s[k])
+                }
+                _ => unreachable!("only a full covariance whitens beyond the diagonal"),
+            };
+            let zc = w.apply(&class_means);
             (w, zm, zc)
         });
         let per_class = match (&white, params.covariance) {
@@ -586,7 +606,11 @@ impl NoveltyModel {
             v
         };
         Point {
-            raw: mix(&self.means),
+            // No copy of the raw means: no score reads a raw point then.
+            raw: match self.means.nrows() {
+                0 => Vec::new(),
+                _ => mix(&self.means),
+            },
             white: self.white.as_ref().map(|(_, zm, _)| mix(zm)),
             background: self.background.as_ref().map(|(_, zm, _)| mix(zm)),
         }
