@@ -7,15 +7,14 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use curio_core::{seeded_rng, QueryStrategy};
 use curio_learner::Learner;
-use curio_registry::{LearnerState, Registry};
+use curio_registry::{LearnerState, Registry, RoundDraws};
 
 /// Streams of the state's seed: one per round and purpose, so a continued session draws exactly
 /// what an uninterrupted one would.
 pub const POOL_STREAM: u64 = 100_000;
-/// See [`POOL_STREAM`].
+/// See [`POOL_STREAM`]. The answers are learned with `curio_registry::LEARN_STREAM`
+/// ([`RoundDraws`]), as by the Python `Learner`.
 pub const ASK_STREAM: u64 = 200_000;
-/// See [`POOL_STREAM`]; shared with the Python `Learner`.
-pub use curio_registry::LEARN_STREAM;
 
 /// A question: which instance, shown how, and what the learner thinks it is.
 #[derive(Debug, Clone, PartialEq)]
@@ -104,10 +103,9 @@ pub struct Session<'a> {
     ids: curio_eval::CandidateIds,
     /// IDX files read for [`Shown::open_image`].
     idx: curio_data::IdxCache,
-    /// The open question's learning generator after [`Session::draw_ahead_while`] drew the
-    /// pseudo-exemplars with it (only the open question is drawn for, and answering it takes
-    /// this).
-    ahead: Option<curio_core::CurioRng>,
+    /// The open question's pseudo-exemplars drawn ahead ([`Session::draw_ahead_while`]; only
+    /// the open question is drawn for, and answering it takes them).
+    ahead: RoundDraws,
 }
 
 fn extra_u64(s: &LearnerState, key: &str) -> Option<u64> {
@@ -239,7 +237,7 @@ impl<'a> Session<'a> {
             candidates: cfg.protocol.candidates,
             ids: curio_eval::CandidateIds::new(prep.instances.len(), seed),
             idx: Default::default(),
-            ahead: None,
+            ahead: RoundDraws::default(),
         })
     }
 
@@ -309,36 +307,30 @@ impl<'a> Session<'a> {
             return meanwhile(&self.shown());
         };
         let rows = self.prep.instances[q.instance].nrows();
-        let mut rng = self.learn_rng();
-        let learner = &mut self.learner;
+        let (seed, round) = (self.seed, self.round);
+        let (learner, ahead) = (&mut self.learner, &mut self.ahead);
+        // `self.shown()`, with the learner lent to the drawing thread.
         let shown = Shown {
             open: self.open.as_ref(),
             idx: &self.idx,
         };
-        let out = std::thread::scope(|s| {
-            s.spawn(|| learner.draw_ahead(rows, &mut rng));
+        std::thread::scope(|s| {
+            s.spawn(|| ahead.draw(learner, seed, round, rows));
             meanwhile(&shown)
-        });
-        self.ahead = Some(rng);
-        out
+        })
     }
 
     /// The open question, while its answer's pseudo-exemplars are not drawn yet.
     pub fn to_draw(&self) -> Option<u64> {
         self.open
             .as_ref()
-            .filter(|_| self.ahead.is_none())
+            .filter(|_| !self.ahead.is_drawn())
             .map(|q| q.id)
     }
 
     /// What learning the last answer took ([`curio_learner::IncrementTimes`]).
     pub fn last_increment_times(&self) -> curio_learner::IncrementTimes {
         self.learner.last_increment_times()
-    }
-
-    /// The generator this round's answer is learned with.
-    fn learn_rng(&self) -> curio_core::CurioRng {
-        seeded_rng(self.seed, LEARN_STREAM + self.round)
     }
 
     /// Answer question `id` with a class name (a new name makes a new class), or skip it
@@ -354,15 +346,10 @@ impl<'a> Session<'a> {
         let mut names = self.state.class_names.clone();
         let mut asked = self.asked.clone();
         let mut new = false;
-        // Draws made ahead for this question are learned with the generator that made them; a
-        // skip drops them, so that no later answer is learned from this round's draws.
-        let ahead = match self.ahead.take() {
-            Some(rng) if answer.is_some() => Some(rng),
-            _ => {
-                self.learner.discard_ahead();
-                None
-            }
-        };
+        // A skip drops the draws made ahead for this question.
+        if answer.is_none() {
+            self.ahead.discard(&mut self.learner);
+        }
         if let Some(name) = answer {
             let label = match names.iter().position(|c| c == name) {
                 Some(l) => l,
@@ -372,13 +359,9 @@ impl<'a> Session<'a> {
                     names.len() - 1
                 }
             };
-            let mut rng = ahead.unwrap_or_else(|| self.learn_rng());
             let features = self.prep.instances[q.instance].view();
-            if let Err(e) = self.learner.learn(features, label, &mut rng) {
-                // A retry starts the round's generator afresh: it must draw afresh too.
-                self.learner.discard_ahead();
-                return Err(e.into());
-            }
+            self.ahead
+                .learn(&mut self.learner, self.seed, self.round, features, label)?;
             asked.push(self.prep.names[q.instance].clone());
         }
         let round = self.round + 1;

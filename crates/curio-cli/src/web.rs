@@ -83,22 +83,25 @@ pub fn serve(session: &mut Session<'_>, opts: &WebOptions) -> Result<()> {
     let _ = writeln!(out, "state file: {}", session.path().display());
     let _ = out.flush();
     let mut calls = server.calls();
-    let mut next = None;
+    // An API call that came while the draws were being made.
+    let mut next: Option<Api> = None;
     loop {
-        let Some(req) = next.take().or_else(|| calls.next()) else {
-            break;
+        let api = match next.take() {
+            Some(api) => api,
+            None => {
+                let Some(req) = calls.next() else { break };
+                let Some(api) = serve_shown(req, &session.shown(), &root, &token) else {
+                    continue;
+                };
+                api
+            }
         };
-        let Some(req) = serve_shown(req, &session.shown(), &root, &token) else {
-            continue;
-        };
-        let path = req.url.split('?').next().unwrap_or("").to_string();
-        match (req.method.clone(), path.as_str()) {
-            (Method::GET, "/api/question") => match state_json(session) {
+        match api {
+            Api::Question(req) => match state_json(session) {
                 Ok(v) => json_reply(req, 200, v),
                 Err(e) => json_reply(req, 500, json!({ "error": e.to_string() })),
             },
-            (Method::POST, "/api/answer") => answer(session, req),
-            _ => not_found(req),
+            Api::Answer(req) => answer(session, req),
         }
         // While the person looks at the question, its answer's pseudo-exemplars are drawn; the
         // page and the question's images are served meanwhile, and the next call that needs the
@@ -114,9 +117,17 @@ pub fn serve(session: &mut Session<'_>, opts: &WebOptions) -> Result<()> {
     Ok(())
 }
 
+/// An authorised call that needs the learner.
+enum Api {
+    /// `GET /api/question`.
+    Question(Call),
+    /// `POST /api/answer`.
+    Answer(Call),
+}
+
 /// Answer what needs no learner: the page, a call without the token, an image of the open
 /// question, an unknown path. The authorised API calls are given back.
-fn serve_shown(req: Call, shown: &Shown<'_>, root: &Path, token: &str) -> Option<Call> {
+fn serve_shown(req: Call, shown: &Shown<'_>, root: &Path, token: &str) -> Option<Api> {
     let url = req.url.clone();
     let path = url.split('?').next().unwrap_or("");
     let authorised = query_token(&url).is_some_and(|t| {
@@ -128,7 +139,8 @@ fn serve_shown(req: Call, shown: &Shown<'_>, root: &Path, token: &str) -> Option
             req.respond(200, "text/html; charset=utf-8", PAGE.as_bytes().to_vec())
         }
         _ if !authorised => req.respond(403, "text/plain", b"a valid token is required".to_vec()),
-        (_, "/api/question" | "/api/answer") => return Some(req),
+        (Method::GET, "/api/question") => return Some(Api::Question(req)),
+        (Method::POST, "/api/answer") => return Some(Api::Answer(req)),
         (Method::GET, p) if p.starts_with("/image/") => {
             // Only the open question's images, by question id: nothing else is browsable.
             let parts: Vec<&str> = p["/image/".len()..].split('/').collect();

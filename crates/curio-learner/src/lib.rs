@@ -11,8 +11,8 @@
 #![deny(missing_docs)]
 
 use curio_core::{
-    Classifier, ClusterMemory, Clusterer, CurioError, Label, LearnerView, RehearsalGenerator,
-    Result, TrainingSet,
+    ClassClusters, Classifier, ClusterMemory, Clusterer, CurioError, Label, LearnerView,
+    RehearsalGenerator, Result, TrainingSet,
 };
 use ndarray::{Array2, ArrayView2};
 use rand::RngCore;
@@ -99,6 +99,29 @@ pub struct IncrementTimes {
     /// The pseudo-exemplars had been drawn ahead ([`Learner::draw_ahead`]); `rehearsal` is then
     /// what drawing them took then.
     pub drawn_ahead: bool,
+}
+
+/// Cluster one instance's `features` into `class` and tag the clusters it created with
+/// `increment` ([`curio_core::Cluster::origin`]), as every increment of a [`Learner`] does;
+/// when the clusterer rebuilt the class (the old tags are gone), none is tagged.
+pub fn cluster_tagged(
+    clusterer: &dyn Clusterer,
+    class: &mut ClassClusters,
+    features: ArrayView2<'_, f32>,
+    increment: u64,
+    rng: &mut dyn RngCore,
+) -> Result<()> {
+    let had: Vec<Option<u64>> = class.clusters.iter().map(|c| c.origin).collect();
+    clusterer.update(class, features, rng)?;
+    // Clusters appended by this update were created by this instance.
+    let kept = class.clusters.len() >= had.len()
+        && class.clusters.iter().zip(&had).all(|(c, o)| c.origin == *o);
+    if kept {
+        for c in class.clusters.iter_mut().skip(had.len()) {
+            c.origin.get_or_insert(increment);
+        }
+    }
+    Ok(())
 }
 
 impl Learner {
@@ -239,17 +262,7 @@ impl Learner {
         for b in batch {
             let i = self.memory.index_or_insert(b.label);
             let class = &mut self.memory.classes[i];
-            let had: Vec<Option<u64>> = class.clusters.iter().map(|c| c.origin).collect();
-            self.clusterer.update(class, b.features, rng)?;
-            // Clusters appended by this update were created by this increment's instance,
-            // unless the clusterer rebuilt the class (then the old tags are gone: leave none).
-            let kept = class.clusters.len() >= had.len()
-                && class.clusters.iter().zip(&had).all(|(c, o)| c.origin == *o);
-            if kept {
-                for c in class.clusters.iter_mut().skip(had.len()) {
-                    c.origin.get_or_insert(increment);
-                }
-            }
+            cluster_tagged(self.clusterer.as_ref(), class, b.features, increment, rng)?;
             y.extend(std::iter::repeat_n(i, b.features.nrows()));
             match b.features.as_slice() {
                 Some(s) => rows.extend_from_slice(s),

@@ -399,7 +399,7 @@ impl NoveltyModel {
                 flat[r].m2.iter().map(move |&v| v / s2)
             }
         };
-        let origins: Vec<Option<u64>> = kept.iter().flatten().map(|c| c.origin).collect();
+        let origins: Vec<Option<u64>> = flat.iter().map(|c| c.origin).collect();
         let mut classes = Vec::new();
         let mut class_means = Array2::zeros((kept.len(), d));
         let mut start = 0;

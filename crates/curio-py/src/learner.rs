@@ -5,8 +5,8 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
-use curio_core::{seeded_rng, LearnerView};
-use curio_registry::{LearnerConfig, LearnerState, LEARN_STREAM};
+use curio_core::LearnerView;
+use curio_registry::{LearnerConfig, LearnerState, RoundDraws};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods};
 use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
@@ -22,8 +22,8 @@ struct Owned {
     seed: u64,
     round: u64,
     extra: serde_json::Map<String, serde_json::Value>,
-    /// This round's learning generator after `draw_ahead` drew with it.
-    ahead: Option<curio_core::CurioRng>,
+    /// This round's pseudo-exemplars drawn ahead (`draw_ahead`).
+    ahead: RoundDraws,
 }
 
 /// The evaluation's learner, lent to a Python strategy for one call.
@@ -170,7 +170,7 @@ impl Learner {
                 seed,
                 round: 0,
                 extra: Default::default(),
-                ahead: None,
+                ahead: RoundDraws::default(),
             })),
         })
     }
@@ -202,16 +202,9 @@ impl Learner {
             Some(i) => (i, false),
             None => (o.names.len(), true),
         };
-        let mut rng = o
-            .ahead
-            .take()
-            .unwrap_or_else(|| seeded_rng(o.seed, LEARN_STREAM + o.round));
-        let learner = &mut o.learner;
-        if let Err(e) = py.allow_threads(|| learner.learn(rows.view(), index, &mut rng)) {
-            // A retry starts the round's generator afresh: it must draw afresh too.
-            learner.discard_ahead();
-            return Err(py_err(e));
-        }
+        let (learner, ahead, seed, round) = (&mut o.learner, &mut o.ahead, o.seed, o.round);
+        py.allow_threads(|| ahead.learn(learner, seed, round, rows.view(), index))
+            .map_err(py_err)?;
         if new {
             o.names.push(name);
         }
@@ -226,10 +219,8 @@ impl Learner {
     /// instance is expected to bring (room is kept for them).
     fn draw_ahead(&mut self, py: Python<'_>, rows: usize) -> PyResult<()> {
         let o = self.owned("draw_ahead")?;
-        let mut rng = seeded_rng(o.seed, LEARN_STREAM + o.round);
-        let learner = &mut o.learner;
-        py.allow_threads(|| learner.draw_ahead(rows, &mut rng));
-        o.ahead = Some(rng);
+        let (learner, ahead, seed, round) = (&mut o.learner, &mut o.ahead, o.seed, o.round);
+        py.allow_threads(|| ahead.draw(learner, seed, round, rows));
         Ok(())
     }
 
@@ -363,7 +354,7 @@ impl Learner {
                 names: state.class_names.clone(),
                 config: state.learner.clone(),
                 extra: state.extra.clone(),
-                ahead: None,
+                ahead: RoundDraws::default(),
                 learner,
             })),
         })

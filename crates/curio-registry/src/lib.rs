@@ -10,7 +10,7 @@
 
 mod state;
 
-pub use state::{LearnerState, StateError, LEARN_STREAM, STATE_FORMAT, STATE_VERSION};
+pub use state::{LearnerState, RoundDraws, StateError, LEARN_STREAM, STATE_FORMAT, STATE_VERSION};
 
 use std::collections::BTreeMap;
 

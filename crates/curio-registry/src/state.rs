@@ -24,6 +24,53 @@ pub const STATE_VERSION: u32 = 1;
 /// ask` and by the Python `Learner` alike.
 pub const LEARN_STREAM: u64 = 300_000;
 
+/// The learning generator of the round being answered, and the pseudo-exemplars drawn ahead
+/// with it: round `round`'s answer is learned with `seeded_rng(seed, LEARN_STREAM + round)`, or
+/// with the generator that drew its pseudo-exemplars ahead ([`Learner::draw_ahead`]), which
+/// gives the same bits. Shared by `curio ask` and the Python `Learner`.
+#[derive(Debug, Default)]
+pub struct RoundDraws(Option<curio_core::CurioRng>);
+
+impl RoundDraws {
+    /// Draw round `round`'s pseudo-exemplars into `learner` now, with room for `rows` more
+    /// rows (those the answer will bring).
+    pub fn draw(&mut self, learner: &mut Learner, seed: u64, round: u64, rows: usize) {
+        let mut rng = curio_core::seeded_rng(seed, LEARN_STREAM + round);
+        learner.draw_ahead(rows, &mut rng);
+        self.0 = Some(rng);
+    }
+
+    /// Whether the pseudo-exemplars are drawn.
+    pub fn is_drawn(&self) -> bool {
+        self.0.is_some()
+    }
+
+    /// Learn round `round`'s answer with the generator of its draws, or with a fresh one. A
+    /// failure drops the draws: a retry starts the round's generator afresh, so it draws afresh.
+    pub fn learn(
+        &mut self,
+        learner: &mut Learner,
+        seed: u64,
+        round: u64,
+        features: curio_core::ndarray::ArrayView2<'_, f32>,
+        label: curio_core::Label,
+    ) -> curio_core::Result<()> {
+        let mut rng = self
+            .0
+            .take()
+            .unwrap_or_else(|| curio_core::seeded_rng(seed, LEARN_STREAM + round));
+        learner
+            .learn(features, label, &mut rng)
+            .inspect_err(|_| learner.discard_ahead())
+    }
+
+    /// Drop the draws, e.g. when the round is skipped: no later answer is learned from them.
+    pub fn discard(&mut self, learner: &mut Learner) {
+        self.0 = None;
+        learner.discard_ahead();
+    }
+}
+
 /// Errors reading or writing a state file; each names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum StateError {

@@ -117,13 +117,13 @@ fn head_bench() -> Result<()> {
     Ok(())
 }
 
-/// The `hybrid` section of configs/eth80.toml, eth80-mobilenet.toml and default.toml.
-const SHIPPED_HYBRID: &str = r#"
-kind = "hybrid"
-novelty = { score = "mahalanobis" }
-gate = { rule = "known-quantile", quantile = 0.9, reference = "instances", learn = true, miss_cost = 3.0 }
-inner = { kind = "margin" }
-"#;
+/// The first strategy of configs/default.toml: the `hybrid` section of every shipped config.
+fn shipped_hybrid() -> Result<Component> {
+    let cfg: toml::Table = toml::from_str(include_str!("../../../../configs/default.toml"))?;
+    let mut first = cfg["strategies"][0].clone();
+    first.as_table_mut().and_then(|t| t.remove("name"));
+    Ok(first.try_into()?)
+}
 
 /// One timed increment: its seconds in all, and where they went.
 struct Timed {
@@ -282,14 +282,10 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
         while done < t - 1 {
             let i = done;
             let c = memory.index_or_insert(prep.labels[i]);
+            // Tagged as the learner tags them: the hybrid's gate reads its past answers there.
             let class = &mut memory.classes[c];
-            let had = class.clusters.len();
-            clusterer.update(class, prep.instances[i].view(), &mut rng)?;
-            // Tagged with the increment that made them, as the learner tags them (the hybrid's
-            // gate reads its past answers from the tags).
-            for cl in class.clusters.iter_mut().skip(had) {
-                cl.origin.get_or_insert(i as u64 + 1);
-            }
+            let x = prep.instances[i].view();
+            curio_learner::cluster_tagged(clusterer.as_ref(), class, x, i as u64 + 1, &mut rng)?;
             done += 1;
         }
         for budget in budgets
@@ -324,8 +320,7 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
             if t == 400 && budget.is_none() {
                 println!("  {}", timed.parts);
                 // What `curio ask` with the shipped configs chooses with: the hybrid.
-                let hybrid: Component = toml::from_str(SHIPPED_HYBRID)?;
-                let hybrid = registry.query(&hybrid)?;
+                let hybrid = registry.query(&shipped_hybrid()?)?;
                 let ids = curio_eval::CandidateIds::new(prep.instances.len(), 0);
                 let (_, cands) = curio_eval::draw_candidates(&prep, &pool, 5, &ids, &mut rng);
                 let start = Instant::now();
