@@ -658,6 +658,72 @@ mod tests {
     }
 
     #[test]
+    fn a_ceiling_at_the_unseen_references_keeps_a_raised_gate_open_to_a_look_alike() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        // Class 0 as above: learned at 1, then five instances ever farther out along y, each
+        // firing the gate and answered with a known class. Class 1 (new at 2) sits beside it
+        // along y, the direction in which class 0 varies: a look-alike.
+        let modes: Vec<(f32, f32)> = [0.0, 3.0, 7.0, 13.0, 21.0, 32.0, 47.0]
+            .iter()
+            .map(|&y| (0.0, y))
+            .collect();
+        let mut mem = memory_at(&mut rng, 4, &[&modes, &[(0.0, LOOK_ALIKE)]]);
+        for (c, o) in mem.classes[0]
+            .clusters
+            .iter_mut()
+            .zip([1, 3, 4, 5, 6, 7, 8])
+        {
+            c.origin = Some(o);
+        }
+        mem.classes[1].clusters[0].origin = Some(2);
+        let view = View(mem);
+        let mut p = HybridParams::default();
+        p.gate.miss_cost = 1.0;
+        let mut capped = p.clone();
+        capped.gate.unseen_cap = Some(0.5);
+        let (learned, ceiling) = (
+            p.build(margin(), None).unwrap(),
+            capped.build(margin(), None).unwrap(),
+        );
+        let model = NoveltyModel::fit(view.memory(), &NoveltyParams::default()).unwrap();
+        let refs = model.references(Reference::Instances, 64);
+        let history = learned.answers(view.memory(), &NoveltyParams::default());
+        let t = p.gate.threshold(&refs).unwrap() * learned_threshold(1.0, &history, 1.0);
+        let u = quantile(&refs.unseen, 0.5).unwrap();
+        assert!(
+            u < t,
+            "the answers raised the gate past a simulated new class: {u} vs {t}"
+        );
+        // A new class scoring between the two: the learned gate defers to margin, the ceiling
+        // asks about it.
+        let at = |y: f32| instance(&mut ChaCha8Rng::seed_from_u64(1), &[0.0, y, 0.0, 0.0]);
+        let score =
+            |x: &ndarray::Array2<f32>| candidate_scores(&model, &[Candidate::new(0, x.view())])[0];
+        let between = (0..4000)
+            .map(|i| at(-(i as f32) * 0.05))
+            .find(|x| score(x) > u * 1.01 && score(x) < t)
+            .expect("a candidate between the ceiling and the learned threshold");
+        let near = instance(&mut rng, &[0.0, 10.0, 0.0, 0.0]);
+        let cands = [
+            Candidate::new(0, near.view()),
+            Candidate::new(1, between.view()),
+        ];
+        let sel = learned.select(&view, &cands, 1, &mut rng).unwrap();
+        assert_eq!(sel.gate, Some(false), "{sel:?}");
+        let sel = ceiling.select(&view, &cands, 1, &mut rng).unwrap();
+        assert_eq!((sel.chosen.clone(), sel.gate), (vec![1], Some(true)));
+        // A candidate of class 0 near its mean stays under the ceiling.
+        let sel = ceiling.select(&view, &cands[..1], 1, &mut rng).unwrap();
+        assert_eq!(sel.gate, Some(false), "{sel:?}");
+        capped.gate.unseen_cap = Some(1.5);
+        let e = capped.gate.check().unwrap_err().to_string();
+        assert!(e.contains("gate.unseen_cap") && e.contains("1.5"), "{e}");
+    }
+
+    /// Where the look-alike class of the ceiling's test sits along y.
+    const LOOK_ALIKE: f32 = 35.0;
+
+    #[test]
     fn reading_the_answers_keeps_to_its_budget_newest_first() {
         let mut rng = ChaCha8Rng::seed_from_u64(8);
         // Two classes of six instances each, one cluster per instance, increments 1..=12.

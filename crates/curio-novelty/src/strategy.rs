@@ -54,6 +54,12 @@ pub struct GateParams {
     /// ([`crate::discovery_weights`], Good–Turing on the learner's answers), so that the
     /// threshold follows the falling discovery rate. Off by default.
     pub discovery_prior: bool,
+    /// A ceiling for the threshold, learned or not: at most this quantile of the unseen-class
+    /// references (what a new class scores under today's memory, its class left out). The
+    /// answers only tell about what was asked, so a class never asked about cannot lower the
+    /// learned threshold; this keeps the gate open to candidates that score as a simulated new
+    /// class does. None (the default): no ceiling.
+    pub unseen_cap: Option<f64>,
 }
 
 impl Default for GateParams {
@@ -68,6 +74,7 @@ impl Default for GateParams {
             max_answers: 50,
             answer_budget: 200_000,
             discovery_prior: false,
+            unseen_cap: None,
         }
     }
 }
@@ -76,6 +83,9 @@ impl GateParams {
     /// Every field in range, or an error naming it (`gate.quantile`).
     pub fn check(&self) -> Result<(), ParamError> {
         check_range("hybrid", "gate.quantile", self.quantile, 0.0, 1.0)?;
+        if let Some(q) = self.unseen_cap {
+            check_range("hybrid", "gate.unseen_cap", q, 0.0, 1.0)?;
+        }
         curio_core::check_positive("hybrid", "gate.miss_cost", self.miss_cost)?;
         if self.answer_budget == 0 {
             return Err(ParamError::new(
@@ -442,6 +452,10 @@ impl QueryStrategy for Hybrid {
             }
             false => t,
         });
+        let threshold = match (threshold, self.gate.unseen_cap) {
+            (Some(t), Some(q)) => Some(quantile(&refs.unseen, q).map_or(t, |u| t.min(u))),
+            (t, _) => t,
+        };
         let fired = match threshold {
             Some(t) => scores.iter().filter(|&&v| v > t).count(),
             None => 1,
