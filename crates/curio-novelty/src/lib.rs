@@ -582,17 +582,15 @@ mod tests {
         );
     }
 
-    #[test]
-    fn a_gate_that_learns_from_its_answers_raises_its_threshold_but_asks_about_the_far() {
-        let mut rng = ChaCha8Rng::seed_from_u64(5);
-        // Class 0 was learned at increment 1 (mode x = 0); class 1 (x = 80) was new at 2; then
-        // six instances of class 0 ever farther from what it held (y = 3, 7, ..., 47): the last five
-        // fired the gate when asked about, and each was answered with a known class.
+    /// Class 0 learned at increment 1 (mode x = 0), class 1 (one mode at `other`) new at 2,
+    /// then six instances of class 0 ever farther from what it held (y = 3, 7, ..., 47): the
+    /// last five fired the gate when asked about, and each was answered with a known class.
+    fn five_known_firings(rng: &mut ChaCha8Rng, other: (f32, f32)) -> View {
         let modes: Vec<(f32, f32)> = [0.0, 3.0, 7.0, 13.0, 21.0, 32.0, 47.0]
             .iter()
             .map(|&y| (0.0, y))
             .collect();
-        let mut mem = memory_at(&mut rng, 4, &[&modes, &[(80.0, 0.0)]]);
+        let mut mem = memory_at(rng, 4, &[&modes, &[other]]);
         for (c, o) in mem.classes[0]
             .clusters
             .iter_mut()
@@ -601,7 +599,14 @@ mod tests {
             c.origin = Some(o);
         }
         mem.classes[1].clusters[0].origin = Some(2);
-        let view = View(mem);
+        View(mem)
+    }
+
+    #[test]
+    fn a_gate_that_learns_from_its_answers_raises_its_threshold_but_asks_about_the_far() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        // Class 1 far from class 0 (x = 80).
+        let view = five_known_firings(&mut rng, (80.0, 0.0));
         let plain = || {
             let mut p = HybridParams::default();
             p.gate.learn = false;
@@ -660,23 +665,9 @@ mod tests {
     #[test]
     fn a_ceiling_at_the_unseen_references_keeps_a_raised_gate_open_to_a_look_alike() {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
-        // Class 0 as above: learned at 1, then five instances ever farther out along y, each
-        // firing the gate and answered with a known class. Class 1 (new at 2) sits beside it
-        // along y, the direction in which class 0 varies: a look-alike.
-        let modes: Vec<(f32, f32)> = [0.0, 3.0, 7.0, 13.0, 21.0, 32.0, 47.0]
-            .iter()
-            .map(|&y| (0.0, y))
-            .collect();
-        let mut mem = memory_at(&mut rng, 4, &[&modes, &[(0.0, LOOK_ALIKE)]]);
-        for (c, o) in mem.classes[0]
-            .clusters
-            .iter_mut()
-            .zip([1, 3, 4, 5, 6, 7, 8])
-        {
-            c.origin = Some(o);
-        }
-        mem.classes[1].clusters[0].origin = Some(2);
-        let view = View(mem);
+        // Class 1 sits beside class 0 along y, the direction in which class 0 varies: a
+        // look-alike.
+        let view = five_known_firings(&mut rng, (0.0, LOOK_ALIKE));
         let mut p = HybridParams::default();
         p.gate.miss_cost = 1.0;
         let mut capped = p.clone();
