@@ -114,6 +114,15 @@ impl GateParams {
         Ok(())
     }
 
+    /// `t` held to at most the `unseen_cap` quantile of the unseen references (`t` itself
+    /// without a cap, or without unseen references).
+    pub fn ceiling(&self, t: f64, r: &References) -> f64 {
+        match self.unseen_cap.and_then(|q| quantile(&r.unseen, q)) {
+            Some(u) => t.min(u),
+            None => t,
+        }
+    }
+
     /// The threshold for these references; `None` when they cannot set one (then the gate is
     /// open: the learner knows too little to tell a new mode of a known class from a new class).
     pub fn threshold(&self, r: &References) -> Option<f64> {
@@ -411,6 +420,20 @@ impl Hybrid {
             gate.answer_budget,
         )
     }
+
+    /// How far the past answers move the threshold ([`learned_threshold`] on them, weighted
+    /// with `gate.discovery_prior`): a factor on the rule's threshold.
+    fn learned_scale(&self, memory: &curio_core::ClusterMemory, params: &NoveltyParams) -> f64 {
+        let answers = self.answers(memory, params);
+        let cost = self.gate.miss_cost;
+        match self.gate.discovery_prior {
+            true => {
+                let w = crate::discovery_weights(memory, &answers);
+                learned_threshold_weighted(1.0, &answers, &w, cost)
+            }
+            false => learned_threshold(1.0, &answers, cost),
+        }
+    }
 }
 
 impl QueryStrategy for Hybrid {
@@ -438,24 +461,13 @@ impl QueryStrategy for Hybrid {
         };
         let order = top_k(&scores, candidates.len());
         let refs = model.references(self.gate.reference, self.gate.max_references);
-        let threshold = self.gate.threshold(&refs).map(|t| match self.gate.learn {
-            true => {
-                let answers = self.answers(learner.memory(), model.params());
-                let cost = self.gate.miss_cost;
-                t * match self.gate.discovery_prior {
-                    true => {
-                        let w = crate::discovery_weights(learner.memory(), &answers);
-                        learned_threshold_weighted(1.0, &answers, &w, cost)
-                    }
-                    false => learned_threshold(1.0, &answers, cost),
-                }
-            }
-            false => t,
+        let threshold = self.gate.threshold(&refs).map(|t| {
+            let t = match self.gate.learn {
+                true => t * self.learned_scale(learner.memory(), model.params()),
+                false => t,
+            };
+            self.gate.ceiling(t, &refs)
         });
-        let threshold = match (threshold, self.gate.unseen_cap) {
-            (Some(t), Some(q)) => Some(quantile(&refs.unseen, q).map_or(t, |u| t.min(u))),
-            (t, _) => t,
-        };
         let fired = match threshold {
             Some(t) => scores.iter().filter(|&&v| v > t).count(),
             None => 1,
