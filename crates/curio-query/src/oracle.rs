@@ -79,11 +79,13 @@ pub fn unseen_class_candidates(
 /// Diagnostic: ask about a candidate of an unseen class whenever one is offered, otherwise let
 /// `inner` choose (random for `oracle-novel`). Reads the true labels. With a `rank`
 /// ([`OracleGate::with_rank`]) only the *when* is perfect: as many candidates as unseen classes
-/// were offered are asked about, the ones `rank` scores highest.
+/// were offered are asked about, the ones `rank` scores highest. With a switch as well
+/// ([`OracleGate::with_switch`]) it takes whichever of `rank`'s and `inner`'s picks is new.
 #[derive(Debug)]
 pub struct OracleGate {
     inner: Box<dyn QueryStrategy>,
     rank: Option<Box<dyn QueryStrategy>>,
+    switch: bool,
     name: String,
 }
 
@@ -93,6 +95,7 @@ impl OracleGate {
         Self {
             inner: Box::new(RandomQuery),
             rank: None,
+            switch: false,
             name: "oracle-novel".into(),
         }
     }
@@ -103,6 +106,7 @@ impl OracleGate {
         Self {
             inner,
             rank: None,
+            switch: false,
             name,
         }
     }
@@ -113,6 +117,21 @@ impl OracleGate {
     pub fn with_rank(mut self, rank: Box<dyn QueryStrategy>) -> Self {
         self.name = format!("{}, ranked by {}", self.name, rank.name());
         self.rank = Some(rank);
+        self
+    }
+
+    /// With a `rank`: when an unseen class is offered, a perfect switch between the two orders
+    /// that a gated strategy chooses from. Of the `n` picks (one per unseen class offered), it
+    /// takes the unseen-class candidates among `rank`'s top `n` first, then those among
+    /// `inner`'s top `n`, and fills up with `rank`'s order. It bounds what any gate choosing
+    /// between the most novel candidates and `inner`'s picks finds, one increment at a time.
+    pub fn with_switch(mut self) -> Self {
+        self.name = format!(
+            "{}, or {} where that one is new",
+            self.name,
+            self.inner.name()
+        );
+        self.switch = true;
         self
     }
 }
@@ -143,9 +162,30 @@ impl QueryStrategy for OracleGate {
     ) -> Result<Selection> {
         let mut first = unseen_class_candidates(&self.name, learner, candidates)?;
         if let (Some(rank), false) = (&self.rank, first.is_empty()) {
-            if let Some(mut order) = rank_order(rank.as_ref(), learner, candidates)? {
-                order.truncate(first.len());
-                first = order;
+            if let Some(order) = rank_order(rank.as_ref(), learner, candidates)? {
+                let n = first.len();
+                first = if self.switch {
+                    let alt = rank_order(self.inner.as_ref(), learner, candidates)?;
+                    let tops = order[..n].iter().chain(alt.iter().flat_map(|a| &a[..n]));
+                    let memory = learner.memory();
+                    let unseen = |&&i: &&usize| {
+                        candidates[i]
+                            .label
+                            .is_some_and(|l| memory.index_of(l).is_none())
+                    };
+                    let mut picks: Vec<usize> = Vec::with_capacity(n);
+                    for &i in tops.filter(unseen).chain(&order) {
+                        if picks.len() == n {
+                            break;
+                        }
+                        if !picks.contains(&i) {
+                            picks.push(i);
+                        }
+                    }
+                    picks
+                } else {
+                    order[..n].to_vec()
+                };
             }
         }
         gate_then(first, self.inner.as_ref(), learner, candidates, k, rng)
@@ -261,6 +301,26 @@ mod tests {
             .select(&view, &cands([6, 1, 7]), 2, &mut rng)
             .unwrap();
         assert_eq!((sel.chosen, sel.gate), (vec![0, 1], Some(true)));
+        // A perfect switch between the rank (prefers 0) and margin (prefers the torn 1): the
+        // rank's pick where it is new, else margin's where that one is, else the rank's.
+        let switch = OracleGate::new(margin())
+            .with_rank(Box::new(Prefer(0)))
+            .with_switch();
+        assert_eq!(
+            switch.name(),
+            "oracle-gate(margin), ranked by prefer, or margin where that one is new"
+        );
+        for (labels, k, want) in [
+            ([7, 1, 0], 1, vec![0]),
+            ([0, 7, 1], 1, vec![1]),
+            ([0, 1, 7], 1, vec![0]),
+            ([0, 1, 1], 1, vec![1]),
+            ([6, 7, 1], 2, vec![0, 1]),
+            ([0, 6, 7], 2, vec![1, 2]),
+        ] {
+            let sel = switch.select(&view, &cands(labels), k, &mut rng).unwrap();
+            assert_eq!(sel.chosen, want, "labels {labels:?}, k {k}");
+        }
         // Without labels the oracle refuses, naming itself.
         let plain = [Candidate::new(3, sure.view())];
         let e = gated

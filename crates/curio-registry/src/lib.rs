@@ -140,13 +140,21 @@ fn deserialize_params<P: DeserializeOwned>(
     role: &'static str,
     section: &Component,
 ) -> Result<P, RegistryError> {
-    toml::Value::Table(section.params.clone())
-        .try_into()
-        .map_err(|e: toml::de::Error| RegistryError::Params {
-            role,
-            kind: section.kind.clone(),
-            message: e.message().to_string(),
-        })
+    serde_path_to_error::deserialize(toml::Value::Table(section.params.clone())).map_err(
+        |e: serde_path_to_error::Error<toml::de::Error>| {
+            // The field as the user wrote it (`novelty.score`), where the error is inside one.
+            let path = e.path().to_string();
+            let message = e.inner().message();
+            RegistryError::Params {
+                role,
+                kind: section.kind.clone(),
+                message: match path.as_str() {
+                    "" | "." => message.to_string(),
+                    _ => format!("{path}: {message}"),
+                },
+            }
+        },
+    )
 }
 
 /// Deserialise `section.params` into `P` (unknown fields rejected by `P`) and check it.
@@ -319,6 +327,15 @@ struct NoParams {}
 #[serde(deny_unknown_fields)]
 struct OracleNovelParams {}
 
+/// `oracle-gate`'s own field, beside `inner` and `rank`.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct OracleGateParams {
+    /// With `rank`: take whichever of `rank`'s and `inner`'s picks is new.
+    #[serde(default)]
+    switch: bool,
+}
+
 impl Checked for OracleNovelParams {
     type Output = curio_query::OracleGate;
     fn check(&self) -> Result<Self::Output, curio_core::ParamError> {
@@ -385,11 +402,19 @@ impl Registry {
             "oracle-gate",
             Box::new(|c, reg| {
                 let (inner, rank, rest) = gated_parts(c, reg)?;
-                deserialize_params::<NoParams>("query strategy", &rest)?;
+                let p: OracleGateParams = deserialize_params("query strategy", &rest)?;
                 let gate = curio_query::OracleGate::new(inner);
-                Ok(Box::new(match rank {
-                    Some(r) => gate.with_rank(r),
-                    None => gate,
+                Ok(Box::new(match (rank, p.switch) {
+                    (Some(r), false) => gate.with_rank(r),
+                    (Some(r), true) => gate.with_rank(r).with_switch(),
+                    (None, false) => gate,
+                    (None, true) => {
+                        return Err(RegistryError::Params {
+                            role: role::QUERY,
+                            kind: c.kind.clone(),
+                            message: "switch = true chooses between `rank`'s and `inner`'s picks, and there is no `rank`".into(),
+                        })
+                    }
                 }) as Box<dyn QueryStrategy>)
             }),
         );
@@ -760,9 +785,25 @@ mod tests {
         assert!(e.contains("rank_blend") && e.contains("rank"), "{e}");
         let novel = toml::Table::from_iter([("kind".to_string(), toml::Value::from("novelty"))]);
         assert_eq!(
-            name(Component::kind("oracle-gate").with("rank", novel)).unwrap(),
+            name(Component::kind("oracle-gate").with("rank", novel.clone())).unwrap(),
             ("oracle-gate(margin), ranked by novelty".into(), true)
         );
+        assert_eq!(
+            name(
+                Component::kind("oracle-gate")
+                    .with("rank", novel.clone())
+                    .with("switch", true)
+            )
+            .unwrap(),
+            (
+                "oracle-gate(margin), ranked by novelty, or margin where that one is new".into(),
+                true
+            )
+        );
+        let e = name(Component::kind("oracle-gate").with("switch", true))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("switch") && e.contains("rank"), "{e}");
         for (outer, key) in [
             ("hybrid", "inner"),
             ("hybrid", "rank"),
@@ -793,6 +834,16 @@ mod tests {
             .to_string();
         assert!(
             e.contains("inner") && e.contains("margn") && e.contains("margin"),
+            "{e}"
+        );
+        // A wrong value inside a nested table names its field as written.
+        let score =
+            toml::Table::from_iter([("score".to_string(), toml::Value::from("mahalanobs"))]);
+        let e = name(Component::kind("hybrid").with("novelty", score))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("novelty.score") && e.contains("mahalanobs"),
             "{e}"
         );
         let gate = toml::Table::from_iter([("quantile".to_string(), toml::Value::from(2.0))]);
