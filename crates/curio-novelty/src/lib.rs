@@ -375,6 +375,34 @@ mod tests {
         assert_eq!(blended.name(), "hybrid(margin), ranked by novelty + by-id");
         let sel = blended.select(&view, &mixed, 1, &mut rng).unwrap();
         assert_eq!((sel.chosen, sel.gate), (vec![2], Some(true)));
+        // The rank among the fired only: id 0 is not over the threshold, so the far one, the
+        // rank's first of those the gate let through.
+        let fired = HybridParams {
+            rank_fired: true,
+            ..Default::default()
+        }
+        .build(margin(), Some(rank()))
+        .unwrap();
+        assert_eq!(fired.name(), "hybrid(margin), the fired ranked by by-id");
+        let sel = fired.select(&view, &mixed, 1, &mut rng).unwrap();
+        assert_eq!((sel.chosen, sel.gate), (vec![2], Some(true)));
+        let sel = fired.select(&view, &known, 1, &mut rng).unwrap();
+        assert_eq!((sel.chosen, sel.gate), (vec![2], Some(false)));
+        for p in [
+            HybridParams {
+                rank_fired: true,
+                ..Default::default()
+            },
+            HybridParams {
+                rank_fired: true,
+                rank_blend: true,
+                ..Default::default()
+            },
+        ] {
+            let with_rank = p.rank_blend.then(rank);
+            let e = p.build(margin(), with_rank).unwrap_err().to_string();
+            assert!(e.contains("rank_fired"), "{e}");
+        }
     }
 
     #[test]

@@ -322,6 +322,10 @@ pub struct HybridParams {
     /// candidates by the sum of their places in the novelty order and in `rank`'s order
     /// (ties to the more novel) instead of by `rank` alone.
     pub rank_blend: bool,
+    /// With a `rank` strategy: when the gate fires, ask about the candidates it let through
+    /// (novelty above the threshold) in `rank`'s order, instead of all candidates in
+    /// `rank`'s order.
+    pub rank_fired: bool,
 }
 
 impl HybridParams {
@@ -344,8 +348,19 @@ impl HybridParams {
                 "false unless a `rank` strategy is given (it blends the novelty order with rank's)",
             ));
         }
+        if self.rank_fired && (rank.is_none() || self.rank_blend) {
+            return Err(ParamError::new(
+                "hybrid",
+                "rank_fired",
+                true,
+                "false unless a `rank` strategy is given and `rank_blend` is false (it orders the candidates the gate let through by rank's order)",
+            ));
+        }
         let name = match &rank {
             None => format!("hybrid({})", inner.name()),
+            Some(r) if self.rank_fired => {
+                format!("hybrid({}), the fired ranked by {}", inner.name(), r.name())
+            }
             Some(r) if self.rank_blend => {
                 format!("hybrid({}), ranked by novelty + {}", inner.name(), r.name())
             }
@@ -357,6 +372,7 @@ impl HybridParams {
             inner,
             rank,
             blend: self.rank_blend,
+            fired_only: self.rank_fired,
             name,
         })
     }
@@ -373,6 +389,7 @@ pub struct Hybrid {
     inner: Box<dyn QueryStrategy>,
     rank: Option<Box<dyn QueryStrategy>>,
     blend: bool,
+    fired_only: bool,
     name: String,
 }
 
@@ -474,6 +491,13 @@ impl QueryStrategy for Hybrid {
         };
         let first = match fired {
             0 => Vec::new(),
+            n if self.fired_only => {
+                let through = &order[..n];
+                self.ranked(learner, candidates, order.clone())?
+                    .into_iter()
+                    .filter(|i| through.contains(i))
+                    .collect()
+            }
             n => {
                 let mut o = self.ranked(learner, candidates, order)?;
                 o.truncate(n);
