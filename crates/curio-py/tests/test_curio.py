@@ -262,8 +262,11 @@ def test_ctrl_c_stops_evaluate_and_keeps_the_finished_runs(tmp_path):
     config = tmp_path / "eval.toml"
     config.write_text(CONFIG.replace("seeds = [0, 1]", "seeds = [0, 1, 2, 3, 4, 5]"))
     script = tmp_path / "run.py"
+    # Ctrl-C as an interactive session gets it: a test run in a background job (bash without
+    # job control) inherits SIGINT ignored, and Python keeps an ignored SIGINT ignored.
     script.write_text(
-        "import sys, time, curio\n"
+        "import signal, sys, time, curio\n"
+        "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         "class Slow:\n"
         "    def scores(self, learner, candidates):\n"
         "        time.sleep(0.2)\n"
