@@ -58,22 +58,45 @@ pub fn unseen_class_candidates(
     learner: &dyn LearnerView,
     candidates: &[Candidate<'_>],
 ) -> Result<Vec<usize>> {
+    Ok(first_of_each_class(
+        &of_unseen_class(who, learner, candidates)?,
+        candidates,
+    ))
+}
+
+/// Per candidate: whether its class is one the learner has not learned. Errors when a label
+/// is missing.
+fn of_unseen_class(
+    who: &str,
+    learner: &dyn LearnerView,
+    candidates: &[Candidate<'_>],
+) -> Result<Vec<bool>> {
     let memory = learner.memory();
+    candidates
+        .iter()
+        .map(|c| {
+            let label = c.label.ok_or_else(|| {
+                CurioError::Other(format!(
+                    "{who} is a diagnostic that reads the candidates' true labels, and candidate {} has none",
+                    c.id
+                ))
+            })?;
+            Ok(memory.index_of(label).is_none())
+        })
+        .collect()
+}
+
+/// The positions flagged in `unseen`, the first candidate of each class only.
+fn first_of_each_class(unseen: &[bool], candidates: &[Candidate<'_>]) -> Vec<usize> {
     let mut classes = Vec::new();
     let mut out = Vec::new();
     for (i, c) in candidates.iter().enumerate() {
-        let label = c.label.ok_or_else(|| {
-            CurioError::Other(format!(
-                "{who} is a diagnostic that reads the candidates' true labels, and candidate {} has none",
-                c.id
-            ))
-        })?;
-        if memory.index_of(label).is_none() && !classes.contains(&label) {
-            classes.push(label);
+        if unseen[i] && !classes.contains(&c.label) {
+            classes.push(c.label);
             out.push(i);
         }
     }
-    Ok(out)
+    out
 }
 
 /// Diagnostic: ask about a candidate of an unseen class whenever one is offered, otherwise let
@@ -160,21 +183,16 @@ impl QueryStrategy for OracleGate {
         k: usize,
         rng: &mut dyn RngCore,
     ) -> Result<Selection> {
-        let mut first = unseen_class_candidates(&self.name, learner, candidates)?;
+        let unseen = of_unseen_class(&self.name, learner, candidates)?;
+        let mut first = first_of_each_class(&unseen, candidates);
         if let (Some(rank), false) = (&self.rank, first.is_empty()) {
             if let Some(order) = rank_order(rank.as_ref(), learner, candidates)? {
                 let n = first.len();
                 first = if self.switch {
                     let alt = rank_order(self.inner.as_ref(), learner, candidates)?;
                     let tops = order[..n].iter().chain(alt.iter().flat_map(|a| &a[..n]));
-                    let memory = learner.memory();
-                    let unseen = |&&i: &&usize| {
-                        candidates[i]
-                            .label
-                            .is_some_and(|l| memory.index_of(l).is_none())
-                    };
                     let mut picks: Vec<usize> = Vec::with_capacity(n);
-                    for &i in tops.filter(unseen).chain(&order) {
+                    for &i in tops.filter(|&&i| unseen[i]).chain(&order) {
                         if picks.len() == n {
                             break;
                         }

@@ -143,15 +143,14 @@ fn deserialize_params<P: DeserializeOwned>(
     serde_path_to_error::deserialize(toml::Value::Table(section.params.clone())).map_err(
         |e: serde_path_to_error::Error<toml::de::Error>| {
             // The field as the user wrote it (`novelty.score`), where the error is inside one.
-            let path = e.path().to_string();
-            let message = e.inner().message();
+            let message = match e.path().iter().len() {
+                0 => e.inner().message().to_string(),
+                _ => format!("{}: {}", e.path(), e.inner().message()),
+            };
             RegistryError::Params {
                 role,
                 kind: section.kind.clone(),
-                message: match path.as_str() {
-                    "" | "." => message.to_string(),
-                    _ => format!("{path}: {message}"),
-                },
+                message,
             }
         },
     )
