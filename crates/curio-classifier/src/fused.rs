@@ -8,9 +8,10 @@
 //! ones; the widest the CPU has is chosen once per process. So one machine always gives the same
 //! bits; the kernels differ from each other, and from a plain serial sum, only by rounding.
 //!
-//! [`SoftmaxSgd::pass`] can share each step between two threads, each owning half of the
-//! classes (their logits, gradient and weights). Every value is still summed in the order one
-//! thread sums it, so the bits are those of one thread; [`threads_for`] says when it pays.
+//! [`SoftmaxSgd::pass`] can share each step between two threads: each scores half of the
+//! batch's rows, then accumulates and updates half of the columns. Every value is still summed
+//! in the order one thread sums it, so the bits are those of one thread; [`threads_for`] says
+//! when it pays.
 
 use crate::SgdMomentumConfig;
 
@@ -203,8 +204,9 @@ impl SoftmaxSgd {
     }
 
     /// Run each [`SoftmaxSgd::pass`] on `threads` threads (1 or 2; more count as 2). The bits
-    /// are the same either way: each thread computes the logits, gradient and update of half
-    /// of the classes, and every value is summed in the order one thread sums it.
+    /// are the same either way: each thread computes the logits of half of the rows, and the
+    /// gradient and update of half of the columns, and every value is summed in the order one
+    /// thread sums it.
     pub fn with_threads(mut self, threads: usize) -> Self {
         self.threads = threads.clamp(1, 2);
         self
@@ -252,14 +254,10 @@ impl SoftmaxSgd {
         if order.is_empty() {
             return;
         }
-        let b = batch_size.min(order.len());
-        let half = self.classes / 2;
-        let mut logits = [vec![0f32; b * half], vec![0f32; b * (self.classes - half)]];
         let shared = Shared {
             w: self.w.as_mut_ptr(),
             buf: self.buf.as_mut_ptr(),
             g: self.g.as_mut_ptr(),
-            logits: logits.each_mut().map(|l| l.as_mut_ptr()),
             classes: self.classes,
             stride: s,
             hyper: (self.lr, self.momentum, self.weight_decay),
@@ -590,6 +588,20 @@ fn prefetch(x: &[f32], o: usize) {
     }
 }
 
+/// [`prefetch`] into L2 only: for a whole batch's rows, a step ahead.
+#[inline(always)]
+fn prefetch_l2(x: &[f32], o: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if o < x.len() {
+        // SAFETY: a prefetch only hints the cache; the address is inside `x`.
+        unsafe {
+            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T1 }>(
+                x.as_ptr().add(o).cast(),
+            )
+        }
+    }
+}
+
 #[inline(always)]
 fn body<V: Lanes>(m: &mut SoftmaxSgd, batch: Batch<'_>, update: bool) {
     let (b, s) = (batch.rows.len(), m.stride);
@@ -656,14 +668,12 @@ fn apply_update<V: Lanes>(
     }
 }
 
-/// What the two threads of a [`SoftmaxSgd::pass`] share: the model's buffers and each
-/// thread's logits as pointers (each thread makes slices only of what it may touch in the phase
-/// it is in), and the pass.
+/// What the two threads of a [`SoftmaxSgd::pass`] share: the model's buffers as pointers (each
+/// thread makes slices only of what it may touch in the phase it is in), and the pass.
 struct Shared<'a> {
     w: *mut f32,
     buf: *mut f32,
     g: *mut f32,
-    logits: [*mut f32; 2],
     classes: usize,
     stride: usize,
     /// Learning rate, momentum and weight decay.
@@ -692,97 +702,113 @@ fn pass_on(simd: Simd, shared: &Shared<'_>, t: usize) {
     two_threads::<Portable>(shared, t);
 }
 
-/// The classes of thread `t` of a two-thread pass: thread 0 the first half.
-fn classes_of(t: usize, c: usize) -> std::ops::Range<usize> {
+/// The rows of a batch of `b` that thread `t` of a two-thread pass scores: thread 0 the first
+/// half.
+fn rows_of(t: usize, b: usize) -> std::ops::Range<usize> {
     if t == 0 {
-        0..c / 2
+        0..b / 2
     } else {
-        c / 2..c
+        b / 2..b
     }
 }
 
-/// Thread `t` (0 or 1) of a two-thread pass. Each thread owns half of the classes: their rows
-/// of `w` and `buf`, which no other thread reads. For each batch, three phases:
-/// 1. the logits of its classes for all the batch's rows, into its own buffer (thread 1 starts
-///    halfway through the batch, so the two first read different rows);
-/// 2. after a barrier, the softmax gradients of half of the rows (thread 0 the first half),
-///    from both threads' logits, into the shared `g`;
-/// 3. after a barrier, the gradient of its classes over all the rows in their order, then the
-///    update of its classes' weights.
+/// The columns of rows of `s` values that thread `t` of a two-thread pass accumulates and
+/// updates: thread 0 the first half of the blocks of [`LANES`].
+fn columns_of(t: usize, s: usize) -> std::ops::Range<usize> {
+    let half = s / LANES / 2 * LANES;
+    if t == 0 {
+        0..half
+    } else {
+        half..s
+    }
+}
+
+/// Thread `t` (0 or 1) of a two-thread pass. For each batch, two phases:
+/// 1. the logits and softmax gradients of half of the batch's rows (thread 0 the first half),
+///    for every class, into their rows of the shared `g`;
+/// 2. after a barrier, the gradient of half of the columns (thread 0 the first half) over all
+///    the rows in their order, then the update of those columns of every class's weights;
+///    then a barrier, since the next phase 1 reads all the weights. Meanwhile it prefetches
+///    its rows of the next batch, whole, into L2, which phase 1 would otherwise wait for.
 ///
-/// No barrier follows phase 3: the other thread writes `g` again only after the next phase 1's
-/// barrier, which this thread reaches after it has finished with `g`.
+/// A row's logits, and a column's sums, are summed as one thread sums them, so the bits are
+/// those of one thread. Each thread reads only its half of the rows from memory in phase 1,
+/// and half of every row in phase 2, with every class's weights in each tile.
 #[inline(always)]
 fn two_threads<V: Lanes>(sh: &Shared<'_>, t: usize) {
     let (c, s) = (sh.classes, sh.stride);
-    let mine = classes_of(t, c);
-    let own = mine.len();
-    debug_assert!(own > 0, "`pass` shares only two classes or more");
-    let mut dw = vec![0f32; own * s];
+    let cols = columns_of(t, s);
+    let width = cols.len();
+    let mut dw = vec![0f32; c * width];
     let mut first = !sh.started;
-    for rows in sh.order.chunks(sh.batch_size) {
+    let mut batches = sh.order.chunks(sh.batch_size).peekable();
+    while let Some(rows) = batches.next() {
         let b = rows.len();
+        let mine = rows_of(t, b);
+        // This thread's rows of the next batch, fetched whole during phase 2.
+        let next = batches.peek().map_or(&[][..], |n| &n[rows_of(t, n.len())]);
+        let ahead = next.len().div_ceil((b / ACC_ROWS).max(1));
         {
-            // SAFETY: only this thread touches its classes' rows of `w`, and writes its logits
-            // buffer, which the other thread reads only in phase 2.
-            let w = unsafe { std::slice::from_raw_parts(sh.w.add(mine.start * s), own * s) };
-            let logits = unsafe { std::slice::from_raw_parts_mut(sh.logits[t], b * own) };
-            let start = if t == 0 { 0 } else { b / 2 };
-            let mut done = 0;
-            while done < b {
-                let i = (start + done) % b;
-                if done + ROW_TILE <= b && i + ROW_TILE <= b {
+            // SAFETY: nobody writes `w` in this phase; rows `mine` of `g` are this thread's.
+            let w = unsafe { std::slice::from_raw_parts(sh.w, c * s) };
+            let g =
+                unsafe { std::slice::from_raw_parts_mut(sh.g.add(mine.start * c), mine.len() * c) };
+            let mut i = mine.start;
+            while i < mine.end {
+                if (i - mine.start).is_multiple_of(ACC_ROWS) {
+                    // The first lines of the next group's rows, as the one-thread step does.
+                    let next = rows.get(i + ACC_ROWS..mine.end.min(i + 2 * ACC_ROWS));
+                    for &r in next.unwrap_or(&[]) {
+                        for l in 0..PREFETCH_LINES {
+                            prefetch(sh.x, r as usize * s + l * 16);
+                        }
+                    }
+                }
+                let out = (&mut g[(i - mine.start) * c..], c);
+                if i + ROW_TILE <= mine.end {
                     let xs = std::array::from_fn(|r| rows[i + r] as usize * s);
-                    let g = (&mut logits[i * own..], own);
-                    logits_rows::<V, ROW_TILE>((w, s), sh.x, xs, 0..own, g);
-                    done += ROW_TILE;
+                    logits_rows::<V, ROW_TILE>((w, s), sh.x, xs, 0..c, out);
+                    i += ROW_TILE;
                 } else {
-                    let xs = [rows[i] as usize * s];
-                    let g = (&mut logits[i * own..], own);
-                    logits_rows::<V, 1>((w, s), sh.x, xs, 0..own, g);
-                    done += 1;
+                    logits_rows::<V, 1>((w, s), sh.x, [rows[i] as usize * s], 0..c, out);
+                    i += 1;
                 }
             }
+            softmax_gradient(g, c, &rows[mine], sh.labels, b);
         }
         sh.barrier.wait();
-        {
-            let (r0, r1) = if t == 0 { (0, b / 2) } else { (b / 2, b) };
-            // SAFETY: rows r0..r1 of `g` are this thread's in this phase; both logits buffers
-            // are written only in phase 1.
-            let g = unsafe { std::slice::from_raw_parts_mut(sh.g.add(r0 * c), (r1 - r0) * c) };
-            let (h, rest) = (c / 2, c - c / 2);
-            let l0 = unsafe { std::slice::from_raw_parts(sh.logits[0], b * h) };
-            let l1 = unsafe { std::slice::from_raw_parts(sh.logits[1], b * rest) };
-            for (i, z) in (r0..r1).zip(g.chunks_exact_mut(c)) {
-                z[..h].copy_from_slice(&l0[i * h..(i + 1) * h]);
-                z[h..].copy_from_slice(&l1[i * rest..(i + 1) * rest]);
-            }
-            softmax_gradient(g, c, &rows[r0..r1], sh.labels, b);
-        }
-        sh.barrier.wait();
-        {
-            // SAFETY: nobody writes `g` in this phase; only this thread touches its classes'
-            // rows of `w` and `buf`.
+        if width > 0 {
+            // SAFETY: nobody writes `g` in this phase; only this thread touches its columns of
+            // `w` and `buf`.
             let g = unsafe { std::slice::from_raw_parts(sh.g, b * c) };
             dw.fill(0.0);
             let mut i = 0;
             while i + ACC_ROWS <= b {
-                let xs = std::array::from_fn(|r| rows[i + r] as usize * s);
+                let k = i / ACC_ROWS * ahead;
+                for &r in next.get(k..next.len().min(k + ahead)).unwrap_or(&[]) {
+                    for l in (0..s).step_by(16) {
+                        prefetch_l2(sh.x, r as usize * s + l);
+                    }
+                }
+                let xs = std::array::from_fn(|r| rows[i + r] as usize * s + cols.start);
                 let g = (&g[i * c..], c);
-                accumulate_rows::<V, ACC_ROWS>(sh.x, xs, g, mine.clone(), &mut dw, s);
+                accumulate_rows::<V, ACC_ROWS>(sh.x, xs, g, 0..c, &mut dw, width);
                 i += ACC_ROWS;
             }
             while i < b {
-                let xs = [rows[i] as usize * s];
+                let xs = [rows[i] as usize * s + cols.start];
                 let g = (&g[i * c..], c);
-                accumulate_rows::<V, 1>(sh.x, xs, g, mine.clone(), &mut dw, s);
+                accumulate_rows::<V, 1>(sh.x, xs, g, 0..c, &mut dw, width);
                 i += 1;
             }
-            let at = mine.start * s;
-            let w = unsafe { std::slice::from_raw_parts_mut(sh.w.add(at), own * s) };
-            let buf = unsafe { std::slice::from_raw_parts_mut(sh.buf.add(at), own * s) };
-            apply_update::<V>(w, &dw, buf, sh.hyper, first);
+            for (k, dw) in dw.chunks_exact(width).enumerate() {
+                let at = k * s + cols.start;
+                let w = unsafe { std::slice::from_raw_parts_mut(sh.w.add(at), width) };
+                let buf = unsafe { std::slice::from_raw_parts_mut(sh.buf.add(at), width) };
+                apply_update::<V>(w, dw, buf, sh.hyper, first);
+            }
         }
+        sh.barrier.wait();
         first = false;
     }
 }
