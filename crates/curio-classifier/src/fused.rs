@@ -575,29 +575,20 @@ fn rows<V: Lanes, const R: usize>(
 /// were slower, `examples/step_bench.rs`).
 const PREFETCH_LINES: usize = 8;
 
+/// Hints the cache line of `x[o]` in: into L1 and L2, or with `L2_ONLY` into L2 (for a whole
+/// batch's rows, a step ahead).
 #[inline(always)]
-fn prefetch(x: &[f32], o: usize) {
+fn prefetch<const L2_ONLY: bool>(x: &[f32], o: usize) {
     #[cfg(target_arch = "x86_64")]
     if o < x.len() {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0, _MM_HINT_T1};
         // SAFETY: a prefetch only hints the cache; the address is inside `x`.
         unsafe {
-            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
-                x.as_ptr().add(o).cast(),
-            )
-        }
-    }
-}
-
-/// [`prefetch`] into L2 only: for a whole batch's rows, a step ahead.
-#[inline(always)]
-fn prefetch_l2(x: &[f32], o: usize) {
-    #[cfg(target_arch = "x86_64")]
-    if o < x.len() {
-        // SAFETY: a prefetch only hints the cache; the address is inside `x`.
-        unsafe {
-            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T1 }>(
-                x.as_ptr().add(o).cast(),
-            )
+            let p = x.as_ptr().add(o).cast();
+            match L2_ONLY {
+                true => _mm_prefetch::<_MM_HINT_T1>(p),
+                false => _mm_prefetch::<_MM_HINT_T0>(p),
+            }
         }
     }
 }
@@ -614,7 +605,7 @@ fn body<V: Lanes>(m: &mut SoftmaxSgd, batch: Batch<'_>, update: bool) {
         // The first lines of the next group's rows, so that their misses overlap this group.
         for &o in offsets.iter().skip(i0 + ACC_ROWS).take(ACC_ROWS) {
             for l in 0..PREFETCH_LINES {
-                prefetch(batch.x, o + l * 16);
+                prefetch::<false>(batch.x, o + l * 16);
             }
         }
         rows::<V, ACC_ROWS>(m, &batch, &offsets, i0);
@@ -760,7 +751,7 @@ fn two_threads<V: Lanes>(sh: &Shared<'_>, t: usize) {
                     let next = rows.get(i + ACC_ROWS..mine.end.min(i + 2 * ACC_ROWS));
                     for &r in next.unwrap_or(&[]) {
                         for l in 0..PREFETCH_LINES {
-                            prefetch(sh.x, r as usize * s + l * 16);
+                            prefetch::<false>(sh.x, r as usize * s + l * 16);
                         }
                     }
                 }
@@ -787,7 +778,7 @@ fn two_threads<V: Lanes>(sh: &Shared<'_>, t: usize) {
                 let k = i / ACC_ROWS * ahead;
                 for &r in next.get(k..next.len().min(k + ahead)).unwrap_or(&[]) {
                     for l in (0..s).step_by(16) {
-                        prefetch_l2(sh.x, r as usize * s + l);
+                        prefetch::<true>(sh.x, r as usize * s + l);
                     }
                 }
                 let xs = std::array::from_fn(|r| rows[i + r] as usize * s + cols.start);
