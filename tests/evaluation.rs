@@ -164,6 +164,12 @@ fn unknown_strategy_or_key_is_a_clear_error() {
     };
     let e = run_err(&cfg);
     assert!(e.contains("sofmax") && e.contains("softmax"), "{e}");
+    // A config built in code is checked as a parsed one is, before any run.
+    let mut twice = EvalConfig::parse(CONFIG, "c.toml".as_ref()).unwrap();
+    twice.protocol.seeds = vec![1, 1];
+    let e = run_err(&twice);
+    assert!(e.contains("protocol.seeds lists seed 1 twice"), "{e}");
+    assert!(!dir.path().join("runs").exists(), "no run was started");
     let bad = CONFIG.replace("increments = 12", "increments = 12\nincrement = 3");
     let e = EvalConfig::parse(&bad, "bad.toml".as_ref())
         .unwrap_err()
@@ -179,6 +185,12 @@ fn unknown_strategy_or_key_is_a_clear_error() {
             "seeds = [0, 1]",
             "seeds = [0, 1]\nreport_first = 0",
             "protocol.report_first = 0",
+        ),
+        (
+            // A seed listed twice would count its runs twice in every paired statistic.
+            "seeds = [0, 1]",
+            "seeds = [0, 1, 0]",
+            "protocol.seeds lists seed 0 twice",
         ),
         (
             "[protocol]",

@@ -308,7 +308,7 @@ impl EvalConfig {
             path: Some(origin.to_path_buf()),
             text: text.to_string(),
         };
-        cfg.validate(origin)?;
+        cfg.validate()?;
         Ok(cfg)
     }
 
@@ -321,7 +321,15 @@ impl EvalConfig {
         Self::parse(&text, path)
     }
 
-    fn validate(&self, origin: &Path) -> Result<(), EvalError> {
+    /// Check the values that need no registry and no data (what [`EvalConfig::parse`] checks,
+    /// and [`crate::evaluate`] again for a config built in code); errors name the config's file
+    /// where it came from one.
+    pub fn validate(&self) -> Result<(), EvalError> {
+        let origin = self
+            .origin
+            .path
+            .as_deref()
+            .unwrap_or(Path::new("the config"));
         let bad = |m: String| {
             Err(EvalError::Config {
                 path: origin.to_path_buf(),
@@ -346,6 +354,13 @@ impl EvalConfig {
         }
         if p.seeds.is_empty() {
             return bad("protocol.seeds is empty".into());
+        }
+        // A seed listed twice would count one run twice in every statistic over the seeds.
+        let mut seen = std::collections::HashSet::new();
+        if let Some(s) = p.seeds.iter().find(|&&s| !seen.insert(s)) {
+            return bad(format!(
+                "protocol.seeds lists seed {s} twice: each seed is one independent run"
+            ));
         }
         if let Some(r) = p.report_first {
             if r == 0 || r > p.increments {

@@ -263,6 +263,7 @@ pub fn evaluate_selected(
     opts: &EvalOptions,
     select: Select<'_>,
 ) -> Result<Option<Results>, EvalError> {
+    cfg.validate()?;
     cfg.check_learner(registry)?;
     let mut cfg = cfg.clone();
     let calibration = calibrate(&mut cfg, prep)?;
