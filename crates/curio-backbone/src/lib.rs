@@ -220,39 +220,10 @@ impl Backbone {
     }
 }
 
-/// Resize (bilinear) and optionally centre-crop, then normalise into CHW f32.
+/// Resize (bilinear) and optionally centre-crop, then normalise into CHW f32
+/// ([`Preprocessing::chw`], which every extractor shares).
 pub fn preprocess_image(img: &image::RgbImage, pre: &Preprocessing) -> Vec<f32> {
-    use image::imageops::{crop_imm, resize, FilterType};
-    let s = pre.input_size as u32;
-    let resized = match pre.resize_shorter {
-        Some(short) => {
-            let (w, h) = img.dimensions();
-            let (nw, nh) = if w <= h {
-                (
-                    short as u32,
-                    ((h as f64 * short as f64 / w as f64).round() as u32).max(1),
-                )
-            } else {
-                (
-                    ((w as f64 * short as f64 / h as f64).round() as u32).max(1),
-                    short as u32,
-                )
-            };
-            let r = resize(img, nw, nh, FilterType::Triangle);
-            let (x0, y0) = ((nw.saturating_sub(s)) / 2, (nh.saturating_sub(s)) / 2);
-            crop_imm(&r, x0, y0, s, s).to_image()
-        }
-        None if img.dimensions() == (s, s) => img.clone(),
-        None => resize(img, s, s, FilterType::Triangle),
-    };
-    let n = (s * s) as usize;
-    let mut out = vec![0f32; 3 * n];
-    for (i, p) in resized.pixels().enumerate() {
-        for c in 0..3 {
-            out[c * n + i] = (p[c] as f32 * pre.scale - pre.mean[c]) / pre.std[c];
-        }
-    }
-    out
+    pre.chw(img)
 }
 
 impl FeatureExtractor for Backbone {

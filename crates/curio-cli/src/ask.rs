@@ -18,7 +18,8 @@ pub fn run(
     registry: &curio_registry::Registry,
 ) -> Result<()> {
     let mut session = Session::open(cfg, prep, state_path, seed, registry)?;
-    let root = std::fs::canonicalize(cfg.dataset.root()).unwrap_or_default();
+    // No root (features made elsewhere, with no image paths): no images to show.
+    let root = curio_eval::image_root(cfg, prep).and_then(|r| std::fs::canonicalize(r).ok());
     let shown = images_folder(state_path);
     let mut out = std::io::stdout().lock();
     let mut done = 0usize;
@@ -39,8 +40,10 @@ pub fn run(
                 ""
             }
         )?;
-        for p in show(&session, q.id, q.images.len().min(3), &root, &shown)? {
-            writeln!(out, "  {}", p.display())?;
+        if let Some(root) = &root {
+            for p in show(&session, q.id, q.images.len().min(3), root, &shown)? {
+                writeln!(out, "  {}", p.display())?;
+            }
         }
         if !session.class_names().is_empty() {
             writeln!(out, "  known classes: {}", session.class_names().join(", "))?;

@@ -103,7 +103,7 @@ pub fn eval(cache: &Path, inputs: &EvalInputs, out: &Path, registry: &Registry) 
     } = inputs;
     let mut cfg = curio_eval::EvalConfig::load(&inputs.config)?;
     if let Some(r) = &inputs.root {
-        cfg.dataset.set_root(r.clone());
+        cfg.set_root(r.clone())?;
     }
     if let Some(dir) = &slurm.slurm {
         return slurm.plan(features, |bin, resources| {

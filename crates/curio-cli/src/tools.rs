@@ -62,7 +62,7 @@ pub fn extract(
 ) -> Result<()> {
     let mut cfg = curio_eval::EvalConfig::load(config)?;
     if let Some(r) = root {
-        cfg.dataset.set_root(r);
+        cfg.set_root(r)?;
     }
     let ex = curio_eval::Extraction::new(&cfg, cache, registry)?;
     let opts = curio_features::ExtractOptions {
@@ -102,7 +102,7 @@ pub fn extract(
 pub fn ask(cache: &Path, a: crate::cli::AskArgs, registry: &Registry) -> Result<()> {
     let mut cfg = curio_eval::EvalConfig::load(&a.config)?;
     if let Some(r) = a.root {
-        cfg.dataset.set_root(r);
+        cfg.set_root(r)?;
     }
     // Everything that can be refused without the features is, before they are prepared: the
     // components, a diagnostic as the strategy, a state file made with another learner.
@@ -121,7 +121,11 @@ pub fn ask(cache: &Path, a: crate::cli::AskArgs, registry: &Registry) -> Result<
         let opts = crate::web::WebOptions {
             bind: a.bind,
             port: a.port,
-            root: cfg.dataset.root().to_path_buf(),
+            root: curio_eval::image_root(&cfg, &prep).ok_or_else(|| {
+                anyhow::anyhow!(
+                    "the features file names no image that exists here, so `ask --web` has nothing to show; use `curio ask` in the terminal"
+                )
+            })?,
         };
         return crate::web::serve(&mut session, &opts);
     }

@@ -10,6 +10,7 @@
 
 mod apportion;
 mod error;
+pub mod extract;
 pub mod fsio;
 pub mod kernels;
 mod memory;
@@ -20,6 +21,7 @@ mod roles;
 pub mod text;
 
 pub use apportion::apportion;
+pub use extract::{sha256_hex, Concat, Part};
 pub use error::{CurioError, ParamError, Result};
 pub use fsio::{write_atomic, write_atomic_with};
 pub use memory::{ClassClusters, Cluster, ClusterMemory};

@@ -77,8 +77,10 @@ fn default_cal() -> usize {
 pub struct EvalConfig {
     /// A name for the report.
     pub name: String,
-    /// The data set.
-    pub dataset: DatasetSpec,
+    /// The data set; absent when the backbone is `precomputed` (the features file carries the
+    /// labels, instances and split).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dataset: Option<DatasetSpec>,
     /// The backbone: a registry section (`kind = "efficientnet-lite0"`, `input_size`, …), plus
     /// `batch_size`, the images per forward pass of the feature pipeline (default 32).
     pub backbone: Component,
@@ -167,6 +169,43 @@ impl Origin {
 }
 
 impl EvalConfig {
+    /// Whether the features are made elsewhere (`[backbone] kind = "precomputed"`).
+    pub fn precomputed(&self) -> bool {
+        self.backbone.kind == curio_registry::PRECOMPUTED
+    }
+
+    /// The features file a `precomputed` backbone names with `file`, if any.
+    pub fn precomputed_file(&self) -> Option<std::path::PathBuf> {
+        match self.backbone.params.get("file") {
+            Some(toml::Value::String(f)) if self.precomputed() => Some(f.into()),
+            _ => None,
+        }
+    }
+
+    /// The data set; an error for precomputed features, which have none.
+    pub fn dataset(&self) -> Result<&DatasetSpec, EvalError> {
+        self.dataset.as_ref().ok_or_else(|| {
+            self.origin.error(
+                "the backbone is `precomputed`: there is no data set to read images from (the features file carries labels, instances and split)".into(),
+            )
+        })
+    }
+
+    /// Put the data set under `root` (the command line's `--root`); an error for precomputed
+    /// features, which name no data set.
+    pub fn set_root(&mut self, root: std::path::PathBuf) -> Result<(), EvalError> {
+        match &mut self.dataset {
+            Some(d) => {
+                d.set_root(root);
+                Ok(())
+            }
+            None => Err(self.origin.error(format!(
+                "--root {}: the backbone is `precomputed`, so there is no data set to put there (give the features file with --features, or `file` in [backbone])",
+                root.display()
+            ))),
+        }
+    }
+
     /// What determines the features (data set and backbone): configs with equal keys share one
     /// feature file, so it is prepared once.
     pub fn features_key(&self) -> String {
@@ -336,8 +375,31 @@ impl EvalConfig {
                 message: m,
             })
         };
-        if let Err(m) = self.dataset.validate() {
-            return bad(m);
+        match (&self.dataset, self.precomputed()) {
+            (Some(d), false) => {
+                if let Err(m) = d.validate() {
+                    return bad(m);
+                }
+            }
+            (None, false) => {
+                return bad(format!(
+                    "missing [dataset] (the images `{}` reads); only `kind = \"precomputed\"` features need none",
+                    self.backbone.kind
+                ))
+            }
+            (Some(_), true) => {
+                return bad("[dataset] with a `precomputed` backbone: the features file carries the labels, instances and split, so remove [dataset]".into())
+            }
+            (None, true) => {
+                if let Some(k) = self.backbone.params.keys().find(|k| k.as_str() != "file") {
+                    return bad(format!(
+                        "backbone.{k}: `precomputed` takes only `file` (the features file)"
+                    ));
+                }
+                if let Some(v) = self.backbone.params.get("file").filter(|v| !v.is_str()) {
+                    return bad(format!("backbone.file = {v}: expected the features file's path"));
+                }
+            }
         }
         let p = &self.protocol;
         if p.candidates == 0 {

@@ -29,7 +29,7 @@ use thiserror::Error;
 pub use calibration::{calibrate, Calibration};
 pub use config::{EvalConfig, ProtocolConfig, StrategyConfig};
 pub use prepare::{
-    draw_candidates, features_file, prepare, prepare_cached, prepare_with, CandidateIds,
+    draw_candidates, features_file, image_root, prepare, prepare_cached, prepare_with, CandidateIds,
     Extraction, PrepareOptions, Prepared,
 };
 pub use protocol::{run_protocol, IncrementRecord, RunRecord};

@@ -91,6 +91,32 @@ impl Prepared {
     }
 }
 
+/// The folder the images of `prep` lie under, for showing them: the data set's root, or for
+/// precomputed features the deepest folder that holds every image path the file names (none
+/// when it names no image that exists).
+pub fn image_root(cfg: &EvalConfig, prep: &Prepared) -> Option<PathBuf> {
+    if let Some(d) = &cfg.dataset {
+        return Some(d.root().to_path_buf());
+    }
+    let mut common: Option<PathBuf> = None;
+    for s in prep.sources.iter().flatten() {
+        let p = Path::new(s);
+        if !p.is_file() {
+            continue;
+        }
+        let dir = std::fs::canonicalize(p).ok()?.parent()?.to_path_buf();
+        common = Some(match common {
+            None => dir,
+            Some(c) => c
+                .ancestors()
+                .find(|a| dir.starts_with(a))
+                .unwrap_or(Path::new("/"))
+                .to_path_buf(),
+        });
+    }
+    common
+}
+
 /// The ids strategies see for one run or session: a seeded permutation of the instances, so an
 /// id names an instance throughout the run but says nothing of its class or its place in the
 /// data set (instances are stored class by class).
@@ -152,7 +178,7 @@ pub struct Extraction {
 impl Extraction {
     /// Index the config's data set and build its backbone (fetching weights into `cache`).
     pub fn new(cfg: &EvalConfig, cache: &Path, registry: &Registry) -> Result<Self, EvalError> {
-        let index = cfg.dataset.load()?;
+        let index = cfg.dataset()?.load()?;
         let (section, batch_size) = cfg.backbone_section(cache)?;
         let net = registry
             .backbone(&section)
@@ -286,6 +312,21 @@ pub fn features_file(
             )));
         }
     }
+    if cfg.precomputed() {
+        let path = precomputed_path(cfg, opts)?;
+        let file = curio_features::external::read(&path)?;
+        if opts.progress {
+            eprintln!(
+                "{}: {} rows of {} features made elsewhere, {} classes, {} training instances",
+                path.display(),
+                file.features.nrows(),
+                file.meta.dim,
+                file.meta.classes.len(),
+                file.meta.instances.len()
+            );
+        }
+        return Ok((file, path));
+    }
     let ex = Extraction::new(cfg, cache, registry)?;
     if opts.progress {
         eprintln!("{}", ex.index.summary());
@@ -305,6 +346,22 @@ pub fn features_file(
     Ok(curio_features::cached(&ex.job(), cache, &xo)?)
 }
 
+/// The features file of a `precomputed` config: `--features`, else `file` in [backbone].
+fn precomputed_path(cfg: &EvalConfig, opts: &PrepareOptions) -> Result<PathBuf, EvalError> {
+    let path = opts.features.clone().or_else(|| cfg.precomputed_file()).ok_or_else(|| {
+        cfg.origin.error(
+            "the backbone is `precomputed` but no features file is given: pass --features FILE (or features=... from Python), or set `file` in [backbone]".into(),
+        )
+    })?;
+    if !path.is_file() {
+        return Err(cfg.origin.error(format!(
+            "{}: the precomputed features file is not there",
+            path.display()
+        )));
+    }
+    Ok(path)
+}
+
 /// The prepared features if they are in the cache already, without extracting anything
 /// (the backbone's weights are fetched if missing, to know the cache key).
 pub fn prepare_cached(
@@ -313,6 +370,11 @@ pub fn prepare_cached(
     registry: &Registry,
 ) -> Result<Option<Prepared>, EvalError> {
     cfg.check_components(registry)?;
+    if cfg.precomputed() {
+        let path = precomputed_path(cfg, &PrepareOptions::default())?;
+        let file = curio_features::external::read(&path)?;
+        return Ok(Some(Prepared::from_features(&file, Some(path))));
+    }
     let ex = Extraction::new(cfg, cache, registry)?;
     let path = ex.job().cache_path(cache);
     if !(path.is_file() && curio_features::sidecar(&path).is_file()) {

@@ -163,7 +163,7 @@ impl Sweep {
             let text = toml::to_string(&v).map_err(|e| bad(config, e.to_string()))?;
             let mut cfg = EvalConfig::parse(&text, config)?;
             if let Some(r) = &root {
-                cfg.dataset.set_root(r.clone());
+                cfg.set_root(r.clone())?;
             }
             let values: Vec<String> = keys
                 .iter()

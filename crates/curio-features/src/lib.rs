@@ -9,6 +9,8 @@
 //! while the backbone runs on the previous batch.
 #![deny(missing_docs)]
 
+pub mod external;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::sync_channel;
@@ -51,6 +53,14 @@ pub enum FeatureError {
         path: String,
         /// The decoder's message.
         message: String,
+    },
+    /// The extractor gave a NaN or an infinity for an image.
+    #[error("{extractor} gave features that are not finite (NaN or infinity) for the image {path}; nothing was cached for it")]
+    NotFinite {
+        /// The image.
+        path: String,
+        /// The extractor's name.
+        extractor: String,
     },
     /// The extractor failed.
     #[error("feature extraction failed: {0}")]
@@ -375,11 +385,13 @@ pub fn extract(
         for (c, imgs) in rx.iter() {
             let mut kept = Vec::with_capacity(imgs.len());
             let mut good = Vec::new();
+            let mut good_items = Vec::new();
             for (j, r) in imgs.into_iter().enumerate() {
                 match r {
                     Ok(img) => {
                         kept.push(1u8);
                         good.push(img);
+                        good_items.push(c * chunk + j);
                     }
                     Err(_) if opts.skip_unreadable => kept.push(0u8),
                     Err(msg) => {
@@ -392,8 +404,15 @@ pub fn extract(
                 }
             }
             let mut features = Vec::with_capacity(good.len() * dim);
-            for batch in good.chunks(opts.batch_size.max(1)) {
+            let per = opts.batch_size.max(1);
+            for (b, batch) in good.chunks(per).enumerate() {
                 let f = job.extractor.extract(batch)?;
+                if let Some(r) = f.rows().into_iter().position(|r| r.iter().any(|v| !v.is_finite())) {
+                    return Err(FeatureError::NotFinite {
+                        path: index.items[good_items[b * per + r]].source.describe(),
+                        extractor: job.extractor.name().to_string(),
+                    });
+                }
                 features.extend(f.iter());
                 bar.inc(batch.len() as u64);
             }

@@ -52,7 +52,7 @@ fn parse_config(
     let (text, origin) = config_text(config)?;
     let mut cfg = EvalConfig::parse(&text, &origin).map_err(py_err)?;
     if let Some(r) = root {
-        cfg.dataset.set_root(r.extract::<PathBuf>()?);
+        cfg.set_root(r.extract::<PathBuf>()?).map_err(py_err)?;
     }
     Ok(cfg)
 }

@@ -282,6 +282,72 @@ fn build_backbone(c: &Component) -> Result<Box<dyn FeatureExtractor>, RegistryEr
     Ok(Box::new(net))
 }
 
+/// `kind = "onnx"`: any ONNX image model, checked against its parameters when built.
+fn build_onnx(c: &Component) -> Result<Box<dyn FeatureExtractor>, RegistryError> {
+    let mut c = c.clone();
+    // Every backbone section is given the weight cache; a local model file needs none.
+    c.params.remove("cache_dir");
+    let p = parse_params::<curio_onnx::OnnxParams>(role::BACKBONE, &c)?;
+    let net = curio_onnx::OnnxBackbone::load(&p).map_err(|e| RegistryError::Build {
+        role: role::BACKBONE,
+        kind: c.kind.clone(),
+        message: e.to_string(),
+    })?;
+    Ok(Box::new(net))
+}
+
+/// The backbone kind whose rows are other backbones' rows side by side.
+pub const CONCAT: &str = "concat";
+/// The backbone kind of features made elsewhere, read from a file rather than extracted.
+pub const PRECOMPUTED: &str = "precomputed";
+
+/// `kind = "concat", parts = [{ kind = ..., unit = true, ... }, ...]`: every part built through
+/// the registry (with the section's `cache_dir`), `unit` taken out of each.
+fn build_concat(c: &Component, reg: &Registry) -> Result<Box<dyn FeatureExtractor>, RegistryError> {
+    let fail = |m: String| RegistryError::Params {
+        role: role::BACKBONE,
+        kind: CONCAT.into(),
+        message: m,
+    };
+    let mut rest = c.params.clone();
+    let cache = rest.remove("cache_dir");
+    let parts = match rest.remove("parts") {
+        Some(toml::Value::Array(a)) if !a.is_empty() => a,
+        Some(toml::Value::Array(_)) => return Err(fail("parts: the list is empty; give at least one backbone".into())),
+        Some(other) => return Err(fail(format!("parts: expected a list of backbone tables, found {other}"))),
+        None => return Err(fail("missing field `parts` (a list of backbone tables)".into())),
+    };
+    if let Some(k) = rest.keys().next() {
+        return Err(fail(format!("unknown field `{k}`, expected `parts`")));
+    }
+    let mut built = Vec::with_capacity(parts.len());
+    for (i, part) in parts.into_iter().enumerate() {
+        let at = |m: String| fail(format!("parts[{i}]: {m}"));
+        let toml::Value::Table(mut t) = part else {
+            return Err(at("expected a table such as { kind = \"mobilenet-v2\" }".into()));
+        };
+        let unit = match t.remove("unit") {
+            None => false,
+            Some(toml::Value::Boolean(b)) => b,
+            Some(other) => return Err(at(format!("unit: expected true or false, found {other}"))),
+        };
+        let kind = match t.remove("kind") {
+            Some(toml::Value::String(k)) => k,
+            _ => return Err(at("missing `kind` (a backbone kind)".into())),
+        };
+        if kind == PRECOMPUTED {
+            return Err(at("precomputed features cannot be a part: they are not extracted from images".into()));
+        }
+        if let Some(cache) = &cache {
+            t.entry("cache_dir").or_insert_with(|| cache.clone());
+        }
+        let section = Component { kind, params: t };
+        let extractor = reg.backbone(&section).map_err(|e| at(e.to_string()))?;
+        built.push(curio_core::Part { extractor, unit });
+    }
+    Ok(Box::new(curio_core::Concat::new(built).map_err(|e| fail(e.to_string()))?))
+}
+
 /// Register `kind => Params` pairs in a table: each kind deserialises and checks its params.
 macro_rules! register {
     ($table:expr, $($kind:literal => $p:ty),+ $(,)?) => {{
@@ -430,6 +496,9 @@ impl Registry {
                 .ctors
                 .insert(kind.into(), Box::new(build_backbone));
         }
+        r.backbones
+            .ctors
+            .insert(curio_onnx::KIND.into(), Box::new(build_onnx));
         for (kind, k) in [
             ("entropy", curio_query::UncertaintyKind::Entropy),
             ("margin", curio_query::UncertaintyKind::Margin),
@@ -506,7 +575,12 @@ impl Registry {
             role::CLUSTERER => keys(&self.clusterers),
             role::REHEARSAL => keys(&self.rehearsal),
             role::CLASSIFIER => keys(&self.classifiers),
-            role::BACKBONE => keys(&self.backbones),
+            role::BACKBONE => {
+                let mut b = keys(&self.backbones);
+                b.extend([CONCAT.to_string(), PRECOMPUTED.to_string()]);
+                b.sort();
+                b
+            }
             role::QUERY => {
                 let mut q = keys(&self.queries);
                 q.extend(self.composites.keys().cloned());
@@ -523,7 +597,9 @@ impl Registry {
             role::CLUSTERER => self.clusterers.ctors.contains_key(kind),
             role::REHEARSAL => self.rehearsal.ctors.contains_key(kind),
             role::CLASSIFIER => self.classifiers.ctors.contains_key(kind),
-            role::BACKBONE => self.backbones.ctors.contains_key(kind),
+            role::BACKBONE => {
+                [CONCAT, PRECOMPUTED].contains(&kind) || self.backbones.ctors.contains_key(kind)
+            }
             role::QUERY => {
                 self.queries.ctors.contains_key(kind) || self.composites.contains_key(kind)
             }
@@ -543,9 +619,18 @@ impl Registry {
     pub fn classifier(&self, c: &Component) -> Result<Box<dyn Classifier>, RegistryError> {
         self.classifiers.build(c)
     }
-    /// Build a backbone (fetching its weights if needed).
+    /// Build a backbone (fetching its weights if needed); `concat` builds each of its parts.
+    /// `precomputed` is refused: such features are read from their file, not extracted.
     pub fn backbone(&self, c: &Component) -> Result<Box<dyn FeatureExtractor>, RegistryError> {
-        self.backbones.build(c)
+        match c.kind.as_str() {
+            CONCAT => build_concat(c, self),
+            PRECOMPUTED => Err(RegistryError::Build {
+                role: role::BACKBONE,
+                kind: c.kind.clone(),
+                message: "precomputed features are read from a features file (`curio eval --features FILE`, or `file = ...` in [backbone]), not extracted from images".into(),
+            }),
+            _ => self.backbones.build(c),
+        }
     }
     /// Build a query strategy.
     pub fn query(&self, c: &Component) -> Result<Box<dyn QueryStrategy>, RegistryError> {

@@ -240,8 +240,16 @@ impl Plan {
             // Every component is built here, and the data set indexed by `refresh` below
             // (once per data set and backbone), before anything is submitted.
             cfg.check_components(registry)?;
-            let root = absolute(cfg.dataset.root())?;
-            cfg.dataset.set_root(root);
+            if let Some(d) = &mut cfg.dataset {
+                let root = absolute(d.root())?;
+                d.set_root(root);
+            }
+            if let Some(f) = cfg.precomputed_file() {
+                let f = absolute(&f)?;
+                cfg.backbone
+                    .params
+                    .insert("file".into(), f.display().to_string().into());
+            }
             for (s, sc) in cfg.strategies.iter().enumerate() {
                 for &seed in &cfg.protocol.seeds {
                     runs.push(PlannedRun {

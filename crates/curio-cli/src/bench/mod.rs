@@ -229,10 +229,10 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
     };
     let cfg = curio_eval::EvalConfig {
         name: "bench".into(),
-        dataset: curio_data::DatasetSpec::Folder {
+        dataset: Some(curio_data::DatasetSpec::Folder {
             root: "synthetic".into(),
             split: Default::default(),
-        },
+        }),
         backbone: Component::kind("none"),
         learner: learner.clone(),
         calibrate: None,
