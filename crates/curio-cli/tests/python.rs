@@ -8,46 +8,14 @@ use std::process::Command;
 use curio_testkit::system::shared;
 
 mod common;
-use common::{cache_with_weights, repo};
-
-fn run(cmd: &mut Command, what: &str) {
-    let out = cmd
-        .output()
-        .unwrap_or_else(|e| panic!("{what}: cannot start: {e}"));
-    assert!(
-        out.status.success(),
-        "{what} failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    println!("{}", String::from_utf8_lossy(&out.stdout));
-}
+use common::{cache_with_weights, repo, run_ok as run, venv};
 
 #[test]
 fn the_python_package_installs_and_passes_its_tests() {
     let Some(eth) = shared("data/eth80-128") else {
         return;
     };
-    let venv = repo().join("target/py-venv");
-    let python = venv.join("bin/python");
-    if !python.is_file() {
-        run(
-            Command::new("python3").args(["-m", "venv"]).arg(&venv),
-            "python3 -m venv",
-        );
-    }
-    run(
-        Command::new(&python).args([
-            "-m",
-            "pip",
-            "install",
-            "--quiet",
-            "--disable-pip-version-check",
-            "numpy",
-            "pytest",
-        ]),
-        "pip install numpy pytest",
-    );
+    let python = venv("py", &["numpy", "pytest"]);
     run(
         Command::new(&python)
             .args([

@@ -393,3 +393,72 @@ fn read_npz(path: &Path, bytes: &[u8]) -> Result<Arrays, FeatureError> {
 fn widen<T: Into<i64>>(v: Vec<T>) -> Vec<i64> {
     v.into_iter().map(Into::into).collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn arrays() -> Arrays {
+        // Two classes, three instances (ids 7, 3, 9) and two test rows.
+        Arrays {
+            features: Array2::from_shape_fn((7, 4), |(r, c)| (r * 4 + c) as f32 * 0.5),
+            labels: vec![0, 0, 1, 1, 0, 1, 0],
+            instance: vec![7, 7, 3, 3, 9, -1, -1],
+            classes: vec!["cup".into(), "pear".into()],
+            paths: None,
+        }
+    }
+
+    #[test]
+    fn a_written_file_reads_back_as_the_same_features() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("mine.safetensors");
+        write(&arrays(), &path).unwrap();
+        let f = read(&path).unwrap();
+        assert_eq!(f.features, arrays().features);
+        assert_eq!(f.labels, vec![0, 0, 1, 1, 0, 1, 0]);
+        // Instances numbered in the order of their ids: 3 -> 0, 7 -> 1, 9 -> 2.
+        assert_eq!(f.instance, vec![1, 1, 0, 0, 2, -1, -1]);
+        assert_eq!(f.meta.instances, ["instance 3", "instance 7", "instance 9"]);
+        assert_eq!(f.meta.backbone, PRECOMPUTED);
+        assert_eq!(f.meta.sources[5], format!("{}#5", path.display()));
+        // The same numbers from the arrays directly: the same file, the same digest.
+        let direct = from_arrays(arrays(), &path).unwrap();
+        assert_eq!(direct, f);
+        let mut other = arrays();
+        other.features[[0, 0]] += 1.0;
+        assert_ne!(
+            from_arrays(other, &path).unwrap().meta.inputs_sha256,
+            f.meta.inputs_sha256
+        );
+        // Relative image paths are the file's folder's.
+        let mut with_paths = arrays();
+        with_paths.paths = Some((0..7).map(|r| format!("img/{r}.png")).collect());
+        write(&with_paths, &path).unwrap();
+        let f = read(&path).unwrap();
+        assert_eq!(f.meta.sources[2], dir.path().join("img/2.png").display().to_string());
+    }
+
+    #[test]
+    fn arrays_that_disagree_are_refused_naming_the_file_and_the_array() {
+        let path = Path::new("/data/feats.npz");
+        let cases: Vec<(Box<dyn Fn(&mut Arrays)>, &str)> = vec![
+            (Box::new(|a| a.labels.pop().map(drop).unwrap()), "`labels` has 6 entries"),
+            (Box::new(|a| a.instance.push(1)), "`instance` has 8 entries"),
+            (Box::new(|a| a.labels[3] = 2), "label 2 (row 3) has no class name"),
+            (Box::new(|a| a.labels[3] = -1), "label -1 (row 3) has no class name"),
+            (Box::new(|a| a.classes[1] = "cup".into()), "lists \"cup\" twice"),
+            (Box::new(|a| a.instance[0] = -2), "instance -2 (row 0)"),
+            (Box::new(|a| a.labels[1] = 1), "instance 7 has rows of two classes"),
+            (Box::new(|a| a.features[[2, 1]] = f32::NAN), "row 2 of `features` is not finite"),
+            (Box::new(|a| a.instance[5..].copy_from_slice(&[3, 9])), "no test row"),
+            (Box::new(|a| a.paths = Some(vec!["x.png".into()])), "`paths` has 1 entries"),
+        ];
+        for (mutate, expected) in cases {
+            let mut a = arrays();
+            mutate(&mut a);
+            let e = from_arrays(a, path).unwrap_err().to_string();
+            assert!(e.contains("/data/feats.npz") && e.contains(expected), "{expected}: {e}");
+        }
+    }
+}

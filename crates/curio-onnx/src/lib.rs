@@ -432,3 +432,6 @@ impl FeatureExtractor for OnnxBackbone {
         Ok(Array2::from_shape_vec((n, self.dim), rows).expect("n x dim"))
     }
 }
+
+#[cfg(test)]
+mod tests;

@@ -24,6 +24,8 @@ const SCRIPT: &str = include_str!("../../harness/extract_bench.py");
 const PACKAGES: [&str; 5] = ["torch", "torchvision", "numpy", "pillow", "safetensors"];
 /// What both harnesses import: their common arguments and the image preprocessing.
 const COMMON: &str = include_str!("../../harness/common.py");
+/// The ONNX graphs of our backbones (and a small ViT), which the ONNX harness imports.
+const GRAPHS: &str = include_str!("../../harness/onnx_graphs.py");
 /// The ONNX Runtime harness, and what it imports.
 const ORT_SCRIPT: &str = include_str!("../../harness/onnx_bench.py");
 const ORT_PACKAGES: [&str; 5] = ["onnxruntime", "onnx", "numpy", "pillow", "safetensors"];
@@ -98,6 +100,7 @@ fn run_harness(
     for (p, text) in [
         (path.clone(), script),
         (env.with_file_name("common.py"), COMMON),
+        (env.with_file_name("onnx_graphs.py"), GRAPHS),
     ] {
         std::fs::write(&p, text).with_context(|| p.display().to_string())?;
     }

@@ -63,3 +63,37 @@ pub fn small_eth80(eth: &Path, root: &Path) {
         }
     }
 }
+
+/// Run `cmd`, failing the test with its output when it fails; its stdout.
+pub fn run_ok(cmd: &mut Command, what: &str) -> String {
+    let out = cmd
+        .output()
+        .unwrap_or_else(|e| panic!("{what}: cannot start: {e}"));
+    assert!(
+        out.status.success(),
+        "{what} failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// The Python of the virtual environment `target/NAME-venv`, made with `python3 -m venv` on
+/// first use, with `packages` installed from PyPI.
+pub fn venv(name: &str, packages: &[&str]) -> PathBuf {
+    let venv = repo().join(format!("target/{name}-venv"));
+    let python = venv.join("bin/python");
+    if !python.is_file() {
+        run_ok(
+            Command::new("python3").args(["-m", "venv"]).arg(&venv),
+            "python3 -m venv",
+        );
+    }
+    run_ok(
+        Command::new(&python)
+            .args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check"])
+            .args(packages),
+        &format!("pip install {}", packages.join(" ")),
+    );
+    python
+}
