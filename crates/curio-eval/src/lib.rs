@@ -29,8 +29,8 @@ use thiserror::Error;
 pub use calibration::{calibrate, Calibration};
 pub use config::{EvalConfig, ProtocolConfig, StrategyConfig};
 pub use prepare::{
-    draw_candidates, features_file, image_root, prepare, prepare_cached, prepare_with, CandidateIds,
-    Extraction, PrepareOptions, Prepared,
+    draw_candidates, features_file, image_root, prepare, prepare_cached, prepare_with,
+    CandidateIds, Extraction, PrepareOptions, Prepared,
 };
 pub use protocol::{run_protocol, IncrementRecord, RunRecord};
 pub use stats::{between, paired_t, Between, Comparison, PairedDifference};

@@ -90,7 +90,9 @@ pub fn from_arrays(a: Arrays, origin: &Path) -> Result<FeatureFile, FeatureError
         .enumerate()
         .find(|(_, row)| row.iter().any(|v| !v.is_finite()))
     {
-        return bad(format!("row {r} of `features` is not finite (NaN or infinity)"));
+        return bad(format!(
+            "row {r} of `features` is not finite (NaN or infinity)"
+        ));
     }
     // Dense instance numbers in the order of their ids, each of one class.
     let mut class_of: BTreeMap<i64, (i64, usize)> = BTreeMap::new();
@@ -136,7 +138,9 @@ pub fn from_arrays(a: Arrays, origin: &Path) -> Result<FeatureFile, FeatureError
                 }
             })
             .collect(),
-        None => (0..n).map(|r| format!("{}#{r}", origin.display())).collect(),
+        None => (0..n)
+            .map(|r| format!("{}#{r}", origin.display()))
+            .collect(),
     };
     let meta = FeatureMeta {
         version: FORMAT_VERSION,
@@ -207,7 +211,11 @@ pub fn write(arrays: &Arrays, path: &Path) -> Result<(), FeatureError> {
     let f = arrays.features.as_standard_layout();
     let fb: Vec<u8> = f.iter().flat_map(|v| v.to_le_bytes()).collect();
     let lb: Vec<u8> = arrays.labels.iter().flat_map(|v| v.to_le_bytes()).collect();
-    let ib: Vec<u8> = arrays.instance.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let ib: Vec<u8> = arrays
+        .instance
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
     let n = arrays.labels.len();
     fn view<'d>(
         path: &Path,
@@ -218,16 +226,25 @@ pub fn write(arrays: &Arrays, path: &Path) -> Result<(), FeatureError> {
         TensorView::new(dtype, shape, data).map_err(|e| file_err(path, e))
     }
     let tensors = vec![
-        ("features".to_string(), view(path, Dtype::F32, vec![n, f.ncols()], &fb)?),
+        (
+            "features".to_string(),
+            view(path, Dtype::F32, vec![n, f.ncols()], &fb)?,
+        ),
         ("labels".to_string(), view(path, Dtype::I64, vec![n], &lb)?),
-        ("instance".to_string(), view(path, Dtype::I64, vec![n], &ib)?),
+        (
+            "instance".to_string(),
+            view(path, Dtype::I64, vec![n], &ib)?,
+        ),
     ];
     let mut meta = HashMap::from([(
         "classes".to_string(),
         serde_json::to_string(&arrays.classes).expect("names serialise"),
     )]);
     if let Some(p) = &arrays.paths {
-        meta.insert("paths".into(), serde_json::to_string(p).expect("paths serialise"));
+        meta.insert(
+            "paths".into(),
+            serde_json::to_string(p).expect("paths serialise"),
+        );
     }
     let bytes =
         safetensors::tensor::serialize(tensors, Some(meta)).map_err(|e| file_err(path, e))?;
@@ -236,52 +253,96 @@ pub fn write(arrays: &Arrays, path: &Path) -> Result<(), FeatureError> {
 
 fn read_safetensors(path: &Path, bytes: &[u8]) -> Result<Arrays, FeatureError> {
     let st = SafeTensors::deserialize(bytes).map_err(|e| {
-        file_err(path, format!("neither a .npz archive nor a readable safetensors file ({e})"))
+        file_err(
+            path,
+            format!("neither a .npz archive nor a readable safetensors file ({e})"),
+        )
     })?;
     let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| file_err(path, e))?;
     let meta = header.metadata().clone().unwrap_or_default();
     let tensor = |name: &str| {
         st.tensor(name).map_err(|_| {
-            file_err(path, format!("no tensor `{name}` (it has: {})", names(st.names())))
+            file_err(
+                path,
+                format!("no tensor `{name}` (it has: {})", names(st.names())),
+            )
         })
     };
     let f = tensor("features")?;
     let shape = f.shape().to_vec();
     let [rows, dim] = shape[..] else {
-        return Err(file_err(path, format!("`features` has shape {shape:?}; expected (N, dim)")));
+        return Err(file_err(
+            path,
+            format!("`features` has shape {shape:?}; expected (N, dim)"),
+        ));
     };
     let features = match f.dtype() {
-        Dtype::F32 => f.data().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect(),
+        Dtype::F32 => f
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect(),
         Dtype::F64 => f
             .data()
             .chunks_exact(8)
             .map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32)
             .collect(),
-        d => return Err(file_err(path, format!("`features` is {d:?}; expected float32"))),
+        d => {
+            return Err(file_err(
+                path,
+                format!("`features` is {d:?}; expected float32"),
+            ))
+        }
     };
     let features = Array2::from_shape_vec((rows, dim), features).map_err(|e| file_err(path, e))?;
     let ints = |name: &str| -> Result<Vec<i64>, FeatureError> {
         let t = tensor(name)?;
         if t.shape().len() != 1 {
-            return Err(file_err(path, format!("`{name}` has shape {:?}; expected (N,)", t.shape())));
+            return Err(file_err(
+                path,
+                format!("`{name}` has shape {:?}; expected (N,)", t.shape()),
+            ));
         }
         let d = t.data();
         Ok(match t.dtype() {
-            Dtype::I64 => d.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect(),
-            Dtype::I32 => d.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap()) as i64).collect(),
-            Dtype::U32 => d.chunks_exact(4).map(|c| u32::from_le_bytes(c.try_into().unwrap()) as i64).collect(),
-            Dtype::I16 => d.chunks_exact(2).map(|c| i16::from_le_bytes(c.try_into().unwrap()) as i64).collect(),
-            Dtype::U16 => d.chunks_exact(2).map(|c| u16::from_le_bytes(c.try_into().unwrap()) as i64).collect(),
+            Dtype::I64 => d
+                .chunks_exact(8)
+                .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+            Dtype::I32 => d
+                .chunks_exact(4)
+                .map(|c| i32::from_le_bytes(c.try_into().unwrap()) as i64)
+                .collect(),
+            Dtype::U32 => d
+                .chunks_exact(4)
+                .map(|c| u32::from_le_bytes(c.try_into().unwrap()) as i64)
+                .collect(),
+            Dtype::I16 => d
+                .chunks_exact(2)
+                .map(|c| i16::from_le_bytes(c.try_into().unwrap()) as i64)
+                .collect(),
+            Dtype::U16 => d
+                .chunks_exact(2)
+                .map(|c| u16::from_le_bytes(c.try_into().unwrap()) as i64)
+                .collect(),
             Dtype::I8 => d.iter().map(|&b| b as i8 as i64).collect(),
             Dtype::U8 => d.iter().map(|&b| b as i64).collect(),
-            other => return Err(file_err(path, format!("`{name}` is {other:?}; expected integers"))),
+            other => {
+                return Err(file_err(
+                    path,
+                    format!("`{name}` is {other:?}; expected integers"),
+                ))
+            }
         })
     };
     let strings = |key: &str| -> Result<Option<Vec<String>>, FeatureError> {
         meta.get(key)
             .map(|s| {
                 serde_json::from_str(s).map_err(|e| {
-                    file_err(path, format!("metadata `{key}` is not a JSON list of strings ({e})"))
+                    file_err(
+                        path,
+                        format!("metadata `{key}` is not a JSON list of strings ({e})"),
+                    )
                 })
             })
             .transpose()
@@ -291,7 +352,10 @@ fn read_safetensors(path: &Path, bytes: &[u8]) -> Result<Arrays, FeatureError> {
         labels: ints("labels")?,
         instance: ints("instance")?,
         classes: strings("classes")?.ok_or_else(|| {
-            file_err(path, "no metadata entry `classes` (a JSON list of the class names)")
+            file_err(
+                path,
+                "no metadata entry `classes` (a JSON list of the class names)",
+            )
         })?,
         paths: strings("paths")?,
     })
@@ -337,13 +401,20 @@ fn read_npz(path: &Path, bytes: &[u8]) -> Result<Arrays, FeatureError> {
         let shape = npy.shape().to_vec();
         let err = |e: std::io::Error| file_err(path, format!("array `{name}`: {e}"));
         let DType::Plain(ts) = npy.dtype() else {
-            return Err(file_err(path, format!("array `{name}` is a structured array")));
+            return Err(file_err(
+                path,
+                format!("array `{name}` is a structured array"),
+            ));
         };
         let (c, size) = (ts.type_char(), ts.size_field());
         Ok(Some(match (c, size) {
             (TypeChar::Float, 4) => Npy::Float(npy.into_vec::<f32>().map_err(err)?, shape),
             (TypeChar::Float, 8) => Npy::Float(
-                npy.into_vec::<f64>().map_err(err)?.into_iter().map(|v| v as f32).collect(),
+                npy.into_vec::<f64>()
+                    .map_err(err)?
+                    .into_iter()
+                    .map(|v| v as f32)
+                    .collect(),
                 shape,
             ),
             (TypeChar::Int, 8) => Npy::Int(npy.into_vec::<i64>().map_err(err)?, shape),
@@ -359,23 +430,33 @@ fn read_npz(path: &Path, bytes: &[u8]) -> Result<Arrays, FeatureError> {
             _ => {
                 return Err(file_err(
                     path,
-                    format!("array `{name}` has dtype {}, which Curio does not read here", ts),
+                    format!(
+                        "array `{name}` has dtype {}, which Curio does not read here",
+                        ts
+                    ),
                 ))
             }
         }))
     };
     let features = match array("features", true)? {
         Some(Npy::Float(v, s)) if s.len() == 2 => {
-            Array2::from_shape_vec((s[0] as usize, s[1] as usize), v).map_err(|e| file_err(path, e))?
+            Array2::from_shape_vec((s[0] as usize, s[1] as usize), v)
+                .map_err(|e| file_err(path, e))?
         }
         Some(Npy::Float(_, s)) => {
-            return Err(file_err(path, format!("`features` has shape {s:?}; expected (N, dim)")))
+            return Err(file_err(
+                path,
+                format!("`features` has shape {s:?}; expected (N, dim)"),
+            ))
         }
         _ => return Err(file_err(path, "`features` is not a float array")),
     };
     let mut ints = |name: &str| match array(name, true)? {
         Some(Npy::Int(v, s)) if s.len() == 1 => Ok(v),
-        Some(Npy::Int(_, s)) => Err(file_err(path, format!("`{name}` has shape {s:?}; expected (N,)"))),
+        Some(Npy::Int(_, s)) => Err(file_err(
+            path,
+            format!("`{name}` has shape {s:?}; expected (N,)"),
+        )),
         _ => Err(file_err(path, format!("`{name}` is not an integer array"))),
     };
     let labels = ints("labels")?;
@@ -383,11 +464,20 @@ fn read_npz(path: &Path, bytes: &[u8]) -> Result<Arrays, FeatureError> {
     let mut texts = |name: &str, required: bool| match array(name, required)? {
         None => Ok(None),
         Some(Npy::Text(v, s)) if s.len() == 1 => Ok(Some(v)),
-        Some(_) => Err(file_err(path, format!("`{name}` is not a 1-d array of strings"))),
+        Some(_) => Err(file_err(
+            path,
+            format!("`{name}` is not a 1-d array of strings"),
+        )),
     };
     let classes = texts("classes", true)?.unwrap_or_default();
     let paths = texts("paths", false)?;
-    Ok(Arrays { features, labels, instance, classes, paths })
+    Ok(Arrays {
+        features,
+        labels,
+        instance,
+        classes,
+        paths,
+    })
 }
 
 fn widen<T: Into<i64>>(v: Vec<T>) -> Vec<i64> {
@@ -436,29 +526,59 @@ mod tests {
         with_paths.paths = Some((0..7).map(|r| format!("img/{r}.png")).collect());
         write(&with_paths, &path).unwrap();
         let f = read(&path).unwrap();
-        assert_eq!(f.meta.sources[2], dir.path().join("img/2.png").display().to_string());
+        assert_eq!(
+            f.meta.sources[2],
+            dir.path().join("img/2.png").display().to_string()
+        );
     }
 
     #[test]
     fn arrays_that_disagree_are_refused_naming_the_file_and_the_array() {
         let path = Path::new("/data/feats.npz");
         let cases: Vec<(Box<dyn Fn(&mut Arrays)>, &str)> = vec![
-            (Box::new(|a| a.labels.pop().map(drop).unwrap()), "`labels` has 6 entries"),
+            (
+                Box::new(|a| a.labels.pop().map(drop).unwrap()),
+                "`labels` has 6 entries",
+            ),
             (Box::new(|a| a.instance.push(1)), "`instance` has 8 entries"),
-            (Box::new(|a| a.labels[3] = 2), "label 2 (row 3) has no class name"),
-            (Box::new(|a| a.labels[3] = -1), "label -1 (row 3) has no class name"),
-            (Box::new(|a| a.classes[1] = "cup".into()), "lists \"cup\" twice"),
+            (
+                Box::new(|a| a.labels[3] = 2),
+                "label 2 (row 3) has no class name",
+            ),
+            (
+                Box::new(|a| a.labels[3] = -1),
+                "label -1 (row 3) has no class name",
+            ),
+            (
+                Box::new(|a| a.classes[1] = "cup".into()),
+                "lists \"cup\" twice",
+            ),
             (Box::new(|a| a.instance[0] = -2), "instance -2 (row 0)"),
-            (Box::new(|a| a.labels[1] = 1), "instance 7 has rows of two classes"),
-            (Box::new(|a| a.features[[2, 1]] = f32::NAN), "row 2 of `features` is not finite"),
-            (Box::new(|a| a.instance[5..].copy_from_slice(&[3, 9])), "no test row"),
-            (Box::new(|a| a.paths = Some(vec!["x.png".into()])), "`paths` has 1 entries"),
+            (
+                Box::new(|a| a.labels[1] = 1),
+                "instance 7 has rows of two classes",
+            ),
+            (
+                Box::new(|a| a.features[[2, 1]] = f32::NAN),
+                "row 2 of `features` is not finite",
+            ),
+            (
+                Box::new(|a| a.instance[5..].copy_from_slice(&[3, 9])),
+                "no test row",
+            ),
+            (
+                Box::new(|a| a.paths = Some(vec!["x.png".into()])),
+                "`paths` has 1 entries",
+            ),
         ];
         for (mutate, expected) in cases {
             let mut a = arrays();
             mutate(&mut a);
             let e = from_arrays(a, path).unwrap_err().to_string();
-            assert!(e.contains("/data/feats.npz") && e.contains(expected), "{expected}: {e}");
+            assert!(
+                e.contains("/data/feats.npz") && e.contains(expected),
+                "{expected}: {e}"
+            );
         }
     }
 }

@@ -407,7 +407,11 @@ pub fn extract(
             let per = opts.batch_size.max(1);
             for (b, batch) in good.chunks(per).enumerate() {
                 let f = job.extractor.extract(batch)?;
-                if let Some(r) = f.rows().into_iter().position(|r| r.iter().any(|v| !v.is_finite())) {
+                if let Some(r) = f
+                    .rows()
+                    .into_iter()
+                    .position(|r| r.iter().any(|v| !v.is_finite()))
+                {
                     return Err(FeatureError::NotFinite {
                         path: index.items[good_items[b * per + r]].source.describe(),
                         extractor: job.extractor.name().to_string(),

@@ -3,7 +3,9 @@
 
 use std::collections::BTreeSet;
 
-use tract_onnx::pb::{self, tensor_shape_proto::dimension::Value as Dim, type_proto::Value as Type};
+use tract_onnx::pb::{
+    self, tensor_shape_proto::dimension::Value as Dim, type_proto::Value as Type,
+};
 
 /// An operator the engine lacks, and the first node that uses it.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -74,7 +76,11 @@ pub fn image_input(graph: &pb::GraphProto) -> Result<(String, Vec<String>), Stri
         return Err(format!(
             "the model has {} inputs ({}); Curio feeds one, the images",
             inputs.len(),
-            inputs.iter().map(|i| format!("`{}`", i.name)).collect::<Vec<_>>().join(", ")
+            inputs
+                .iter()
+                .map(|i| format!("`{}`", i.name))
+                .collect::<Vec<_>>()
+                .join(", ")
         ));
     };
     let Some(Type::TensorType(t)) = input.r#type.as_ref().and_then(|t| t.value.as_ref()) else {

@@ -128,7 +128,12 @@ impl Checked for OnnxParams {
     /// Checks the numbers; [`OnnxBackbone::load`] checks the model against them.
     fn check(&self) -> Result<OnnxParams, ParamError> {
         if self.input_size < 8 {
-            return Err(ParamError::new(KIND, "input_size", self.input_size, "an integer >= 8"));
+            return Err(ParamError::new(
+                KIND,
+                "input_size",
+                self.input_size,
+                "an integer >= 8",
+            ));
         }
         if let Some(r) = self.resize_shorter {
             if r < self.input_size {
@@ -203,9 +208,16 @@ impl OnnxBackbone {
     /// `params.output` (or the first) of a rank that `params.pool` reads.
     pub fn load(params: &OnnxParams) -> Result<Self, OnnxError> {
         let path = params.file.as_path();
-        let file_err = |m: String| OnnxError::File { path: path.to_path_buf(), message: m };
-        let shape_err = |m: String| OnnxError::Shape { path: path.to_path_buf(), message: m };
-        let bytes = std::fs::read(path).map_err(|e| file_err(format!("cannot read the model: {e}")))?;
+        let file_err = |m: String| OnnxError::File {
+            path: path.to_path_buf(),
+            message: m,
+        };
+        let shape_err = |m: String| OnnxError::Shape {
+            path: path.to_path_buf(),
+            message: m,
+        };
+        let bytes =
+            std::fs::read(path).map_err(|e| file_err(format!("cannot read the model: {e}")))?;
         let sha256 = curio_core::sha256_hex(&bytes);
         let onnx = tract_onnx::onnx();
         let proto = onnx
@@ -217,7 +229,10 @@ impl OnnxBackbone {
             .ok_or_else(|| file_err("the model has no graph".into()))?;
         let missing = unsupported_operators(&onnx, graph);
         if !missing.is_empty() {
-            return Err(OnnxError::Unsupported { path: path.to_path_buf(), list: missing });
+            return Err(OnnxError::Unsupported {
+                path: path.to_path_buf(),
+                list: missing,
+            });
         }
         let (input, dims) = check::image_input(graph).map_err(shape_err)?;
         let s = params.input_size;
@@ -256,7 +271,10 @@ impl OnnxBackbone {
             .map_err(|e| ctx("cannot build the graph", e))?;
         let batch = model.sym("batch");
         model = model
-            .with_input_fact(0, f32::fact([TDim::from(batch), 3.into(), s.into(), s.into()]).into())
+            .with_input_fact(
+                0,
+                f32::fact([TDim::from(batch), 3.into(), s.into(), s.into()]).into(),
+            )
             .map_err(|e| ctx("cannot set its input", e))?;
         model
             .select_outputs_by_name([output.as_str()])
@@ -302,10 +320,17 @@ impl OnnxBackbone {
         let plan = typed
             .into_runnable()
             .map_err(|e| ctx("cannot plan it", e))?;
-        let threads = params.threads.unwrap_or_else(|| {
-            std::thread::available_parallelism().map_or(1, |n| n.get())
-        });
-        Ok(Self { plan, pre: params.preprocessing(), params: params.clone(), dim, sha256, threads })
+        let threads = params
+            .threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+        Ok(Self {
+            plan,
+            pre: params.preprocessing(),
+            params: params.clone(),
+            dim,
+            sha256,
+            threads,
+        })
     }
 
     /// The parameters it was loaded with.
@@ -327,12 +352,20 @@ impl OnnxBackbone {
             .map_err(|e| CurioError::Tensor(e.to_string()))?;
         let shape = tract_view.shape().to_vec();
         let data: Vec<f32> = tract_view.iter().copied().collect();
-        let view = ArrayViewD::from_shape(shape, &data)
-            .map_err(|e| CurioError::Tensor(e.to_string()))?;
+        let view =
+            ArrayViewD::from_shape(shape, &data).map_err(|e| CurioError::Tensor(e.to_string()))?;
         let rows = match (self.params.pool, view.ndim()) {
             (Pool::None, 2) => view.into_dimensionality().expect("rank 2").to_owned(),
-            (Pool::Cls, 3) => view.index_axis(Axis(1), 0).into_dimensionality().expect("rank 2").to_owned(),
-            (Pool::Mean, 3) => view.mean_axis(Axis(1)).expect("tokens").into_dimensionality().expect("rank 2"),
+            (Pool::Cls, 3) => view
+                .index_axis(Axis(1), 0)
+                .into_dimensionality()
+                .expect("rank 2")
+                .to_owned(),
+            (Pool::Mean, 3) => view
+                .mean_axis(Axis(1))
+                .expect("tokens")
+                .into_dimensionality()
+                .expect("rank 2"),
             (Pool::Mean, 4) => {
                 let v = view.into_dimensionality::<ndarray::Ix4>().expect("rank 4");
                 let (n, c, h, w) = v.dim();
@@ -421,8 +454,14 @@ impl FeatureExtractor for OnnxBackbone {
             vec![run(images)]
         } else {
             std::thread::scope(|sc| {
-                let handles: Vec<_> = images.chunks(share).map(|c| sc.spawn(move || run(c))).collect();
-                handles.into_iter().map(|h| h.join().expect("an ONNX worker panicked")).collect()
+                let handles: Vec<_> = images
+                    .chunks(share)
+                    .map(|c| sc.spawn(move || run(c)))
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| h.join().expect("an ONNX worker panicked"))
+                    .collect()
             })
         };
         let mut rows = Vec::with_capacity(n * self.dim);

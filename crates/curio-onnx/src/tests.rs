@@ -139,13 +139,20 @@ fn each_pool_reads_the_output_it_is_meant_for() {
     let r2 = none.extract(&imgs).unwrap();
     assert!((&r2 - &rows).iter().all(|d| d.abs() < 1e-5));
     // A (batch, 3, H, W) output is not (batch, dim): pool = "none" is refused, naming both.
-    let e = OnnxBackbone::load(&params(&map, 12, Pool::None)).unwrap_err().to_string();
+    let e = OnnxBackbone::load(&params(&map, 12, Pool::None))
+        .unwrap_err()
+        .to_string();
     assert!(
         e.contains("map.onnx") && e.contains("output `map`") && e.contains("pool = \"none\""),
         "{e}"
     );
-    let e = OnnxBackbone::load(&params(&pooled, 12, Pool::Cls)).unwrap_err().to_string();
-    assert!(e.contains("(batch, 3)") && e.contains("pool = \"cls\""), "{e}");
+    let e = OnnxBackbone::load(&params(&pooled, 12, Pool::Cls))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("(batch, 3)") && e.contains("pool = \"cls\""),
+        "{e}"
+    );
     // Unit length when asked.
     let unit = OnnxBackbone::load(&OnnxParams {
         normalize: true,
@@ -175,7 +182,10 @@ fn each_pool_reads_the_output_it_is_meant_for() {
     })
     .unwrap_err()
     .to_string();
-    assert!(e.contains("\"logits\"") && e.contains("its outputs: map"), "{e}");
+    assert!(
+        e.contains("\"logits\"") && e.contains("its outputs: map"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -212,9 +222,13 @@ fn an_input_that_is_not_a_batch_of_rgb_images_is_refused() {
         value("input", &["batch", "1", "28", "28"]),
         vec![value("out", &["batch", "1", "1", "1"])],
     );
-    let e = OnnxBackbone::load(&params(&grey, 28, Pool::Mean)).unwrap_err().to_string();
+    let e = OnnxBackbone::load(&params(&grey, 28, Pool::Mean))
+        .unwrap_err()
+        .to_string();
     assert!(
-        e.contains("grey.onnx") && e.contains("(batch, 1, 28, 28)") && e.contains("(batch, 3, H, W)"),
+        e.contains("grey.onnx")
+            && e.contains("(batch, 1, 28, 28)")
+            && e.contains("(batch, 3, H, W)"),
         "{e}"
     );
     let fixed = write(
@@ -224,16 +238,27 @@ fn an_input_that_is_not_a_batch_of_rgb_images_is_refused() {
         value("input", &["batch", "3", "64", "64"]),
         vec![value("out", &["batch", "3", "1", "1"])],
     );
-    let e = OnnxBackbone::load(&params(&fixed, 32, Pool::Mean)).unwrap_err().to_string();
-    assert!(e.contains("H = 64") && e.contains("set input_size = 64"), "{e}");
+    let e = OnnxBackbone::load(&params(&fixed, 32, Pool::Mean))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("H = 64") && e.contains("set input_size = 64"),
+        "{e}"
+    );
     assert!(OnnxBackbone::load(&params(&fixed, 64, Pool::Mean)).is_ok());
     let e = OnnxBackbone::load(&params(&dir.path().join("missing.onnx"), 32, Pool::Mean))
         .unwrap_err()
         .to_string();
-    assert!(e.contains("missing.onnx") && e.contains("cannot read"), "{e}");
+    assert!(
+        e.contains("missing.onnx") && e.contains("cannot read"),
+        "{e}"
+    );
     std::fs::write(dir.path().join("junk.onnx"), b"not a model at all").unwrap();
     let e = OnnxBackbone::load(&params(&dir.path().join("junk.onnx"), 32, Pool::Mean))
         .unwrap_err()
         .to_string();
-    assert!(e.contains("junk.onnx") && e.contains("not a readable ONNX model"), "{e}");
+    assert!(
+        e.contains("junk.onnx") && e.contains("not a readable ONNX model"),
+        "{e}"
+    );
 }

@@ -313,9 +313,21 @@ fn build_concat(c: &Component, reg: &Registry) -> Result<Box<dyn FeatureExtracto
     let cache = rest.remove("cache_dir");
     let parts = match rest.remove("parts") {
         Some(toml::Value::Array(a)) if !a.is_empty() => a,
-        Some(toml::Value::Array(_)) => return Err(fail("parts: the list is empty; give at least one backbone".into())),
-        Some(other) => return Err(fail(format!("parts: expected a list of backbone tables, found {other}"))),
-        None => return Err(fail("missing field `parts` (a list of backbone tables)".into())),
+        Some(toml::Value::Array(_)) => {
+            return Err(fail(
+                "parts: the list is empty; give at least one backbone".into(),
+            ))
+        }
+        Some(other) => {
+            return Err(fail(format!(
+                "parts: expected a list of backbone tables, found {other}"
+            )))
+        }
+        None => {
+            return Err(fail(
+                "missing field `parts` (a list of backbone tables)".into(),
+            ))
+        }
     };
     if let Some(k) = rest.keys().next() {
         return Err(fail(format!("unknown field `{k}`, expected `parts`")));
@@ -324,7 +336,9 @@ fn build_concat(c: &Component, reg: &Registry) -> Result<Box<dyn FeatureExtracto
     for (i, part) in parts.into_iter().enumerate() {
         let at = |m: String| fail(format!("parts[{i}]: {m}"));
         let toml::Value::Table(mut t) = part else {
-            return Err(at("expected a table such as { kind = \"mobilenet-v2\" }".into()));
+            return Err(at(
+                "expected a table such as { kind = \"mobilenet-v2\" }".into()
+            ));
         };
         let unit = match t.remove("unit") {
             None => false,
@@ -336,7 +350,9 @@ fn build_concat(c: &Component, reg: &Registry) -> Result<Box<dyn FeatureExtracto
             _ => return Err(at("missing `kind` (a backbone kind)".into())),
         };
         if kind == PRECOMPUTED {
-            return Err(at("precomputed features cannot be a part: they are not extracted from images".into()));
+            return Err(at(
+                "precomputed features cannot be a part: they are not extracted from images".into(),
+            ));
         }
         if let Some(cache) = &cache {
             t.entry("cache_dir").or_insert_with(|| cache.clone());
@@ -345,7 +361,9 @@ fn build_concat(c: &Component, reg: &Registry) -> Result<Box<dyn FeatureExtracto
         let extractor = reg.backbone(&section).map_err(|e| at(e.to_string()))?;
         built.push(curio_core::Part { extractor, unit });
     }
-    Ok(Box::new(curio_core::Concat::new(built).map_err(|e| fail(e.to_string()))?))
+    Ok(Box::new(
+        curio_core::Concat::new(built).map_err(|e| fail(e.to_string()))?,
+    ))
 }
 
 /// Register `kind => Params` pairs in a table: each kind deserialises and checks its params.

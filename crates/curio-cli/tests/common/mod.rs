@@ -91,7 +91,13 @@ pub fn venv(name: &str, packages: &[&str]) -> PathBuf {
     }
     run_ok(
         Command::new(&python)
-            .args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check"])
+            .args([
+                "-m",
+                "pip",
+                "install",
+                "--quiet",
+                "--disable-pip-version-check",
+            ])
             .args(packages),
         &format!("pip install {}", packages.join(" ")),
     );
