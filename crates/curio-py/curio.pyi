@@ -93,10 +93,21 @@ def evaluate(
     *,
     out: Union[str, "os.PathLike[str]"],
     root: Optional[Union[str, "os.PathLike[str]"]] = None,
-    features: Optional[Union[str, "os.PathLike[str]"]] = None,
+    features: Optional[Union[str, "os.PathLike[str]", Dict[str, Any]]] = None,
     strategies: Optional[Mapping[str, PythonStrategy]] = None,
     cache_dir: Optional[Union[str, "os.PathLike[str]"]] = None,
     skip_unreadable: bool = False,
     progress: bool = True,
 ) -> Dict[str, Any]:
     """`curio eval` from Python, with Python strategies in the protocol; returns results.json."""
+
+def save_features(
+    path: Union[str, "os.PathLike[str]"],
+    *,
+    features: Any,
+    labels: Any,
+    instance: Any,
+    classes: Sequence[str],
+    paths: Optional[Sequence[str]] = None,
+) -> None:
+    """Write features computed by your own code as a Curio features file (safetensors)."""

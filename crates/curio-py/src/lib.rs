@@ -6,6 +6,7 @@
 //! and `curio.evaluate`. Errors arrive as Python exceptions (`ValueError`,
 //! `FileNotFoundError`, `RuntimeError`), never as a panic; heavy work releases the GIL.
 
+mod features;
 mod learner;
 mod run;
 mod strategy;
@@ -247,5 +248,6 @@ fn curio(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(run::extract, m)?)?;
     m.add_function(wrap_pyfunction!(run::load_features, m)?)?;
     m.add_function(wrap_pyfunction!(run::evaluate, m)?)?;
+    m.add_function(wrap_pyfunction!(features::save_features, m)?)?;
     Ok(())
 }

@@ -148,6 +148,11 @@ fn code_digest(py: Python<'_>, obj: &Bound<'_, PyAny>) -> PyResult<Option<String
 /// files, results.json, report.md and figures in `out`, resumed from finished runs), returning
 /// results.json as a dict.
 ///
+/// `features` is a feature file (one made by `curio extract` for this config, or, with
+/// `[backbone] kind = "precomputed"`, a features file made elsewhere, see `save_features`), or
+/// a dict of the arrays `save_features` takes (`features`, `labels`, `instance`, `classes`,
+/// optionally `paths`): the same numbers give the same runs either way.
+///
 /// `strategies` maps names to Python objects with a `scores(learner, candidates)` method (and
 /// optionally `select(learner, candidates, k, seed)`); they run after the config's strategies,
 /// inside the protocol, see only the learner (read-only) and the candidates' features, and are
@@ -163,7 +168,7 @@ pub fn evaluate<'py>(
     config: &Bound<'py, PyAny>,
     out: PathBuf,
     root: Option<&Bound<'py, PyAny>>,
-    features: Option<PathBuf>,
+    features: Option<&Bound<'py, PyAny>>,
     strategies: Option<&Bound<'py, PyDict>>,
     cache_dir: Option<PathBuf>,
     skip_unreadable: bool,
@@ -207,9 +212,26 @@ pub fn evaluate<'py>(
     }
     cfg.check_names()
         .map_err(|m| pyo3::exceptions::PyValueError::new_err(format!("strategies: {m}")))?;
-    if let Some(f) = &features {
-        crate::exists_or_not_found(f, "feature file")?;
-    }
+    // A dict of arrays is checked and grouped here; a path is read by `prepare_with`.
+    let (features, arrays) = match features {
+        None => (None, None),
+        Some(d) if d.is_instance_of::<PyDict>() => {
+            if !cfg.precomputed() {
+                return Err(pyo3::exceptions::PyValueError::new_err(format!(
+                    "features: a dict of arrays needs a config whose [backbone] is kind = \"precomputed\" (this one's is `{}`)",
+                    cfg.backbone.kind
+                )));
+            }
+            (None, Some(crate::features::file_of_dict(d.downcast()?)?))
+        }
+        Some(p) => {
+            let p: PathBuf = p.extract().map_err(|_| {
+                PyTypeError::new_err("features: expected a file path or a dict of arrays")
+            })?;
+            crate::exists_or_not_found(&p, "feature file")?;
+            (Some(p), None)
+        }
+    };
     let cache = cache(cache_dir);
     let stop = Arc::new(AtomicBool::new(false));
     let prepare = curio_eval::PrepareOptions {
@@ -221,7 +243,13 @@ pub fn evaluate<'py>(
     let (outcome, interrupt) =
         interruptible(py, &stop, || -> Result<curio_eval::Results, EvalError> {
             // Interrupted during the extraction, `evaluate` starts no run and says so.
-            let prep = curio_eval::prepare_with(&cfg, &cache, &registry, &prepare)?;
+            let prep = match &arrays {
+                Some(file) => {
+                    cfg.check_components(&registry)?;
+                    curio_eval::Prepared::from_features(file, Some("<features dict>".into()))
+                }
+                None => curio_eval::prepare_with(&cfg, &cache, &registry, &prepare)?,
+            };
             let opts = curio_eval::EvalOptions {
                 verbose: progress,
                 stop: Some(stop.clone()),

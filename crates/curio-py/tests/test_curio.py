@@ -109,6 +109,73 @@ def test_features_from_extract_and_from_a_curio_extract_file_agree(tmp_path):
     assert np.array_equal(f["instance"], g["instance"]) and f["classes"] == g["classes"]
 
 
+PRECOMPUTED = """
+name = "python-precomputed"
+[backbone]
+kind = "precomputed"
+[learner]
+clusterer = { kind = "agg-var", threshold = 10.0 }
+rehearsal = { kind = "gaussian" }
+classifier = { kind = "linear" }
+[protocol]
+candidates = 5
+ask = 1
+increments = 8
+seeds = [0, 1]
+[[strategies]]
+kind = "margin"
+[[strategies]]
+kind = "curiosity"
+"""
+
+
+def runs_without_timings(results):
+    return [{k: v for k, v in r.items() if k != "seconds"} for r in results["runs"]]
+
+
+def test_features_made_in_numpy_evaluate_alike_from_a_dict_a_saved_file_and_the_command_line(tmp_path):
+    config = tmp_path / "eval.toml"
+    config.write_text(CONFIG)
+    f = curio.extract(str(config), cache_dir=CACHE, progress=False)
+    # "Your own model": the MobileNetV2 rows through a fixed random projection, in float64, and
+    # instance ids that are not 0..n (every id times 10, plus 5).
+    rng = np.random.default_rng(0)
+    feats = f["features"].astype(np.float64) @ rng.standard_normal((1280, 64)) / 30.0
+    ids = np.where(f["instance"] >= 0, f["instance"] * 10 + 5, -1)
+    arrays = dict(features=feats, labels=f["labels"].astype(np.int32), instance=ids,
+                  classes=f["classes"], paths=f["sources"])
+    saved = tmp_path / "mine.safetensors"
+    curio.save_features(saved, **arrays)
+    (tmp_path / "pre.toml").write_text(PRECOMPUTED)
+    from_dict = curio.evaluate(str(tmp_path / "pre.toml"), out=tmp_path / "dict", features=arrays, progress=False)
+    from_file = curio.evaluate(str(tmp_path / "pre.toml"), out=tmp_path / "file", features=saved, progress=False)
+    assert len(from_dict["runs"]) == 4
+    # Every increment of every run, bit for bit, and the runs' fingerprints.
+    assert runs_without_timings(from_dict) == runs_without_timings(from_file)
+    subprocess.run(
+        [CURIO, "eval", "--config", str(tmp_path / "pre.toml"), "--features", str(saved),
+         "--out", str(tmp_path / "cli")],
+        check=True, capture_output=True,
+    )
+    cli = json.loads((tmp_path / "cli" / "results.json").read_text())
+    assert runs_without_timings(cli) == runs_without_timings(from_file)
+    # Other numbers are other runs: the content, not the file name, decides.
+    arrays2 = dict(arrays, features=feats * 1.5)
+    other = curio.evaluate(str(tmp_path / "pre.toml"), out=tmp_path / "dict", features=arrays2, progress=False)
+    assert runs_without_timings(other) != runs_without_timings(from_dict)
+    # Arrays that disagree are a ValueError naming the array, and nothing is written.
+    bad = tmp_path / "bad.safetensors"
+    with pytest.raises(ValueError, match="`labels` has"):
+        curio.save_features(bad, **dict(arrays, labels=arrays["labels"][:-1]))
+    with pytest.raises(ValueError, match="label 8 .* has no class name"):
+        curio.save_features(bad, **dict(arrays, labels=np.full_like(arrays["labels"], 8)))
+    with pytest.raises(ValueError, match="instance: expected integers"):
+        curio.save_features(bad, **dict(arrays, instance=ids.astype(np.float64)))
+    assert not bad.exists()
+    with pytest.raises(ValueError, match="precomputed"):
+        curio.evaluate(str(config), out=tmp_path / "x", features=arrays, progress=False)
+
+
 def test_a_learner_taught_from_python_predicts_as_one_loaded_from_curio_ask(tmp_path):
     config = tmp_path / "ask.toml"
     # Clusters of several views: the rehearsal draws (made ahead by `curio ask`) use the stream.
