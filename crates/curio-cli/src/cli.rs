@@ -244,6 +244,10 @@ pub struct BenchArgs {
     /// and print the ratios.
     #[arg(long)]
     pub against_onnxruntime: bool,
+    /// For `extract`: `onnx` times the ONNX backbone (tract, `kind = "onnx"`) on a MobileNetV2
+    /// ONNX file beside ONNX Runtime on the same file and beside Curio's own engine.
+    #[arg(long)]
+    pub backbone: Option<String>,
 }
 
 /// `curio ask …`.

@@ -237,9 +237,9 @@ impl OnnxBackbone {
         let (input, dims) = check::image_input(graph).map_err(shape_err)?;
         let s = params.input_size;
         let fixed = |d: &str| d.parse::<usize>().ok();
-        if dims.len() != 4 || fixed(&dims[1]) != Some(3) {
+        if dims.len() != 4 || fixed(&dims[1]) != Some(3) || fixed(&dims[0]).is_some_and(|b| b != 1) {
             return Err(shape_err(format!(
-                "input `{input}` has shape {}; Curio feeds images as (batch, 3, H, W)",
+                "input `{input}` has shape {}; Curio feeds images as (batch, 3, H, W), with the batch free or 1",
                 shape_text(&dims)
             )));
         }
@@ -269,24 +269,30 @@ impl OnnxBackbone {
         let mut model = onnx
             .model_for_proto_model(&proto)
             .map_err(|e| ctx("cannot build the graph", e))?;
-        let batch = model.sym("batch");
+        // One image per run: tract's plan for a fixed batch of 1 ran MobileNetV2 1.8x faster
+        // than one for 16 images and 5x faster than one with a symbolic batch (examples/speed.rs
+        // and bench extract --backbone onnx), and it also serves exports whose batch is fixed
+        // at 1.
         model = model
-            .with_input_fact(
-                0,
-                f32::fact([TDim::from(batch), 3.into(), s.into(), s.into()]).into(),
-            )
+            .with_input_fact(0, f32::fact([1, 3, s, s]).into())
             .map_err(|e| ctx("cannot set its input", e))?;
         model
             .select_outputs_by_name([output.as_str()])
             .map_err(|e| ctx("cannot select its output", e))?;
         let typed = model
             .into_optimized()
-            .map_err(|e| ctx(&format!("cannot run it on (batch, 3, {s}, {s}) input"), e))?;
+            .map_err(|e| ctx(&format!("cannot run it on (1, 3, {s}, {s}) input"), e))?;
         let fact = typed
             .output_fact(0)
             .map_err(|e| ctx("no output fact", e))?
             .clone();
-        let out_dims: Vec<String> = fact.shape.iter().map(|d| d.to_string()).collect();
+        // Shown with its first axis as the batch the model is run on image by image.
+        let out_dims: Vec<String> = fact
+            .shape
+            .iter()
+            .enumerate()
+            .map(|(i, d)| if i == 0 { "batch".into() } else { d.to_string() })
+            .collect();
         let rank_ok = match params.pool {
             Pool::None => out_dims.len() == 2,
             Pool::Mean => out_dims.len() == 3 || out_dims.len() == 4,
@@ -338,10 +344,50 @@ impl OnnxBackbone {
         &self.params
     }
 
-    /// The model's output pooled into rows, for an (n, 3, S, S) input in CHW order.
-    pub fn features_of(&self, input: Vec<f32>, n: usize) -> Result<Array2<f32>, CurioError> {
+    /// The pooled rows of `n` preprocessed images (`input`: (n, 3, S, S) in CHW order), the
+    /// batch split over the backbone's threads, each running the model on its share.
+    pub fn features(&self, input: &[f32], n: usize) -> Result<Array2<f32>, CurioError> {
+        if n == 0 {
+            return Ok(Array2::zeros((0, self.dim)));
+        }
+        let per_image = input.len() / n;
+        let parts = self.threads.clamp(1, n);
+        let share = n.div_ceil(parts);
+        if parts == 1 {
+            return self.run_plan(input, n);
+        }
+        let results: Vec<curio_core::Result<Array2<f32>>> = std::thread::scope(|sc| {
+            let handles: Vec<_> = input
+                .chunks(share * per_image)
+                .map(|c| sc.spawn(move || self.run_plan(c, c.len() / per_image)))
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().expect("an ONNX worker panicked"))
+                .collect()
+        });
+        let mut rows = Vec::with_capacity(n * self.dim);
+        for r in results {
+            rows.extend(r?.iter());
+        }
+        Ok(Array2::from_shape_vec((n, self.dim), rows).expect("n x dim"))
+    }
+
+    /// The plan run on each of `n` preprocessed images in turn, pooled into rows.
+    fn run_plan(&self, input: &[f32], n: usize) -> Result<Array2<f32>, CurioError> {
+        let per = input.len() / n.max(1);
+        let mut rows = Array2::<f32>::zeros((n, self.dim));
+        for (i, image) in input.chunks(per).enumerate() {
+            rows.row_mut(i).assign(&self.run_one(image)?.row(0));
+        }
+        Ok(rows)
+    }
+
+    /// One run of the plan on one preprocessed image: its pooled row, as a 1 x dim matrix.
+    fn run_one(&self, input: &[f32]) -> Result<Array2<f32>, CurioError> {
+        let n = 1;
         let s = self.pre.input_size;
-        let t = Tensor::from_shape(&[n, 3, s, s], &input)
+        let t = Tensor::from_shape(&[n, 3, s, s], input)
             .map_err(|e| CurioError::Tensor(e.to_string()))?;
         let out = self
             .plan
@@ -435,40 +481,13 @@ impl FeatureExtractor for OnnxBackbone {
             if p.normalize { "unit" } else { "raw" }
         )
     }
-    /// Splits the batch over `threads` threads, each running the model on its share.
+    /// Preprocesses the images, then [`OnnxBackbone::features`].
     fn extract(&self, images: &[image::RgbImage]) -> curio_core::Result<Array2<f32>> {
-        let n = images.len();
-        if n == 0 {
-            return Ok(Array2::zeros((0, self.dim)));
+        let mut input = Vec::with_capacity(images.len() * 3 * self.pre.input_size.pow(2));
+        for img in images {
+            input.extend(self.pre.chw(img));
         }
-        let parts = self.threads.clamp(1, n);
-        let share = n.div_ceil(parts);
-        let run = |chunk: &[image::RgbImage]| {
-            let mut buf = Vec::with_capacity(chunk.len() * 3 * self.pre.input_size.pow(2));
-            for img in chunk {
-                buf.extend(self.pre.chw(img));
-            }
-            self.features_of(buf, chunk.len())
-        };
-        let results: Vec<curio_core::Result<Array2<f32>>> = if parts == 1 {
-            vec![run(images)]
-        } else {
-            std::thread::scope(|sc| {
-                let handles: Vec<_> = images
-                    .chunks(share)
-                    .map(|c| sc.spawn(move || run(c)))
-                    .collect();
-                handles
-                    .into_iter()
-                    .map(|h| h.join().expect("an ONNX worker panicked"))
-                    .collect()
-            })
-        };
-        let mut rows = Vec::with_capacity(n * self.dim);
-        for r in results {
-            rows.extend(r?.iter());
-        }
-        Ok(Array2::from_shape_vec((n, self.dim), rows).expect("n x dim"))
+        self.features(&input, images.len())
     }
 }
 

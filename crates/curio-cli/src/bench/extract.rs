@@ -362,6 +362,138 @@ pub fn run(cache: &Path, root: &Path, against_pytorch: bool, against_ort: bool) 
     Ok(())
 }
 
+/// The CPU's model name, as /proc/cpuinfo gives it.
+fn cpu_name() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|s| s.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into())
+}
+
+/// `bench extract --backbone onnx`: the MobileNetV2 graph of `harness/onnx_graphs.py` run by
+/// tract inside Curio (`kind = "onnx"`) beside ONNX Runtime on the same file, and beside
+/// Curio's own MobileNetV2 engine: the same preprocessed images, batch, size and threads, the
+/// forward passes timed in alternating paired rounds.
+pub fn run_onnx(cache: &Path, root: &Path) -> Result<()> {
+    let index = curio_data::folder::load("eth80", root, &Default::default())?;
+    let ort_env = python_env(cache, "onnxruntime", &ORT_PACKAGES, "about 200 MB")?;
+    let cacheidx = curio_data::IdxCache::default();
+    let n = FORWARD_IMAGES.min(index.items.len());
+    let imgs: Vec<_> = (0..n)
+        .map(|i| index.load_image(i, &cacheidx))
+        .collect::<Result<_, _>>()?;
+    let threads = candle_core::utils::get_num_threads();
+    println!(
+        "{}; curio kernels: {}; {threads} threads, {SIZE}x{SIZE}, batch {BATCH}, {n} ETH-80 images",
+        cpu_name(),
+        curio_core::kernels::describe()
+    );
+    let tmp = std::env::temp_dir().join(format!("curio-bench-onnx-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp)?;
+    let kind = BackboneKind::MobilenetV2;
+    let w = curio_weights::fetch(kind.name(), cache, &Default::default())?;
+    let pre = kind.preprocessing(SIZE, None);
+    let net = Backbone::load(kind, &w, pre.clone())?;
+    let x = net.preprocess(&imgs)?;
+    let flat = x.flatten_all()?.to_vec1::<f32>()?;
+    let per = 3 * SIZE * SIZE;
+    let ours: Vec<Tensor> = (0..n)
+        .step_by(BATCH)
+        .map(|s| -> Result<Tensor> { Ok(net.features_tensor(&x.narrow(0, s, BATCH.min(n - s))?)?) })
+        .collect::<Result<_>>()?;
+    let (input, ours_file) = (tmp.join("input.f32"), tmp.join("ours.f32"));
+    write_f32(&input, &flat)?;
+    write_f32(&ours_file, &Tensor::cat(&ours, 0)?.flatten_all()?.to_vec1::<f32>()?)?;
+    // The harness's first call also times its whole job, here on the same images.
+    let list = tmp.join("images.txt");
+    let paths: Vec<String> = index.items[..n].iter().map(|it| it.source.describe()).collect();
+    std::fs::write(&list, paths.join("\n"))?;
+    let model = tmp.join("mobilenet-v2.onnx");
+    let mut args = vec![
+        ("kind", kind.name().to_string()),
+        ("weights", w.display().to_string()),
+        ("input", input.display().to_string()),
+        ("ours", ours_file.display().to_string()),
+        ("images", list.display().to_string()),
+        ("size", SIZE.to_string()),
+        ("batch", BATCH.to_string()),
+        ("threads", threads.to_string()),
+        ("repeats", REPEATS.to_string()),
+        ("out", tmp.join("onnxruntime.npy").display().to_string()),
+        ("model-out", model.display().to_string()),
+    ];
+    // The first call writes the graph (and times ONNX Runtime once); the rounds reuse it.
+    let first = run_harness(&ort_env, "onnx_bench.py", ORT_SCRIPT, &args)?;
+    args.push(("forward-only", String::new()));
+    let onnx = curio_onnx::OnnxBackbone::load(&curio_onnx::OnnxParams {
+        input_size: SIZE,
+        mean: pre.mean,
+        std: pre.std,
+        threads: Some(threads),
+        ..curio_onnx::OnnxParams::new(&model)
+    })?;
+    let time_tract = || -> Result<(f64, Vec<f32>)> {
+        let t = Instant::now();
+        let mut rows = Vec::new();
+        for _ in 0..REPEATS {
+            rows.clear();
+            for chunk in flat.chunks(BATCH * per) {
+                rows.extend(onnx.features(chunk, chunk.len() / per)?.iter());
+            }
+        }
+        Ok((t.elapsed().as_secs_f64() / REPEATS as f64, rows))
+    };
+    let time_curio = || -> Result<f64> {
+        let t = Instant::now();
+        for _ in 0..REPEATS {
+            for s in (0..n).step_by(BATCH) {
+                net.features_tensor(&x.narrow(0, s, BATCH.min(n - s))?)?;
+            }
+        }
+        Ok(t.elapsed().as_secs_f64() / REPEATS as f64)
+    };
+    time_tract()?;
+    let (tract_s, rows) = time_tract()?;
+    let ours_rows = Tensor::cat(&ours, 0)?.flatten_all()?.to_vec1::<f32>()?;
+    let diff = rows
+        .iter()
+        .zip(&ours_rows)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    let rate = |s: f64| n as f64 / s;
+    println!("mobilenet-v2 as an ONNX file ({}):", model.display());
+    println!("  forward pass, tract in curio (kind = \"onnx\"): {:.1} images/s", rate(tract_s));
+    println!(
+        "  forward pass, ONNX Runtime {} (all graph optimisations), one run: {:.1} images/s",
+        first.get("onnxruntime").and_then(Value::as_str).unwrap_or("?"),
+        rate(num(&first, "seconds")?)
+    );
+    println!("  features: tract vs curio's own engine max abs diff {diff:.1e}; ONNX Runtime vs curio's engine {:.1e}", num(&first, "max_abs_diff_from_ours")?);
+    let vs_ort = paired_rounds(
+        || Ok(time_tract()?.0),
+        || num(&run_harness(&ort_env, "onnx_bench.py", ORT_SCRIPT, &args)?, "seconds"),
+    )?;
+    let vs_curio = paired_rounds(|| Ok(time_tract()?.0), time_curio)?;
+    let show = |r: &[f64]| r.iter().map(|v| format!("{v:.2}")).collect::<Vec<_>>().join(" / ");
+    println!(
+        "  forward pass, {ROUNDS} paired rounds: tract {} x ONNX Runtime, median {:.2}x (goal >= 0.8)",
+        show(&vs_ort),
+        curio_novelty::quantile(&vs_ort, 0.5).unwrap_or(f64::NAN)
+    );
+    println!(
+        "  forward pass, {ROUNDS} paired rounds: tract {} x curio's own MobileNetV2 engine, median {:.2}x",
+        show(&vs_curio),
+        curio_novelty::quantile(&vs_curio, 0.5).unwrap_or(f64::NAN)
+    );
+    let _ = std::fs::remove_dir_all(&tmp);
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

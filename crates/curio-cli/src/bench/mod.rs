@@ -383,6 +383,11 @@ pub fn run(
 ) -> Result<()> {
     match args.what.as_str() {
         "learner" => learner_bench(),
+        "extract" if args.backbone.as_deref() == Some("onnx") => extract::run_onnx(cache, &args.root),
+        "extract" if args.backbone.is_some() => bail!(
+            "bench extract --backbone {}: expected `onnx` (the built-in backbones are timed without --backbone)",
+            args.backbone.as_deref().unwrap_or_default()
+        ),
         "extract" => extract::run(
             cache,
             &args.root,
