@@ -272,3 +272,128 @@ fn ask_refuses_foreign_features_and_refuses_early() {
         "{err}"
     );
 }
+
+/// Features made elsewhere, with the image paths: `curio ask` asks about them and shows the
+/// images, with no `[dataset]` in its config; without paths it asks all the same.
+#[test]
+fn ask_on_precomputed_features_shows_the_images_the_file_names() {
+    let Some(eth) = curio_testkit::system::shared("data/eth80-128") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("images");
+    common::small_eth80(&eth, &data);
+    // "Your own features": each image's mean colour and its spread, computed here.
+    let (mut rows, mut labels, mut instance, mut paths) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for (k, (c, o)) in [
+        ("apple", "apple1"),
+        ("apple", "apple2"),
+        ("cup", "cup1"),
+        ("cup", "cup2"),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        for (v, f) in curio_data::image_files(&data.join(c).join(o))
+            .unwrap()
+            .iter()
+            .enumerate()
+        {
+            let img = image::open(f).unwrap().to_rgb8();
+            let n = img.pixels().len() as f32;
+            for ch in 0..3 {
+                let mean = img.pixels().map(|p| p[ch] as f32).sum::<f32>() / n;
+                let var = img
+                    .pixels()
+                    .map(|p| (p[ch] as f32 - mean).powi(2))
+                    .sum::<f32>()
+                    / n;
+                rows.extend([mean / 255.0, var.sqrt() / 255.0]);
+            }
+            labels.push(i64::from(c == "cup"));
+            instance.push(if v % 4 == 0 { -1 } else { k as i64 });
+            // Relative to the features file's folder.
+            paths.push(format!(
+                "images/{c}/{o}/{}",
+                f.file_name().unwrap().to_string_lossy()
+            ));
+        }
+    }
+    let n = labels.len();
+    let arrays = curio_features::external::Arrays {
+        features: ndarray::Array2::from_shape_vec((n, 6), rows).unwrap(),
+        labels,
+        instance,
+        classes: vec!["apple".into(), "cup".into()],
+        paths: Some(paths),
+    };
+    let feats = dir.path().join("mine.safetensors");
+    curio_features::external::write(&arrays, &feats).unwrap();
+    let cfg = dir.path().join("pre.toml");
+    std::fs::write(
+        &cfg,
+        r#"name = "pre"
+[backbone]
+kind = "precomputed"
+[learner]
+clusterer = { kind = "agg-var", threshold = 0.05 }
+rehearsal = { kind = "gaussian" }
+classifier = { kind = "linear", epochs = 5 }
+[protocol]
+candidates = 2
+increments = 1
+seeds = [0]
+[[strategies]]
+kind = "margin"
+"#,
+    )
+    .unwrap();
+    let run = |feats: &Path, state: &str| {
+        std::fs::write(dir.path().join("answers.txt"), "apple\ncup\n").unwrap();
+        let out = common::curio(dir.path())
+            .args(["ask", "--rounds", "2", "--config"])
+            .arg(&cfg)
+            .arg("--features")
+            .arg(feats)
+            .arg("--state")
+            .arg(dir.path().join(state))
+            .arg("--answers")
+            .arg(dir.path().join("answers.txt"))
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).into_owned();
+        assert!(
+            out.status.success(),
+            "{text}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        text
+    };
+    let text = run(&feats, "state.json");
+    assert!(
+        text.contains("question 2:") && text.contains("new class `cup`"),
+        "{text}"
+    );
+    let shown: Vec<&str> = text
+        .lines()
+        .filter(|l| l.contains("state.json.images/question-2-"))
+        .collect();
+    assert!(!shown.is_empty(), "{text}");
+    for l in shown {
+        let img = image::open(Path::new(l.trim())).unwrap();
+        assert_eq!((img.width(), img.height()), (128, 128), "{l}");
+    }
+    // The same features without paths: the questions come, with no image to show.
+    let bare = curio_features::external::Arrays {
+        paths: None,
+        ..arrays
+    };
+    let feats2 = dir.path().join("bare.safetensors");
+    curio_features::external::write(&bare, &feats2).unwrap();
+    let text = run(&feats2, "bare.json");
+    assert!(
+        text.contains("question 2:") && !text.contains(".images/question-"),
+        "{text}"
+    );
+}

@@ -237,7 +237,8 @@ impl OnnxBackbone {
         let (input, dims) = check::image_input(graph).map_err(shape_err)?;
         let s = params.input_size;
         let fixed = |d: &str| d.parse::<usize>().ok();
-        if dims.len() != 4 || fixed(&dims[1]) != Some(3) || fixed(&dims[0]).is_some_and(|b| b != 1) {
+        if dims.len() != 4 || fixed(&dims[1]) != Some(3) || fixed(&dims[0]).is_some_and(|b| b != 1)
+        {
             return Err(shape_err(format!(
                 "input `{input}` has shape {}; Curio feeds images as (batch, 3, H, W), with the batch free or 1",
                 shape_text(&dims)
@@ -291,7 +292,13 @@ impl OnnxBackbone {
             .shape
             .iter()
             .enumerate()
-            .map(|(i, d)| if i == 0 { "batch".into() } else { d.to_string() })
+            .map(|(i, d)| {
+                if i == 0 {
+                    "batch".into()
+                } else {
+                    d.to_string()
+                }
+            })
             .collect();
         let rank_ok = match params.pool {
             Pool::None => out_dims.len() == 2,

@@ -13,7 +13,15 @@ use crate::{matrix, py_err};
 
 /// The keys of a features dict; the others of `load_features`' dict are let through.
 const KEYS: [&str; 5] = ["features", "labels", "instance", "classes", "paths"];
-const LOADED: [&str; 7] = ["train", "test", "instances", "sources", "backbone", "path", "dim"];
+const LOADED: [&str; 7] = [
+    "train",
+    "test",
+    "instances",
+    "sources",
+    "backbone",
+    "path",
+    "dim",
+];
 
 /// A 1-d integer array (any integer dtype, or a list of ints), as int64.
 fn integers(x: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<i64>> {

@@ -408,10 +408,16 @@ pub fn run_onnx(cache: &Path, root: &Path) -> Result<()> {
         .collect::<Result<_>>()?;
     let (input, ours_file) = (tmp.join("input.f32"), tmp.join("ours.f32"));
     write_f32(&input, &flat)?;
-    write_f32(&ours_file, &Tensor::cat(&ours, 0)?.flatten_all()?.to_vec1::<f32>()?)?;
+    write_f32(
+        &ours_file,
+        &Tensor::cat(&ours, 0)?.flatten_all()?.to_vec1::<f32>()?,
+    )?;
     // The harness's first call also times its whole job, here on the same images.
     let list = tmp.join("images.txt");
-    let paths: Vec<String> = index.items[..n].iter().map(|it| it.source.describe()).collect();
+    let paths: Vec<String> = index.items[..n]
+        .iter()
+        .map(|it| it.source.describe())
+        .collect();
     std::fs::write(&list, paths.join("\n"))?;
     let model = tmp.join("mobilenet-v2.onnx");
     let mut args = vec![
@@ -467,19 +473,35 @@ pub fn run_onnx(cache: &Path, root: &Path) -> Result<()> {
         .fold(0f32, f32::max);
     let rate = |s: f64| n as f64 / s;
     println!("mobilenet-v2 as an ONNX file ({}):", model.display());
-    println!("  forward pass, tract in curio (kind = \"onnx\"): {:.1} images/s", rate(tract_s));
+    println!(
+        "  forward pass, tract in curio (kind = \"onnx\"): {:.1} images/s",
+        rate(tract_s)
+    );
     println!(
         "  forward pass, ONNX Runtime {} (all graph optimisations), one run: {:.1} images/s",
-        first.get("onnxruntime").and_then(Value::as_str).unwrap_or("?"),
+        first
+            .get("onnxruntime")
+            .and_then(Value::as_str)
+            .unwrap_or("?"),
         rate(num(&first, "seconds")?)
     );
     println!("  features: tract vs curio's own engine max abs diff {diff:.1e}; ONNX Runtime vs curio's engine {:.1e}", num(&first, "max_abs_diff_from_ours")?);
     let vs_ort = paired_rounds(
         || Ok(time_tract()?.0),
-        || num(&run_harness(&ort_env, "onnx_bench.py", ORT_SCRIPT, &args)?, "seconds"),
+        || {
+            num(
+                &run_harness(&ort_env, "onnx_bench.py", ORT_SCRIPT, &args)?,
+                "seconds",
+            )
+        },
     )?;
     let vs_curio = paired_rounds(|| Ok(time_tract()?.0), time_curio)?;
-    let show = |r: &[f64]| r.iter().map(|v| format!("{v:.2}")).collect::<Vec<_>>().join(" / ");
+    let show = |r: &[f64]| {
+        r.iter()
+            .map(|v| format!("{v:.2}"))
+            .collect::<Vec<_>>()
+            .join(" / ")
+    };
     println!(
         "  forward pass, {ROUNDS} paired rounds: tract {} x ONNX Runtime, median {:.2}x (goal >= 0.8)",
         show(&vs_ort),
