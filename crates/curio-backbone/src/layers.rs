@@ -75,6 +75,20 @@ impl ConvBn {
         let scale = (gamma / (var + s.eps)?.sqrt()?)?;
         let weight = w.broadcast_mul(&scale.reshape((s.cout, 1, 1, 1))?)?;
         let bias = (beta - (mean * &scale)?)?;
+        Self::folded(weight, bias.to_vec1()?, s)
+    }
+
+    /// A convolution whose batch norm is already folded into `weight` (cout, cin / groups, k,
+    /// k) and `bias` (`s.eps` is not used).
+    pub fn folded(weight: Tensor, bias: Vec<f32>, s: ConvSpec) -> Result<Self> {
+        let cin_g = if s.depthwise { 1 } else { s.cin };
+        if weight.dims() != [s.cout, cin_g, s.k, s.k] || bias.len() != s.cout {
+            candle_core::bail!(
+                "convolution weight {:?} and bias of {} for {s:?}",
+                weight.dims(),
+                bias.len()
+            );
+        }
         let depthwise = if s.depthwise {
             if s.cin != s.cout {
                 candle_core::bail!(
@@ -89,7 +103,7 @@ impl ConvBn {
                 stride: s.stride,
                 pad: Pad::symmetric(0),
                 weight: weight.flatten_all()?.to_vec1()?,
-                bias: bias.to_vec1()?,
+                bias: bias.clone(),
                 relu6: s.act == Act::Relu6,
             })
         } else {
@@ -97,7 +111,7 @@ impl ConvBn {
         };
         Ok(Self {
             weight,
-            bias: bias.to_vec1()?,
+            bias,
             cin: s.cin,
             cout: s.cout,
             k: s.k,

@@ -502,17 +502,23 @@ pub struct Engine {
     head: Pointwise,
 }
 
-/// The convolutions of one block, as the backbones hold them.
-pub(crate) struct BlockConvs<'a> {
+/// The convolutions of one inverted residual block, as the backbones (or an ONNX graph of
+/// the same shape) hold them.
+pub struct BlockConvs<'a> {
+    /// The 1x1 expansion, when the block has one.
     pub expand: Option<&'a ConvBn>,
+    /// The depthwise convolution.
     pub depthwise: &'a ConvBn,
+    /// The 1x1 projection (no activation).
     pub project: &'a ConvBn,
+    /// Whether the block's input is added to its output.
     pub residual: bool,
 }
 
 impl Engine {
-    /// Copy the folded weights of a loaded backbone into channels-last layouts.
-    pub(crate) fn new<'a>(
+    /// Copy the folded weights of a stem, inverted residual blocks and a 1x1 head into
+    /// channels-last layouts.
+    pub fn new<'a>(
         stem: &ConvBn,
         blocks: impl IntoIterator<Item = BlockConvs<'a>>,
         head: &ConvBn,

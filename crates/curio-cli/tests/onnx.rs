@@ -7,6 +7,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use curio_core::FeatureExtractor;
 use curio_registry::{Component, Registry};
 use curio_testkit::system::shared;
 use ndarray::Array2;
@@ -50,10 +51,6 @@ fn max_diff(a: &Array2<f32>, b: &Array2<f32>) -> f32 {
         .fold(0.0, f32::max)
 }
 
-fn floats(v: &[f32]) -> toml::Value {
-    toml::Value::Array(v.iter().map(|&x| toml::Value::Float(x as f64)).collect())
-}
-
 #[test]
 fn onnx_files_of_the_shipped_cnns_give_the_features_of_curios_own_engines() {
     let Some(eth) = shared("data/eth80-128") else {
@@ -92,26 +89,34 @@ fn onnx_files_of_the_shipped_cnns_give_the_features_of_curios_own_engines() {
                     .with("cache_dir", cache.display().to_string()),
             )
             .unwrap();
-        let onnx = registry
-            .backbone(
-                &Component::kind("onnx")
-                    .with("file", file.display().to_string())
-                    .with("input_size", 128)
-                    .with("mean", floats(&mean))
-                    .with("std", floats(&std)),
-            )
+        // Both engines an ONNX file can run on: this MobileNet-shaped graph on Curio's
+        // channels-last engine (matched node by node from the file's weights), and tract.
+        for runner in [curio_onnx::Runner::Auto, curio_onnx::Runner::Tract] {
+            let onnx = curio_onnx::OnnxBackbone::load(&curio_onnx::OnnxParams {
+                input_size: 128,
+                mean,
+                std,
+                engine: runner,
+                ..curio_onnx::OnnxParams::new(&file)
+            })
             .unwrap();
-        assert_eq!(onnx.dim(), 1280);
-        let (a, b) = (
-            ours.extract(&images).unwrap(),
-            onnx.extract(&images).unwrap(),
-        );
-        let d = max_diff(&a, &b);
-        println!(
-            "{kind}: ONNX through tract vs Curio's engine, max |diff| {d:.2e} over {} images",
-            images.len()
-        );
-        assert!(d < 1e-4, "{kind}: {d}");
+            let expected = match runner {
+                curio_onnx::Runner::Auto => "curio-engine",
+                curio_onnx::Runner::Tract => "tract",
+            };
+            assert_eq!(onnx.runs_on(), expected);
+            assert_eq!(onnx.dim(), 1280);
+            let (a, b) = (
+                ours.extract(&images).unwrap(),
+                onnx.extract(&images).unwrap(),
+            );
+            let d = max_diff(&a, &b);
+            println!(
+                "{kind}: ONNX on {expected} vs Curio's built-in backbone, max |diff| {d:.2e} over {} images",
+                images.len()
+            );
+            assert!(d < 1e-4, "{kind}: {d}");
+        }
     }
 }
 

@@ -535,7 +535,8 @@ mod tests {
     #[test]
     fn arrays_that_disagree_are_refused_naming_the_file_and_the_array() {
         let path = Path::new("/data/feats.npz");
-        let cases: Vec<(Box<dyn Fn(&mut Arrays)>, &str)> = vec![
+        type Mutation = Box<dyn Fn(&mut Arrays)>;
+        let cases: Vec<(Mutation, &str)> = vec![
             (
                 Box::new(|a| a.labels.pop().map(drop).unwrap()),
                 "`labels` has 6 entries",

@@ -11,6 +11,7 @@
 #![deny(missing_docs)]
 
 mod check;
+mod engine;
 
 use std::path::PathBuf;
 
@@ -80,6 +81,21 @@ pub struct OnnxParams {
     /// Threads a batch is split over (default: the machine's cores).
     #[serde(default)]
     pub threads: Option<usize>,
+    /// `auto` (default): a MobileNet-shaped graph runs on Curio's channels-last engine, any
+    /// other on tract; `tract`: always tract.
+    #[serde(default)]
+    pub engine: Runner,
+}
+
+/// Which engine runs an ONNX model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Runner {
+    /// Curio's channels-last engine when the graph has the MobileNet shape, else tract.
+    #[default]
+    Auto,
+    /// Always tract.
+    Tract,
 }
 
 fn default_size() -> usize {
@@ -108,6 +124,7 @@ impl OnnxParams {
             pool: Pool::None,
             normalize: false,
             threads: None,
+            engine: Runner::Auto,
         }
     }
 
@@ -190,6 +207,7 @@ pub enum OnnxError {
 /// An ONNX model with its preprocessing and pooling: a [`FeatureExtractor`].
 #[derive(Debug, Clone)]
 pub struct OnnxBackbone {
+    engine: Option<std::sync::Arc<curio_backbone::nhwc::Engine>>,
     plan: std::sync::Arc<TypedRunnableModel>,
     params: OnnxParams,
     pre: Preprocessing,
@@ -336,7 +354,20 @@ impl OnnxBackbone {
         let threads = params
             .threads
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+        let engine = match params.engine {
+            Runner::Tract => None,
+            Runner::Auto => {
+                let pooled = params.pool == Pool::None && out_dims.len() == 2;
+                let mean_of_map = params.pool == Pool::Mean && out_dims.len() == 4;
+                (pooled || mean_of_map)
+                    .then(|| engine::mobile_engine(graph, &input, &output, pooled))
+                    .flatten()
+                    .filter(|e| e.dim() == dim)
+                    .map(std::sync::Arc::new)
+            }
+        };
         Ok(Self {
+            engine,
             plan,
             pre: params.preprocessing(),
             params: params.clone(),
@@ -351,11 +382,49 @@ impl OnnxBackbone {
         &self.params
     }
 
-    /// The pooled rows of `n` preprocessed images (`input`: (n, 3, S, S) in CHW order), the
-    /// batch split over the backbone's threads, each running the model on its share.
+    /// Which engine runs the model: `"curio-engine"` (a MobileNet-shaped graph on Curio's
+    /// channels-last engine) or `"tract"`.
+    pub fn runs_on(&self) -> &'static str {
+        if self.engine.is_some() {
+            "curio-engine"
+        } else {
+            "tract"
+        }
+    }
+
+    /// The pooled rows (unit length when `normalize`) of `n` preprocessed images (`input`:
+    /// (n, 3, S, S) in CHW order).
     pub fn features(&self, input: &[f32], n: usize) -> Result<Array2<f32>, CurioError> {
+        let mut rows = self.raw_features(input, n)?;
+        if self.params.normalize {
+            for mut r in rows.rows_mut() {
+                let norm = r.iter().map(|v| v * v).sum::<f32>().sqrt();
+                if norm > 0.0 {
+                    r.mapv_inplace(|v| v / norm);
+                }
+            }
+        }
+        Ok(rows)
+    }
+
+    /// The pooled rows: on Curio's engine, or with the batch split over the threads, each
+    /// running tract's plan on its share.
+    fn raw_features(&self, input: &[f32], n: usize) -> Result<Array2<f32>, CurioError> {
         if n == 0 {
             return Ok(Array2::zeros((0, self.dim)));
+        }
+        if let Some(e) = &self.engine {
+            let s = self.pre.input_size;
+            let tensor_err = |e: candle_core::Error| CurioError::Tensor(e.to_string());
+            let x = candle_core::Tensor::from_slice(input, (n, 3, s, s), &candle_core::Device::Cpu)
+                .map_err(tensor_err)?;
+            let f = e.features(&x).map_err(tensor_err)?;
+            let v = f
+                .flatten_all()
+                .and_then(|t| t.to_vec1::<f32>())
+                .map_err(tensor_err)?;
+            return Array2::from_shape_vec((n, self.dim), v)
+                .map_err(|e| CurioError::Tensor(e.to_string()));
         }
         let per_image = input.len() / n;
         let parts = self.threads.clamp(1, n);
@@ -443,15 +512,6 @@ impl OnnxBackbone {
                 self.dim
             )));
         }
-        let mut rows = rows;
-        if self.params.normalize {
-            for mut r in rows.rows_mut() {
-                let norm = r.iter().map(|v| v * v).sum::<f32>().sqrt();
-                if norm > 0.0 {
-                    r.mapv_inplace(|v| v / norm);
-                }
-            }
-        }
         Ok(rows)
     }
 }
@@ -474,18 +534,17 @@ impl FeatureExtractor for OnnxBackbone {
     fn preprocessing(&self) -> &Preprocessing {
         &self.pre
     }
-    /// The model file's sha256, with the output and pooling that read it.
+    /// The model file's sha256, with the output, pooling and engine that read it (Curio's
+    /// engine and tract round differently, within about 1e-5).
     fn fingerprint(&self) -> String {
         let p = &self.params;
-        if p.output.is_none() && p.pool == Pool::None && !p.normalize {
-            return self.sha256.clone();
-        }
         format!(
-            "{}:{}:{}:{}",
+            "{}:{}:{}:{}:{}",
             self.sha256,
             p.output.as_deref().unwrap_or(""),
             serde_plain(p.pool),
-            if p.normalize { "unit" } else { "raw" }
+            if p.normalize { "unit" } else { "raw" },
+            self.runs_on()
         )
     }
     /// Preprocesses the images, then [`OnnxBackbone::features`].

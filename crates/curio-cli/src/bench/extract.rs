@@ -375,10 +375,10 @@ fn cpu_name() -> String {
         .unwrap_or_else(|| "unknown CPU".into())
 }
 
-/// `bench extract --backbone onnx`: the MobileNetV2 graph of `harness/onnx_graphs.py` run by
-/// tract inside Curio (`kind = "onnx"`) beside ONNX Runtime on the same file, and beside
-/// Curio's own MobileNetV2 engine: the same preprocessed images, batch, size and threads, the
-/// forward passes timed in alternating paired rounds.
+/// `bench extract --backbone onnx`: the MobileNetV2 graph of `harness/onnx_graphs.py` run as
+/// `kind = "onnx"` (matched onto Curio's channels-last engine, and on tract) beside ONNX
+/// Runtime on the same file and beside Curio's built-in MobileNetV2: the same preprocessed
+/// images, batch, size and threads, the forward passes timed in alternating paired rounds.
 pub fn run_onnx(cache: &Path, root: &Path) -> Result<()> {
     let index = curio_data::folder::load("eth80", root, &Default::default())?;
     let ort_env = python_env(cache, "onnxruntime", &ORT_PACKAGES, "about 200 MB")?;
@@ -436,82 +436,84 @@ pub fn run_onnx(cache: &Path, root: &Path) -> Result<()> {
     // The first call writes the graph (and times ONNX Runtime once); the rounds reuse it.
     let first = run_harness(&ort_env, "onnx_bench.py", ORT_SCRIPT, &args)?;
     args.push(("forward-only", String::new()));
-    let onnx = curio_onnx::OnnxBackbone::load(&curio_onnx::OnnxParams {
-        input_size: SIZE,
-        mean: pre.mean,
-        std: pre.std,
-        threads: Some(threads),
-        ..curio_onnx::OnnxParams::new(&model)
-    })?;
-    let time_tract = || -> Result<(f64, Vec<f32>)> {
-        let t = Instant::now();
-        let mut rows = Vec::new();
-        for _ in 0..REPEATS {
-            rows.clear();
-            for chunk in flat.chunks(BATCH * per) {
-                rows.extend(onnx.features(chunk, chunk.len() / per)?.iter());
-            }
-        }
-        Ok((t.elapsed().as_secs_f64() / REPEATS as f64, rows))
-    };
-    let time_curio = || -> Result<f64> {
-        let t = Instant::now();
-        for _ in 0..REPEATS {
-            for s in (0..n).step_by(BATCH) {
-                net.features_tensor(&x.narrow(0, s, BATCH.min(n - s))?)?;
-            }
-        }
-        Ok(t.elapsed().as_secs_f64() / REPEATS as f64)
-    };
-    time_tract()?;
-    let (tract_s, rows) = time_tract()?;
-    let ours_rows = Tensor::cat(&ours, 0)?.flatten_all()?.to_vec1::<f32>()?;
-    let diff = rows
-        .iter()
-        .zip(&ours_rows)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0f32, f32::max);
     let rate = |s: f64| n as f64 / s;
-    println!("mobilenet-v2 as an ONNX file ({}):", model.display());
-    println!(
-        "  forward pass, tract in curio (kind = \"onnx\"): {:.1} images/s",
-        rate(tract_s)
-    );
-    println!(
-        "  forward pass, ONNX Runtime {} (all graph optimisations), one run: {:.1} images/s",
-        first
-            .get("onnxruntime")
-            .and_then(Value::as_str)
-            .unwrap_or("?"),
-        rate(num(&first, "seconds")?)
-    );
-    println!("  features: tract vs curio's own engine max abs diff {diff:.1e}; ONNX Runtime vs curio's engine {:.1e}", num(&first, "max_abs_diff_from_ours")?);
-    let vs_ort = paired_rounds(
-        || Ok(time_tract()?.0),
-        || {
-            num(
-                &run_harness(&ort_env, "onnx_bench.py", ORT_SCRIPT, &args)?,
-                "seconds",
-            )
-        },
-    )?;
-    let vs_curio = paired_rounds(|| Ok(time_tract()?.0), time_curio)?;
     let show = |r: &[f64]| {
         r.iter()
             .map(|v| format!("{v:.2}"))
             .collect::<Vec<_>>()
             .join(" / ")
     };
+    let ours_rows = Tensor::cat(&ours, 0)?.flatten_all()?.to_vec1::<f32>()?;
+    println!("mobilenet-v2 as an ONNX file:");
     println!(
-        "  forward pass, {ROUNDS} paired rounds: tract {} x ONNX Runtime, median {:.2}x (goal >= 0.8)",
-        show(&vs_ort),
-        curio_novelty::quantile(&vs_ort, 0.5).unwrap_or(f64::NAN)
+        "  forward pass, ONNX Runtime {} (all graph optimisations), one run: {:.1} images/s; its features vs curio's built-in engine max abs diff {:.1e}",
+        first.get("onnxruntime").and_then(Value::as_str).unwrap_or("?"),
+        rate(num(&first, "seconds")?),
+        num(&first, "max_abs_diff_from_ours")?
     );
-    println!(
-        "  forward pass, {ROUNDS} paired rounds: tract {} x curio's own MobileNetV2 engine, median {:.2}x",
-        show(&vs_curio),
-        curio_novelty::quantile(&vs_curio, 0.5).unwrap_or(f64::NAN)
-    );
+    // `kind = "onnx"` as configs get it (the graph matched onto Curio's engine), and on tract.
+    for runner in [curio_onnx::Runner::Auto, curio_onnx::Runner::Tract] {
+        let onnx = curio_onnx::OnnxBackbone::load(&curio_onnx::OnnxParams {
+            input_size: SIZE,
+            mean: pre.mean,
+            std: pre.std,
+            threads: Some(threads),
+            engine: runner,
+            ..curio_onnx::OnnxParams::new(&model)
+        })?;
+        let time_onnx = || -> Result<(f64, Vec<f32>)> {
+            let t = Instant::now();
+            let mut rows = Vec::new();
+            for _ in 0..REPEATS {
+                rows.clear();
+                for chunk in flat.chunks(BATCH * per) {
+                    rows.extend(onnx.features(chunk, chunk.len() / per)?.iter());
+                }
+            }
+            Ok((t.elapsed().as_secs_f64() / REPEATS as f64, rows))
+        };
+        time_onnx()?;
+        let (secs, rows) = time_onnx()?;
+        let diff = rows
+            .iter()
+            .zip(&ours_rows)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        let on = onnx.runs_on();
+        println!(
+            "  kind = \"onnx\" on {on}: {:.1} images/s; features vs curio's built-in engine max abs diff {diff:.1e}",
+            rate(secs)
+        );
+        let vs_ort = paired_rounds(
+            || Ok(time_onnx()?.0),
+            || {
+                num(
+                    &run_harness(&ort_env, "onnx_bench.py", ORT_SCRIPT, &args)?,
+                    "seconds",
+                )
+            },
+        )?;
+        let time_curio = || -> Result<f64> {
+            let t = Instant::now();
+            for _ in 0..REPEATS {
+                for s in (0..n).step_by(BATCH) {
+                    net.features_tensor(&x.narrow(0, s, BATCH.min(n - s))?)?;
+                }
+            }
+            Ok(t.elapsed().as_secs_f64() / REPEATS as f64)
+        };
+        let vs_curio = paired_rounds(|| Ok(time_onnx()?.0), time_curio)?;
+        println!(
+            "    {ROUNDS} paired rounds: {} x ONNX Runtime, median {:.2}x (goal >= 0.8)",
+            show(&vs_ort),
+            curio_novelty::quantile(&vs_ort, 0.5).unwrap_or(f64::NAN)
+        );
+        println!(
+            "    {ROUNDS} paired rounds: {} x curio's built-in MobileNetV2, median {:.2}x",
+            show(&vs_curio),
+            curio_novelty::quantile(&vs_curio, 0.5).unwrap_or(f64::NAN)
+        );
+    }
     let _ = std::fs::remove_dir_all(&tmp);
     Ok(())
 }
