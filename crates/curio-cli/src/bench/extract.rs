@@ -132,6 +132,29 @@ fn run_harness(
     Ok(merged)
 }
 
+/// The arguments every harness takes (`common.py`'s `arguments`): the backbone, its weights,
+/// the preprocessed input, our features, the image list, and the sizes.
+fn harness_args(
+    kind: BackboneKind,
+    weights: &Path,
+    input: &Path,
+    ours: &Path,
+    images: &Path,
+    threads: usize,
+) -> Vec<(&'static str, String)> {
+    vec![
+        ("kind", kind.name().to_string()),
+        ("weights", weights.display().to_string()),
+        ("input", input.display().to_string()),
+        ("ours", ours.display().to_string()),
+        ("images", images.display().to_string()),
+        ("size", SIZE.to_string()),
+        ("batch", BATCH.to_string()),
+        ("threads", threads.to_string()),
+        ("repeats", REPEATS.to_string()),
+    ]
+}
+
 /// Rounds of [`paired_rounds`].
 const ROUNDS: usize = 5;
 
@@ -252,17 +275,7 @@ pub fn run(cache: &Path, root: &Path, against_pytorch: bool, against_ort: bool) 
         )?;
         let list = tmp.join("images.txt");
         std::fs::write(&list, paths.join("\n"))?;
-        let mut args = vec![
-            ("kind", kind.name().to_string()),
-            ("weights", w.display().to_string()),
-            ("input", input.display().to_string()),
-            ("ours", ours_file.display().to_string()),
-            ("images", list.display().to_string()),
-            ("size", SIZE.to_string()),
-            ("batch", BATCH.to_string()),
-            ("threads", threads.to_string()),
-            ("repeats", REPEATS.to_string()),
-        ];
+        let mut args = harness_args(kind, &w, &input, &ours_file, &list, threads);
         if let Some(ort_env) = &ort_env {
             let mut a = args.clone();
             a.push(("out", tmp.join("onnxruntime.npy").display().to_string()));
@@ -420,19 +433,9 @@ pub fn run_onnx(cache: &Path, root: &Path) -> Result<()> {
         .collect();
     std::fs::write(&list, paths.join("\n"))?;
     let model = tmp.join("mobilenet-v2.onnx");
-    let mut args = vec![
-        ("kind", kind.name().to_string()),
-        ("weights", w.display().to_string()),
-        ("input", input.display().to_string()),
-        ("ours", ours_file.display().to_string()),
-        ("images", list.display().to_string()),
-        ("size", SIZE.to_string()),
-        ("batch", BATCH.to_string()),
-        ("threads", threads.to_string()),
-        ("repeats", REPEATS.to_string()),
-        ("out", tmp.join("onnxruntime.npy").display().to_string()),
-        ("model-out", model.display().to_string()),
-    ];
+    let mut args = harness_args(kind, &w, &input, &ours_file, &list, threads);
+    args.push(("out", tmp.join("onnxruntime.npy").display().to_string()));
+    args.push(("model-out", model.display().to_string()));
     // The first call writes the graph (and times ONNX Runtime once); the rounds reuse it.
     let first = run_harness(&ort_env, "onnx_bench.py", ORT_SCRIPT, &args)?;
     args.push(("forward-only", String::new()));
