@@ -152,6 +152,12 @@ def test_features_made_in_numpy_evaluate_alike_from_a_dict_a_saved_file_and_the_
     assert len(from_dict["runs"]) == 4
     # Every increment of every run, bit for bit, and the runs' fingerprints.
     assert runs_without_timings(from_dict) == runs_without_timings(from_file)
+    # The same arrays written by NumPy alone (.npz, classes and paths as string arrays).
+    npz = tmp_path / "mine.npz"
+    np.savez(npz, features=feats.astype(np.float32), labels=arrays["labels"], instance=ids,
+             classes=np.array(f["classes"]), paths=np.array(f["sources"]))
+    from_npz = curio.evaluate(str(tmp_path / "pre.toml"), out=tmp_path / "npz", features=npz, progress=False)
+    assert runs_without_timings(from_npz) == runs_without_timings(from_file)
     subprocess.run(
         [CURIO, "eval", "--config", str(tmp_path / "pre.toml"), "--features", str(saved),
          "--out", str(tmp_path / "cli")],
