@@ -21,8 +21,11 @@ from onnx import TensorProto, helper, numpy_helper
 class Graph:
     """A small builder: nodes and initialisers of one ONNX graph."""
 
-    def __init__(self):
+    def __init__(self, fold_bn=True):
         self.nodes, self.inits, self.count = [], [], 0
+        # False: each BatchNorm its own node after a bias-free Conv, as torch.onnx.export
+        # writes a model in training layout.
+        self.fold_bn = fold_bn
 
     def name(self, base):
         self.count += 1
@@ -34,7 +37,9 @@ class Graph:
         return n
 
     def conv_bn(self, x, w, bn, eps, stride, act, same):
-        """Conv with BatchNorm folded in, then ReLU6 when `act`."""
+        """Conv with BatchNorm folded in (or as its own node), then ReLU6 when `act`."""
+        if not self.fold_bn:
+            return self.conv_then_bn(x, w, bn, eps, stride, act, same)
         gamma, beta = bn["weight"], bn["bias"]
         mean, var = bn["running_mean"], bn["running_var"]
         scale = gamma / np.sqrt(var + eps)
@@ -57,6 +62,26 @@ class Graph:
         lo, hi = self.const("lo", np.array(0.0, np.float32)), self.const("hi", np.array(6.0, np.float32))
         self.nodes.append(helper.make_node("Clip", [y, lo, hi], [z]))
         return z
+
+    def conv_then_bn(self, x, w, bn, eps, stride, act, same):
+        cout, cin_g, k, _ = w.shape
+        groups = cout if cin_g == 1 and cout > 1 else 1
+        attrs = dict(kernel_shape=[k, k], strides=[stride, stride], group=groups)
+        if same:
+            attrs["auto_pad"] = "SAME_UPPER"
+        else:
+            attrs["pads"] = [k // 2] * 4
+        y = self.name("conv")
+        self.nodes.append(helper.make_node("Conv", [x, self.const("w", w.astype(np.float32))], [y], **attrs))
+        z = self.name("bn")
+        ins = [y] + [self.const(p, bn[p].astype(np.float32)) for p in ["weight", "bias", "running_mean", "running_var"]]
+        self.nodes.append(helper.make_node("BatchNormalization", ins, [z], epsilon=eps))
+        if not act:
+            return z
+        r = self.name("relu6")
+        lo, hi = self.const("lo", np.array(0.0, np.float32)), self.const("hi", np.array(6.0, np.float32))
+        self.nodes.append(helper.make_node("Clip", [z, lo, hi], [r]))
+        return r
 
     def add(self, a, b):
         y = self.name("add")
@@ -88,8 +113,8 @@ LITE0 = [(1, 3, 1, 1, 16), (2, 3, 2, 6, 24), (2, 5, 2, 6, 40), (3, 3, 2, 6, 80),
          (3, 5, 1, 6, 112), (4, 5, 2, 6, 192), (1, 3, 1, 6, 320)]
 
 
-def efficientnet_lite0(w):
-    g, eps = Graph(), 1e-3
+def efficientnet_lite0(w, fold_bn=True):
+    g, eps = Graph(fold_bn), 1e-3
     x = g.conv_bn("input", w["_conv_stem.weight"], bn_of(w, "_bn0"), eps, 2, True, True)
     i, cin = 0, 32
     for repeats, k, s, e, cout in LITE0:
@@ -111,8 +136,8 @@ V2 = [(1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 3, 2), (6, 64, 4, 2), (6, 96, 3, 1),
       (6, 160, 3, 2), (6, 320, 1, 1)]
 
 
-def mobilenet_v2(w):
-    g, eps = Graph(), 1e-5
+def mobilenet_v2(w, fold_bn=True):
+    g, eps = Graph(fold_bn), 1e-5
     x = g.conv_bn("input", w["features.0.0.weight"], bn_of(w, "features.0.1"), eps, 2, True, False)
     block, cin = 1, 32
     for t, cout, n, s in V2:
@@ -206,13 +231,16 @@ def main():
     ap.add_argument("--kind", required=True, choices=["mobilenet-v2", "efficientnet-lite0", "tiny-vit"])
     ap.add_argument("--weights", help="our converted safetensors (the two CNNs)")
     ap.add_argument("--seed", type=int, default=0, help="the ViT's random weights")
+    ap.add_argument("--unfolded-bn", action="store_true",
+                    help="each BatchNorm its own node (the CNNs), as a PyTorch export writes it")
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
     if a.kind == "tiny-vit":
         model = tiny_vit(a.seed)
     else:
         weights = {k: v.astype(np.float32) for k, v in load_file(a.weights).items()}
-        model = (mobilenet_v2 if a.kind == "mobilenet-v2" else efficientnet_lite0)(weights)
+        build = mobilenet_v2 if a.kind == "mobilenet-v2" else efficientnet_lite0
+        model = build(weights, fold_bn=not a.unfolded_bn)
     onnx.save(model, a.out)
 
 

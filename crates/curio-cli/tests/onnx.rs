@@ -82,6 +82,21 @@ fn onnx_files_of_the_shipped_cnns_give_the_features_of_curios_own_engines() {
                 file.to_str().unwrap(),
             ],
         );
+        // The same model with each BatchNorm its own node, as PyTorch exports it: folded when
+        // matched, so it too runs on Curio's engine.
+        let unfolded = dir.path().join(format!("{kind}-bn.onnx"));
+        graphs(
+            &py,
+            &[
+                "--kind",
+                kind,
+                "--weights",
+                weights.to_str().unwrap(),
+                "--unfolded-bn",
+                "--out",
+                unfolded.to_str().unwrap(),
+            ],
+        );
         let ours = registry
             .backbone(
                 &Component::kind(kind)
@@ -91,13 +106,17 @@ fn onnx_files_of_the_shipped_cnns_give_the_features_of_curios_own_engines() {
             .unwrap();
         // Both engines an ONNX file can run on: this MobileNet-shaped graph on Curio's
         // channels-last engine (matched node by node from the file's weights), and tract.
-        for runner in [curio_onnx::Runner::Auto, curio_onnx::Runner::Tract] {
+        for (runner, file) in [
+            (curio_onnx::Runner::Auto, &file),
+            (curio_onnx::Runner::Tract, &file),
+            (curio_onnx::Runner::Auto, &unfolded),
+        ] {
             let onnx = curio_onnx::OnnxBackbone::load(&curio_onnx::OnnxParams {
                 input_size: 128,
                 mean,
                 std,
                 engine: runner,
-                ..curio_onnx::OnnxParams::new(&file)
+                ..curio_onnx::OnnxParams::new(file)
             })
             .unwrap();
             let expected = match runner {
@@ -112,7 +131,8 @@ fn onnx_files_of_the_shipped_cnns_give_the_features_of_curios_own_engines() {
             );
             let d = max_diff(&a, &b);
             println!(
-                "{kind}: ONNX on {expected} vs Curio's built-in backbone, max |diff| {d:.2e} over {} images",
+                "{kind}: {} on {expected} vs Curio's built-in backbone, max |diff| {d:.2e} over {} images",
+                file.file_name().unwrap().to_string_lossy(),
                 images.len()
             );
             assert!(d < 1e-4, "{kind}: {d}");
