@@ -1,5 +1,6 @@
 //! Any ONNX image model as a Curio feature extractor (`[backbone] kind = "onnx"`), run inside
-//! Curio's process by [tract](https://github.com/sonos/tract), a pure-Rust ONNX engine.
+//! Curio's process by [tract](https://github.com/sonos/tract), a pure-Rust ONNX engine, or,
+//! for a graph of the MobileNet shape, by Curio's own channels-last engine (`engine.rs`).
 //!
 //! [`OnnxParams`] says which file, how to preprocess (input size, per-channel `mean` and `std`
 //! on 0-1 pixels), which output to read and how to pool it into one row per image (`none` for a
