@@ -81,6 +81,10 @@ pub fn run_ok(cmd: &mut Command, what: &str) -> String {
 /// The Python of the virtual environment `target/NAME-venv`, made with `python3 -m venv` on
 /// first use, with `packages` installed from PyPI.
 pub fn venv(name: &str, packages: &[&str]) -> PathBuf {
+    // The tests of one binary run in parallel: one makes the environment and installs into it
+    // while the others wait (a half-made venv has a python but no pip yet).
+    static MAKING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one_at_a_time = MAKING.lock().unwrap_or_else(|p| p.into_inner());
     let venv = repo().join(format!("target/{name}-venv"));
     let python = venv.join("bin/python");
     if !python.is_file() {
