@@ -214,16 +214,10 @@ impl Backbone {
         let s = self.pre.input_size;
         let mut buf = Vec::with_capacity(images.len() * 3 * s * s);
         for img in images {
-            buf.extend(preprocess_image(img, &self.pre));
+            buf.extend(self.pre.chw(img));
         }
         Tensor::from_vec(buf, (images.len(), 3, s, s), &Device::Cpu).map_err(terr)
     }
-}
-
-/// Resize (bilinear) and optionally centre-crop, then normalise into CHW f32
-/// ([`Preprocessing::chw`], which every extractor shares).
-pub fn preprocess_image(img: &image::RgbImage, pre: &Preprocessing) -> Vec<f32> {
-    pre.chw(img)
 }
 
 impl FeatureExtractor for Backbone {

@@ -37,14 +37,8 @@ class Graph:
         return n
 
     def conv_bn(self, x, w, bn, eps, stride, act, same):
-        """Conv with BatchNorm folded in (or as its own node), then ReLU6 when `act`."""
-        if not self.fold_bn:
-            return self.conv_then_bn(x, w, bn, eps, stride, act, same)
-        gamma, beta = bn["weight"], bn["bias"]
-        mean, var = bn["running_mean"], bn["running_var"]
-        scale = gamma / np.sqrt(var + eps)
-        wf = (w * scale[:, None, None, None]).astype(np.float32)
-        bf = (beta - mean * scale).astype(np.float32)
+        """Conv with BatchNorm folded in (or as its own node, `fold_bn=False`), then ReLU6 when
+        `act`."""
         cout, cin_g, k, _ = w.shape
         groups = cout if cin_g == 1 and cout > 1 else 1
         attrs = dict(kernel_shape=[k, k], strides=[stride, stride], group=groups)
@@ -53,35 +47,25 @@ class Graph:
         else:
             attrs["pads"] = [k // 2] * 4
         y = self.name("conv")
-        self.nodes.append(
-            helper.make_node("Conv", [x, self.const("w", wf), self.const("b", bf)], [y], **attrs)
-        )
+        if self.fold_bn:
+            scale = bn["weight"] / np.sqrt(bn["running_var"] + eps)
+            wf = (w * scale[:, None, None, None]).astype(np.float32)
+            bf = (bn["bias"] - bn["running_mean"] * scale).astype(np.float32)
+            self.nodes.append(
+                helper.make_node("Conv", [x, self.const("w", wf), self.const("b", bf)], [y], **attrs)
+            )
+        else:
+            conv = self.name("conv")
+            self.nodes.append(helper.make_node("Conv", [x, self.const("w", w.astype(np.float32))], [conv], **attrs))
+            ins = [conv] + [self.const(p, bn[p].astype(np.float32))
+                            for p in ["weight", "bias", "running_mean", "running_var"]]
+            self.nodes.append(helper.make_node("BatchNormalization", ins, [y], epsilon=eps))
         if not act:
             return y
         z = self.name("relu6")
         lo, hi = self.const("lo", np.array(0.0, np.float32)), self.const("hi", np.array(6.0, np.float32))
         self.nodes.append(helper.make_node("Clip", [y, lo, hi], [z]))
         return z
-
-    def conv_then_bn(self, x, w, bn, eps, stride, act, same):
-        cout, cin_g, k, _ = w.shape
-        groups = cout if cin_g == 1 and cout > 1 else 1
-        attrs = dict(kernel_shape=[k, k], strides=[stride, stride], group=groups)
-        if same:
-            attrs["auto_pad"] = "SAME_UPPER"
-        else:
-            attrs["pads"] = [k // 2] * 4
-        y = self.name("conv")
-        self.nodes.append(helper.make_node("Conv", [x, self.const("w", w.astype(np.float32))], [y], **attrs))
-        z = self.name("bn")
-        ins = [y] + [self.const(p, bn[p].astype(np.float32)) for p in ["weight", "bias", "running_mean", "running_var"]]
-        self.nodes.append(helper.make_node("BatchNormalization", ins, [z], epsilon=eps))
-        if not act:
-            return z
-        r = self.name("relu6")
-        lo, hi = self.const("lo", np.array(0.0, np.float32)), self.const("hi", np.array(6.0, np.float32))
-        self.nodes.append(helper.make_node("Clip", [z, lo, hi], [r]))
-        return r
 
     def add(self, a, b):
         y = self.name("add")

@@ -137,12 +137,7 @@ impl FeatureExtractor for Concat {
                 )));
             }
             if p.unit {
-                for mut r in rows.rows_mut() {
-                    let norm = r.iter().map(|v| v * v).sum::<f32>().sqrt();
-                    if norm > 0.0 {
-                        r.mapv_inplace(|v| v / norm);
-                    }
-                }
+                unit_rows(&mut rows);
             }
             out.slice_mut(s![.., at..at + d]).assign(&rows);
             at += d;
@@ -158,4 +153,14 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
         .iter()
         .map(|b| format!("{b:02x}"))
         .collect()
+}
+
+/// Scale every non-zero row of `rows` to unit Euclidean length.
+pub fn unit_rows(rows: &mut Array2<f32>) {
+    for mut r in rows.rows_mut() {
+        let norm = r.iter().map(|v| v * v).sum::<f32>().sqrt();
+        if norm > 0.0 {
+            r.mapv_inplace(|v| v / norm);
+        }
+    }
 }

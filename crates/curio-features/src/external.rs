@@ -39,11 +39,9 @@ pub struct Arrays {
     pub paths: Option<Vec<String>>,
 }
 
-/// Check `arrays` (from `origin`, a file or a description for messages) and group them as a
-/// [`FeatureFile`]: instances numbered in the order of their ids, named `instance ID`; the
-/// content's sha256 recorded as the file's weights and inputs, so runs on other numbers never
-/// share a fingerprint.
-pub fn from_arrays(a: Arrays, origin: &Path) -> Result<FeatureFile, FeatureError> {
+/// Check `a` (lengths, names, labels, instances, finite values), naming `origin`; the class of
+/// each training instance id and its first row, by id.
+fn check(a: &Arrays, origin: &Path) -> Result<BTreeMap<i64, (i64, usize)>, FeatureError> {
     let bad = |m: String| Err(file_err(origin, m));
     let (n, dim) = a.features.dim();
     for (what, len) in [("labels", a.labels.len()), ("instance", a.instance.len())]
@@ -114,6 +112,16 @@ pub fn from_arrays(a: Arrays, origin: &Path) -> Result<FeatureFile, FeatureError
     if !a.instance.contains(&-1) {
         return bad("no test row (instance -1): the protocol measures accuracy on them".into());
     }
+    Ok(class_of)
+}
+
+/// Check `arrays` (from `origin`, a file or a description for messages) and group them as a
+/// [`FeatureFile`]: instances numbered in the order of their ids, named `instance ID`; the
+/// content's sha256 recorded as the file's weights and inputs, so runs on other numbers never
+/// share a fingerprint.
+pub fn from_arrays(a: Arrays, origin: &Path) -> Result<FeatureFile, FeatureError> {
+    let class_of = check(&a, origin)?;
+    let (n, dim) = a.features.dim();
     let dense: HashMap<i64, i64> = class_of
         .keys()
         .enumerate()
@@ -207,7 +215,7 @@ pub fn read(path: &Path) -> Result<FeatureFile, FeatureError> {
 /// Write `arrays` as a safetensors features file (atomically), after the checks of
 /// [`from_arrays`].
 pub fn write(arrays: &Arrays, path: &Path) -> Result<(), FeatureError> {
-    from_arrays(arrays.clone(), path)?;
+    check(arrays, path)?;
     let f = arrays.features.as_standard_layout();
     let fb: Vec<u8> = f.iter().flat_map(|v| v.to_le_bytes()).collect();
     let lb: Vec<u8> = arrays.labels.iter().flat_map(|v| v.to_le_bytes()).collect();

@@ -398,12 +398,7 @@ impl OnnxBackbone {
     pub fn features(&self, input: &[f32], n: usize) -> Result<Array2<f32>, CurioError> {
         let mut rows = self.raw_features(input, n)?;
         if self.params.normalize {
-            for mut r in rows.rows_mut() {
-                let norm = r.iter().map(|v| v * v).sum::<f32>().sqrt();
-                if norm > 0.0 {
-                    r.mapv_inplace(|v| v / norm);
-                }
-            }
+            curio_core::unit_rows(&mut rows);
         }
         Ok(rows)
     }
