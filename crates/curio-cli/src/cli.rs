@@ -244,8 +244,9 @@ pub struct BenchArgs {
     /// and print the ratios.
     #[arg(long)]
     pub against_onnxruntime: bool,
-    /// For `extract`: `onnx` times the ONNX backbone (tract, `kind = "onnx"`) on a MobileNetV2
-    /// ONNX file beside ONNX Runtime on the same file and beside Curio's own engine.
+    /// For `extract`: `onnx` times `kind = "onnx"` on a MobileNetV2 ONNX file (on Curio's
+    /// engine, as the graph is matched, and on tract) beside ONNX Runtime on the same file and
+    /// beside Curio's built-in MobileNetV2.
     #[arg(long)]
     pub backbone: Option<String>,
 }
