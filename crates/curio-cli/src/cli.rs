@@ -112,6 +112,11 @@ pub enum Command {
     /// class name; a new name is a new class; empty or `skip` passes), learn it, save the state,
     /// and go on.
     Ask(AskArgs),
+    /// Serve Label Studio's ML backend protocol: predictions ranked by the config's first
+    /// strategy, and each annotation learned from the webhook (see docs/label-studio.md).
+    /// Reads LABEL_STUDIO_URL and LABEL_STUDIO_API_KEY for images, and BASIC_AUTH_USER and
+    /// BASIC_AUTH_PASS for the HTTP basic auth it requires.
+    LabelStudio(LabelStudioArgs),
     /// The jobs of a Slurm plan (written by `eval|sweep --slurm DIR`).
     Slurm {
         /// Which job.
@@ -284,4 +289,29 @@ pub struct AskArgs {
     /// Address the web page listens on.
     #[arg(long, default_value = "127.0.0.1")]
     pub bind: String,
+}
+
+/// `curio label-studio …`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct LabelStudioArgs {
+    /// An evaluation config: its learner, its backbone and its first strategy.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// The learner state file (as `curio ask` writes it), created if absent and rewritten after
+    /// every annotation.
+    #[arg(long)]
+    pub state: PathBuf,
+    /// Seed of a new state (learning draws, and the order of tasks a strategy cannot tell
+    /// apart).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Port (0: any free port).
+    #[arg(long, default_value_t = 9090)]
+    pub port: u16,
+    /// Address to listen on; another than 127.0.0.1 needs BASIC_AUTH_USER and BASIC_AUTH_PASS.
+    #[arg(long, default_value = "127.0.0.1")]
+    pub bind: String,
+    /// Read tasks' local image paths under this folder (none are read otherwise).
+    #[arg(long)]
+    pub local_root: Option<PathBuf>,
 }

@@ -21,6 +21,7 @@ mod bench;
 pub mod cli;
 mod evaluate;
 mod figure;
+mod label_studio;
 mod session;
 mod tools;
 mod web;
@@ -130,6 +131,7 @@ pub fn run(cmd: Command, cache: &Path, registry: &Registry) -> anyhow::Result<()
             Ok(())
         }
         Command::Ask(a) => tools::ask(cache, a, registry),
+        Command::LabelStudio(a) => tools::label_studio(cache, a, registry),
         Command::Slurm { cmd } => match cmd {
             SlurmCmd::Extract { dir } => {
                 for f in curio_slurm::extract(&dir, registry)? {

@@ -112,6 +112,37 @@ fn extra_u64(s: &LearnerState, key: &str) -> Option<u64> {
     s.extra.get(key).and_then(|v| v.as_u64())
 }
 
+/// The learner's guess for an instance (one row per image): the class of the highest mean
+/// probability over its images, by name, and that probability; `None` before anything is
+/// learned.
+pub fn guess(
+    learner: &Learner,
+    class_names: &[String],
+    features: ndarray::ArrayView2<'_, f32>,
+) -> Result<Option<(String, f64)>> {
+    let labels = learner.labels();
+    if labels.is_empty() {
+        return Ok(None);
+    }
+    let p = learner.predict_proba(features)?;
+    let mean = p
+        .mean_axis(ndarray::Axis(0))
+        .context("an instance without images")?;
+    let best = (0..mean.len()).fold(0, |b, j| if mean[j] > mean[b] { j } else { b });
+    let name = class_names
+        .get(labels[best])
+        .cloned()
+        .unwrap_or_else(|| "?".into());
+    Ok(Some((name, mean[best] as f64)))
+}
+
+/// The extractor that made the features (its name and weights fingerprint), when known.
+fn extractor_id(prep: &curio_eval::Prepared) -> Option<String> {
+    prep.features
+        .as_ref()
+        .map(|(_, m)| format!("{} {}", m.backbone, m.weight_sha256))
+}
+
 /// What the features are: backbone, weights, data set and split, and the instances.
 fn features_id(prep: &curio_eval::Prepared) -> String {
     let what = match &prep.features {
@@ -145,7 +176,7 @@ impl<'a> Session<'a> {
 
     /// The config's first strategy, built; a diagnostic (it reads the true labels, which
     /// `curio ask` asks a person for) is refused.
-    fn strategy(
+    pub(crate) fn strategy(
         cfg: &curio_eval::EvalConfig,
         registry: &Registry,
     ) -> Result<Box<dyn QueryStrategy>> {
@@ -163,7 +194,7 @@ impl<'a> Session<'a> {
     }
 
     /// Refuse a state made with a learner config other than `cfg`'s, naming both.
-    fn check_learner(
+    pub(crate) fn check_learner(
         s: &LearnerState,
         cfg: &curio_eval::EvalConfig,
         state_path: &Path,
@@ -180,6 +211,45 @@ impl<'a> Session<'a> {
         Ok(())
     }
 
+    /// Refuse a state whose features came from another extractor than `extractor` (its name
+    /// and weights fingerprint), naming both. States from before this was recorded say nothing.
+    pub(crate) fn check_extractor(
+        s: &LearnerState,
+        extractor: &str,
+        state_path: &Path,
+    ) -> Result<()> {
+        if let Some(theirs) = s.extra.get("extractor").and_then(|v| v.as_str()) {
+            if theirs != extractor {
+                bail!(
+                    "{}: this state learned features of {theirs}, but the config's backbone is {extractor}; use another --state or the backbone it was made with",
+                    state_path.display()
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// A state with nothing learned, for the config's learner (calibrated already; `written`
+    /// is the learner config as the file gives it, before calibration), recording the
+    /// extractor and the seed; `curio ask` and `curio label-studio` both start from it.
+    pub(crate) fn new_state(
+        cfg: &curio_eval::EvalConfig,
+        written: serde_json::Value,
+        registry: &Registry,
+        extractor: &str,
+        seed: u64,
+    ) -> Result<LearnerState> {
+        let learner = registry.learner(&cfg.learner)?;
+        let mut s = LearnerState::capture(&learner, &cfg.learner, Vec::new());
+        s.extra.insert("config_learner".into(), written);
+        s.extra.insert("extractor".into(), extractor.into());
+        s.extra.insert("seed".into(), seed.into());
+        s.extra.insert("round".into(), 0u64.into());
+        s.extra
+            .insert("asked".into(), serde_json::Value::Array(Vec::new()));
+        Ok(s)
+    }
+
     /// Continue from `state_path`, or start a new state there (calibrating the config first).
     /// A state made with another learner config or other features is refused, naming both.
     pub fn open(
@@ -189,30 +259,40 @@ impl<'a> Session<'a> {
         seed: u64,
         registry: &Registry,
     ) -> Result<Self> {
-        let config_learner = serde_json::to_value(&cfg.learner)?;
+        let written = serde_json::to_value(&cfg.learner)?;
         let features = features_id(prep);
+        let extractor = extractor_id(prep);
         let state = if state_path.exists() {
             let s = LearnerState::load(state_path)?;
             Self::check_learner(&s, cfg, state_path)?;
-            if let Some(theirs) = s.extra.get("features").and_then(|v| v.as_str()) {
-                if theirs != features {
-                    bail!(
-                        "{}: this state was made from {theirs}, but these are {features}; use another --state or the features it was made from",
-                        state_path.display()
-                    );
+            match (&extractor, s.extra.get("extractor")) {
+                // The same backbone's features of any images (a data set, Label Studio's tasks).
+                (Some(ours), Some(_)) => Self::check_extractor(&s, ours, state_path)?,
+                _ => {
+                    if let Some(theirs) = s.extra.get("features").and_then(|v| v.as_str()) {
+                        if theirs != features {
+                            bail!(
+                                "{}: this state was made from {theirs}, but these are {features}; use another --state or the features it was made from",
+                                state_path.display()
+                            );
+                        }
+                    }
                 }
             }
             s
         } else {
             curio_eval::calibrate(cfg, prep)?;
-            let learner = registry.learner(&cfg.learner)?;
-            let mut s = LearnerState::capture(&learner, &cfg.learner, Vec::new());
-            s.extra.insert("config_learner".into(), config_learner);
+            let mut s = Self::new_state(
+                cfg,
+                written,
+                registry,
+                extractor.as_deref().unwrap_or(""),
+                seed,
+            )?;
+            if extractor.is_none() {
+                s.extra.remove("extractor");
+            }
             s.extra.insert("features".into(), features.into());
-            s.extra.insert("seed".into(), seed.into());
-            s.extra.insert("round".into(), 0u64.into());
-            s.extra
-                .insert("asked".into(), serde_json::Value::Array(Vec::new()));
             s
         };
         let learner = state.restore(registry, state_path)?;
@@ -268,23 +348,11 @@ impl<'a> Session<'a> {
             &mut seeded_rng(self.seed, ASK_STREAM + self.round),
         )?;
         let i = drawn[sel.chosen[0]];
-        let labels = self.learner.labels();
-        let guess = if labels.is_empty() {
-            None
-        } else {
-            let p = self.learner.predict_proba(prep.instances[i].view())?;
-            let mean = p
-                .mean_axis(ndarray::Axis(0))
-                .context("an instance without images")?;
-            let best = (0..mean.len()).fold(0, |b, j| if mean[j] > mean[b] { j } else { b });
-            let name = self
-                .state
-                .class_names
-                .get(labels[best])
-                .cloned()
-                .unwrap_or_else(|| "?".into());
-            Some((name, mean[best] as f64))
-        };
+        let guess = guess(
+            &self.learner,
+            &self.state.class_names,
+            prep.instances[i].view(),
+        )?;
         let q = Question {
             id: self.round + 1,
             instance: i,

@@ -138,6 +138,24 @@ pub fn ask(cache: &Path, a: crate::cli::AskArgs, registry: &Registry) -> Result<
     crate::ask::run(&mut cfg, &prep, &a.state, input, a.rounds, a.seed, registry)
 }
 
+/// `label-studio`: the ML backend, until stopped.
+pub fn label_studio(
+    cache: &Path,
+    a: crate::cli::LabelStudioArgs,
+    registry: &Registry,
+) -> Result<()> {
+    let mut cfg = curio_eval::EvalConfig::load(&a.config)?;
+    cfg.check_components(registry)?;
+    let opts = crate::label_studio::LabelStudioOptions {
+        bind: a.bind,
+        port: a.port,
+        state: a.state,
+        seed: a.seed,
+        local_root: a.local_root,
+    };
+    crate::label_studio::serve(&mut cfg, cache, &opts, registry)
+}
+
 /// `list`: every registered kind, by role.
 pub fn list(registry: &Registry) -> String {
     registry

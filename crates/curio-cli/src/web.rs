@@ -10,7 +10,7 @@
 //! reach prints a warning (the page is plain HTTP); the page builds its content with
 //! `textContent`, so class names are never parsed as HTML.
 
-mod http;
+pub(crate) mod http;
 
 use std::path::{Path, PathBuf};
 
@@ -36,7 +36,7 @@ pub struct WebOptions {
 }
 
 /// The warning for an address other hosts can reach: the page is plain HTTP.
-fn exposure_warning(ip: std::net::IpAddr) -> Option<String> {
+pub(crate) fn exposure_warning(ip: std::net::IpAddr) -> Option<String> {
     (!ip.is_loopback()).then(|| {
         format!(
             "warning: serving on {ip} over plain HTTP: other hosts can reach the page, and the token in its URL and every answer cross the network unencrypted; bind 127.0.0.1 (the default) and forward the port over SSH instead"

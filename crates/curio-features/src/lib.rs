@@ -9,7 +9,10 @@
 //! while the backbone runs on the previous batch.
 #![deny(missing_docs)]
 
+pub mod by_content;
 pub mod external;
+
+pub use by_content::ContentCache;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};

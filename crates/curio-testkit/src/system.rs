@@ -180,6 +180,15 @@ impl Daemons {
             .and_then(|(_, c)| c.try_wait().ok().flatten())
     }
 
+    /// Stop the daemon `name` (killed by its pid and reaped), if it was started.
+    pub fn stop_one(&mut self, name: &str) {
+        if let Some(k) = self.children.iter().position(|(n, _)| n == name) {
+            let (_, mut c) = self.children.remove(k);
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+
     /// Stop every daemon, the last started first.
     pub fn stop(&mut self) {
         while let Some((_, mut c)) = self.children.pop() {

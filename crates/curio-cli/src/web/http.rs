@@ -1,4 +1,4 @@
-//! The HTTP side of `curio ask --web`: hyper serves every connection concurrently on a
+//! The HTTP side of `curio ask --web` and `curio label-studio`: hyper serves every connection concurrently on a
 //! background thread and hands each request, body read and capped, to the one thread that owns
 //! the session, which answers them in order. (tiny_http, used before, could leave a burst of
 //! browser connections waiting on its thread pool until another connection closed: one image of
@@ -31,6 +31,8 @@ pub struct Call {
     pub method: Method,
     /// Path and query, as sent.
     pub url: String,
+    /// The `Authorization` header, when sent.
+    pub authorization: Option<String>,
     /// The body, or `None` when it was larger than the cap or could not be read.
     pub body: Option<Vec<u8>>,
     reply: oneshot::Sender<Reply>,
@@ -123,10 +125,16 @@ async fn handle(
         .uri
         .path_and_query()
         .map_or_else(|| parts.uri.path().to_string(), |p| p.as_str().to_string());
+    let authorization = parts
+        .headers
+        .get(hyper::header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_string);
     let (reply, answer) = oneshot::channel();
     let call = Call {
         method: parts.method,
         url,
+        authorization,
         body,
         reply,
     };
