@@ -6,7 +6,7 @@
 //! server); HTTP basic auth (`BASIC_AUTH_USER`, `BASIC_AUTH_PASS`, as Label Studio's ML SDK
 //! names them) guards every route but `/health`'s answer to a caller without it.
 
-mod backend;
+pub(crate) mod backend;
 
 use std::path::{Path, PathBuf};
 
@@ -94,11 +94,18 @@ pub fn serve(
         backend.version()
     );
     let _ = out.flush();
-    let mut ui: Option<Interface> = None;
-    for req in server.calls() {
-        handle(req, &mut backend, &mut ui, auth.as_deref());
-    }
+    answer(&server, &mut backend, auth.as_deref());
     Ok(())
+}
+
+/// Answer `server`'s requests in order with `backend` until the server stops.
+pub(crate) fn answer(server: &Server, backend: &mut Backend, auth: Option<&str>) {
+    let mut ui: Option<Interface> = None;
+    backend.warm();
+    for req in server.calls() {
+        handle(req, backend, &mut ui, auth);
+        backend.warm();
+    }
 }
 
 fn authorised(req: &Call, auth: Option<&str>) -> bool {

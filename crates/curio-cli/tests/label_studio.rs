@@ -251,7 +251,7 @@ fn label_studio_asks_curio_and_curio_learns_each_annotation_once() {
     let mut daemons = Daemons::default();
     let ls_log = dir.join("label-studio.log");
     let env = format!(
-        "LABEL_STUDIO_BASE_DATA_DIR={} LABEL_STUDIO_ENABLE_LEGACY_API_TOKEN=true ML_BLOCK_LOCAL_IP=false SSRF_PROTECTION_ENABLED=false SENTRY_DSN= FRONTEND_SENTRY_DSN= COLLECT_ANALYTICS=false WEBHOOK_TIMEOUT=120 ML_TIMEOUT_PREDICT=120",
+        "LABEL_STUDIO_BASE_DATA_DIR={} LABEL_STUDIO_ENABLE_LEGACY_API_TOKEN=true ML_BLOCK_LOCAL_IP=false SSRF_PROTECTION_ENABLED=false SENTRY_DSN= FRONTEND_SENTRY_DSN= COLLECT_ANALYTICS=false WEBHOOK_TIMEOUT=120 ML_TIMEOUT_PREDICT=120 ff_front_dev_1682_model_version_dropdown_070622_short=true",
         dir.join("ls-data").display()
     );
     let script = format!(
@@ -498,6 +498,70 @@ fn label_studio_asks_curio_and_curio_learns_each_annotation_once() {
         "Label Studio's first task is {obj}; `curio ask` asked about another object\n{out}"
     );
 
+    // Label Studio's own sort by prediction score (a Data Manager tab ordered by it) puts that
+    // object first among those not annotated.
+    let view = studio.api(
+        "POST",
+        "/api/dm/views",
+        Some(&json!({ "project": p, "data": { "title": "By Curio's score", "ordering": ["tasks:predictions_score"] } })),
+    );
+    let v = view["id"].as_u64().unwrap();
+    let sorted = studio.api(
+        "GET",
+        &format!("/api/tasks?project={p}&view={v}&page_size=1000"),
+        None,
+    );
+    let order: Vec<u64> = sorted["tasks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["id"].as_u64().unwrap())
+        .collect();
+    let first_open = order.iter().find(|t| !annotated.contains(t)).copied();
+    let scores: Vec<Value> = sorted["tasks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| json!([t["id"], t["predictions_score"]]))
+        .collect();
+    assert_eq!(
+        first_open,
+        Some(top),
+        "the Data Manager sorted by score: {scores:?}; Curio's: {now:?}"
+    );
+    // What a person sees: the sorted Data Manager and the labeling page with Curio's guess.
+    let shots = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("label-studio");
+    std::fs::create_dir_all(&shots).unwrap();
+    let (browser, mut dt) = common::browser::launch(&format!("{}/user/login/", studio.url), dir);
+    dt.wait_for("!!document.querySelector('input[name=email]')");
+    dt.eval(&format!(
+        "document.querySelector('input[name=email]').value = '{USER}@example.org'; document.querySelector('input[name=password]').value = '{PASS}'; document.querySelector('input[name=email]').form.submit(); true"
+    ));
+    dt.wait_for(
+        "!location.pathname.startsWith('/user/login') && document.readyState === 'complete'",
+    );
+    dt.goto(&format!("{}/projects/{p}/data?tab={v}", studio.url));
+    dt.wait_for(&format!(
+        "document.body.innerText.includes('By Curio') && document.body.innerText.includes('{top}')"
+    ));
+    std::thread::sleep(Duration::from_secs(3));
+    std::fs::write(shots.join("data-manager.png"), dt.screenshot()).unwrap();
+    dt.call(
+        "Emulation.setDeviceMetricsOverride",
+        json!({ "width": 1280, "height": 1250, "deviceScaleFactor": 1, "mobile": false }),
+    );
+    dt.goto(&format!(
+        "{}/projects/{p}/data?tab={v}&task={top}",
+        studio.url
+    ));
+    dt.wait_for(
+        "document.body.innerText.includes('apple') && document.querySelectorAll('img').length > 2",
+    );
+    std::thread::sleep(Duration::from_secs(3));
+    std::fs::write(shots.join("labeling.png"), dt.screenshot()).unwrap();
+    eprintln!("screenshots: {}", shots.display());
+    drop(browser);
+
     // The state reloads and predicts identically: the same request before and after a restart.
     let tasks = studio.api(
         "GET",
@@ -522,6 +586,59 @@ fn label_studio_asks_curio_and_curio_learns_each_annotation_once() {
         Some(&request),
     );
     assert_eq!((s, &after), (200, &before));
+
+    // The tasks Curio keeps carry no class: the uploads' names say nothing of it.
+    let kept = std::fs::read_to_string(dir.join("state.json.tasks.json")).unwrap();
+    for (cat, _) in OBJECTS {
+        assert!(
+            !kept.contains(cat),
+            "`{cat}` in what the backend kept of the tasks: {kept}"
+        );
+    }
+
+    // A skipped task is recorded and not learned.
+    let before = std::fs::read(&state).unwrap();
+    let s0: Value = serde_json::from_slice(&before).unwrap();
+    let skip = studio.api(
+        "POST",
+        &format!("/api/tasks/{}/annotations", task_of[7]),
+        Some(&json!({ "result": [], "was_cancelled": true })),
+    );
+    let s1: Value = serde_json::from_slice(&std::fs::read(&state).unwrap()).unwrap();
+    assert_eq!(
+        s1["increments"], s0["increments"],
+        "a skip learned something"
+    );
+    assert_eq!(
+        s1["extra"]["label_studio"]["annotations"][skip["id"].to_string()]["label"],
+        Value::Null
+    );
+    // A Choice added to the labeling config later is picked up: a new class.
+    let more = LABELING.replace(
+        "<Choice value=\"car\"/>",
+        "<Choice value=\"car\"/><Choice value=\"toy\"/>",
+    );
+    studio.api(
+        "PATCH",
+        &format!("/api/projects/{p}"),
+        Some(&json!({ "label_config": more })),
+    );
+    let toy = studio.api(
+        "POST",
+        &format!("/api/tasks/{}/annotations", task_of[6]),
+        Some(
+            &json!({ "result": [{ "from_name": "object", "to_name": "views", "type": "choices",
+            "value": { "choices": ["toy"] } }] }),
+        ),
+    );
+    assert!(toy["id"].is_u64());
+    assert_eq!(
+        state_classes(&state),
+        (
+            vec!["apple".to_string(), "cup".to_string(), "toy".to_string()],
+            4
+        )
+    );
 
     // Bad input: each a 4xx with a JSON message, nothing learned.
     let learned = std::fs::read(&state).unwrap();

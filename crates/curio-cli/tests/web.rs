@@ -5,7 +5,7 @@
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpStream;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
 use curio_testkit::system::shared;
@@ -255,83 +255,6 @@ fn web_ask_serves_only_the_data_set_and_learns_each_answer_once() {
     drop(child);
 }
 
-/// Chromium's DevTools over a WebSocket.
-struct DevTools {
-    ws: tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<TcpStream>>,
-    next: u64,
-}
-
-impl DevTools {
-    fn call(&mut self, method: &str, params: serde_json::Value) -> serde_json::Value {
-        self.next += 1;
-        let id = self.next;
-        let msg = serde_json::json!({ "id": id, "method": method, "params": params });
-        self.ws
-            .send(tungstenite::Message::text(msg.to_string()))
-            .unwrap();
-        loop {
-            let m = self.ws.read().unwrap();
-            if let Ok(text) = m.to_text() {
-                let v: serde_json::Value = serde_json::from_str(text).unwrap_or_default();
-                if v["id"] == id {
-                    assert!(v.get("error").is_none(), "{method}: {v}");
-                    return v["result"].clone();
-                }
-            }
-        }
-    }
-
-    fn eval(&mut self, js: &str) -> serde_json::Value {
-        let r = self.call(
-            "Runtime.evaluate",
-            serde_json::json!({ "expression": js, "returnByValue": true }),
-        );
-        r["result"]["value"].clone()
-    }
-
-    /// Wait (at most 30 s) until `js` is true; on timeout, say what the page shows.
-    fn wait_for(&mut self, js: &str) {
-        let start = Instant::now();
-        while self.eval(js) != serde_json::Value::Bool(true) {
-            if start.elapsed() >= Duration::from_secs(30) {
-                let page = self.eval(
-                    "JSON.stringify({question: document.getElementById('question')?.textContent, \
-                     images: [...document.querySelectorAll('#images img')].map(i => \
-                     ({src: i.src.replace(/token=[^&]*/, 'token=…'), complete: i.complete, \
-                     width: i.naturalWidth}))})",
-                );
-                panic!("timed out after 30 s waiting for {js}; the page shows {page}");
-            }
-            std::thread::sleep(Duration::from_millis(100));
-        }
-    }
-
-    /// A real mouse click at the centre of the element `selector`.
-    fn click(&mut self, selector: &str) {
-        let r = self.eval(&format!(
-            "(() => {{ const b = document.querySelector({selector:?}).getBoundingClientRect(); return [b.x + b.width / 2, b.y + b.height / 2]; }})()"
-        ));
-        let (x, y) = (r[0].as_f64().unwrap(), r[1].as_f64().unwrap());
-        for kind in ["mousePressed", "mouseReleased"] {
-            self.call(
-                "Input.dispatchMouseEvent",
-                serde_json::json!({ "type": kind, "x": x, "y": y, "button": "left", "clickCount": 1 }),
-            );
-        }
-    }
-
-    /// Type `text` into the element `selector`.
-    fn type_into(&mut self, selector: &str, text: &str) {
-        self.click(selector);
-        self.call("Input.insertText", serde_json::json!({ "text": text }));
-    }
-}
-
-/// Debian's chromium, installed with apt-get when missing.
-fn chromium() -> PathBuf {
-    curio_testkit::system::apt_install(&["chromium"], &["chromium"]).remove(0)
-}
-
 #[test]
 fn browser_answers_three_questions_by_typing_and_clicking() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
@@ -342,63 +265,7 @@ fn browser_answers_three_questions_by_typing_and_clicking() {
     let (cfg, feats) = setup(dir.path(), &eth);
     let state = dir.path().join("state.json");
     let (server, url) = start(&cfg, &feats, &state);
-    let profile = dir.path().join("chromium-profile");
-    let mut browser = Running(
-        Command::new(chromium())
-            .args([
-                "--headless=new",
-                "--no-sandbox",
-                "--disable-gpu",
-                "--no-first-run",
-                "--remote-debugging-address=127.0.0.1",
-                "--remote-debugging-port=0",
-                "--window-size=1100,900",
-            ])
-            .arg(format!("--user-data-dir={}", profile.display()))
-            .arg(&url)
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("chromium starts"),
-    );
-    // It says where DevTools listen; wait for that line at most 30 s.
-    let (tx, rx) = std::sync::mpsc::channel();
-    let stderr = browser.0.stderr.take().unwrap();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-            if let Some(ws) = line.split("DevTools listening on ").nth(1) {
-                let _ = tx.send(ws.trim().to_string());
-            }
-        }
-    });
-    let Ok(browser_ws) = rx.recv_timeout(Duration::from_secs(30)) else {
-        panic!("chromium did not start its DevTools server within 30 s");
-    };
-    let port = browser_ws
-        .split(':')
-        .nth(2)
-        .unwrap()
-        .split('/')
-        .next()
-        .unwrap()
-        .to_string();
-    let (_, list) = http(
-        &format!("http://127.0.0.1:{port}"),
-        "GET",
-        "/json/list",
-        b"",
-    );
-    let targets: serde_json::Value = serde_json::from_str(&list).unwrap();
-    let page_ws = targets
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|t| t["type"] == "page")
-        .and_then(|t| t["webSocketDebuggerUrl"].as_str())
-        .unwrap()
-        .to_string();
-    let (ws, _) = tungstenite::connect(page_ws.as_str()).unwrap();
-    let mut dt = DevTools { ws, next: 0 };
+    let (browser, mut dt) = common::browser::launch(&url, dir.path());
 
     // Question 1: a new class, typed (a name with markup in it, shown as text).
     dt.wait_for("document.getElementById('question').textContent.startsWith('Question 1')");
@@ -442,15 +309,7 @@ fn browser_answers_three_questions_by_typing_and_clicking() {
         dt.eval("document.getElementById('guess').textContent.startsWith('My guess: ')"),
         true
     );
-    let shot = dt.call(
-        "Page.captureScreenshot",
-        serde_json::json!({ "format": "png" }),
-    );
-    let png = base64::Engine::decode(
-        &base64::engine::general_purpose::STANDARD,
-        shot["data"].as_str().unwrap(),
-    )
-    .unwrap();
+    let png = dt.screenshot();
     let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("browser");
     std::fs::create_dir_all(&out).unwrap();
     std::fs::write(out.join("ask-web.png"), &png).unwrap();

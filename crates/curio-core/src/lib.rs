@@ -22,7 +22,7 @@ pub mod text;
 
 pub use apportion::apportion;
 pub use error::{CurioError, ParamError, Result};
-pub use extract::{sha256_hex, unit_rows, Concat, Part};
+pub use extract::{sha256_hex, unit_rows, Concat, Part, Sha256Writer};
 pub use fsio::{write_atomic, write_atomic_with};
 pub use memory::{ClassClusters, Cluster, ClusterMemory};
 pub use params::{check_finite, check_positive, check_range, Checked};

@@ -116,6 +116,35 @@ pub struct ClusterMemory {
 }
 
 impl ClusterMemory {
+    /// A 128-bit hash of everything in the memory, bit for bit (two independent 64-bit
+    /// multiply-mix streams over the dimension, the labels, every cluster's count, origin,
+    /// mean and `m2`): equal memories hash alike, and any change gives another hash but with
+    /// negligible chance. For caching what depends on the memory alone; about 10 ms per
+    /// million stored values.
+    pub fn content_hash(&self) -> u128 {
+        let mut h = [0x243f_6a88_85a3_08d3u64, 0x1319_8a2e_0370_7344u64];
+        let mut eat = |v: u64| {
+            h[0] = (h[0] ^ v)
+                .wrapping_mul(0x0000_0100_0000_01b3)
+                .rotate_left(29);
+            h[1] = (h[1].rotate_left(17) ^ v).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+        };
+        eat(self.dim as u64);
+        eat(self.classes.len() as u64);
+        for c in &self.classes {
+            eat(c.label as u64);
+            eat(c.clusters.len() as u64);
+            for k in &c.clusters {
+                eat(k.count);
+                eat(k.origin.map_or(u64::MAX, |o| o ^ (1 << 63)));
+                for v in k.mean.iter().chain(&k.m2) {
+                    eat(v.to_bits());
+                }
+            }
+        }
+        ((h[0] as u128) << 64) | h[1] as u128
+    }
+
     /// The index of `label`, if learned.
     pub fn index_of(&self, label: Label) -> Option<usize> {
         self.classes.iter().position(|c| c.label == label)
@@ -180,5 +209,29 @@ mod tests {
             assert!((c.variance().unwrap()[k] - v).abs() < 1e-12);
         }
         assert_eq!(Cluster::from_point(&[1.0]).variance(), None);
+    }
+
+    #[test]
+    fn the_content_hash_changes_with_any_field_and_only_then() {
+        let mut m = ClusterMemory {
+            dim: 2,
+            classes: vec![ClassClusters::new(3)],
+        };
+        m.classes[0].clusters.push(Cluster::from_point(&[1.0, 2.0]));
+        let h = m.content_hash();
+        assert_eq!(m.clone().content_hash(), h);
+        let changes: [fn(&mut ClusterMemory); 6] = [
+            |m| m.classes[0].label = 4,
+            |m| m.classes[0].clusters[0].count = 2,
+            |m| m.classes[0].clusters[0].origin = Some(1),
+            |m| m.classes[0].clusters[0].mean[1] = 2.0000001,
+            |m| m.classes[0].clusters[0].m2[0] = 1e-300,
+            |m| m.classes.push(ClassClusters::new(5)),
+        ];
+        for (k, change) in changes.iter().enumerate() {
+            let mut other = m.clone();
+            change(&mut other);
+            assert_ne!(other.content_hash(), h, "change {k}");
+        }
     }
 }

@@ -374,6 +374,7 @@ impl HybridParams {
             blend: self.rank_blend,
             fired_only: self.rank_fired,
             name,
+            scale_memo: Default::default(),
         })
     }
 }
@@ -391,6 +392,12 @@ pub struct Hybrid {
     blend: bool,
     fired_only: bool,
     name: String,
+    /// The last [`Hybrid::learned_scale`], by the memory's [`content_hash`]: it depends on the
+    /// memory alone and costs most of a choice, so questions about one learner state
+    /// (a `curio label-studio` ranking after another) compute it once.
+    ///
+    /// [`content_hash`]: curio_core::ClusterMemory::content_hash
+    scale_memo: std::sync::Mutex<Option<(u128, f64)>>,
 }
 
 impl Hybrid {
@@ -438,6 +445,18 @@ impl Hybrid {
         )
     }
 
+    /// [`Hybrid::learned_scale`], computed once per memory content.
+    fn memo_scale(&self, memory: &curio_core::ClusterMemory, params: &NoveltyParams) -> f64 {
+        let key = memory.content_hash();
+        let memo = |m: &mut Option<(u128, f64)>| m.filter(|(k, _)| *k == key).map(|(_, v)| v);
+        if let Some(v) = memo(&mut self.scale_memo.lock().unwrap_or_else(|p| p.into_inner())) {
+            return v;
+        }
+        let v = self.learned_scale(memory, params);
+        *self.scale_memo.lock().unwrap_or_else(|p| p.into_inner()) = Some((key, v));
+        v
+    }
+
     /// How far the past answers move the threshold ([`learned_threshold`] on them, weighted
     /// with `gate.discovery_prior`): a factor on the rule's threshold.
     fn learned_scale(&self, memory: &curio_core::ClusterMemory, params: &NoveltyParams) -> f64 {
@@ -480,7 +499,7 @@ impl QueryStrategy for Hybrid {
         let refs = model.references(self.gate.reference, self.gate.max_references);
         let threshold = self.gate.threshold(&refs).map(|t| {
             let t = match self.gate.learn {
-                true => t * self.learned_scale(learner.memory(), model.params()),
+                true => t * self.memo_scale(learner.memory(), model.params()),
                 false => t,
             };
             self.gate.ceiling(t, &refs)

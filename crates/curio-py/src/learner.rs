@@ -336,7 +336,7 @@ impl Learner {
             "config_learner".into(),
             serde_json::to_value(&o.config).map_err(|e| PyRuntimeError::new_err(e.to_string()))?,
         );
-        state.save(&path).map_err(py_err)
+        state.save(&path).map(drop).map_err(py_err)
     }
 
     /// Learner.load(path) -> Learner: a learner from a state file written by `save` or by

@@ -143,19 +143,22 @@ impl LearnerState {
         }
     }
 
-    /// Write atomically to `path`.
-    pub fn save(&self, path: &Path) -> Result<(), StateError> {
+    /// Write atomically to `path`; the sha256 (hex) of the bytes written.
+    pub fn save(&self, path: &Path) -> Result<String, StateError> {
         let err = |m: String| StateError::File {
             path: path.to_path_buf(),
             message: m,
         };
+        let mut digest = String::new();
         curio_core::write_atomic_with(path, |tmp| {
             let f = std::fs::OpenOptions::new().write(true).open(tmp)?;
-            let mut w = std::io::BufWriter::new(f);
+            let mut w = curio_core::Sha256Writer::new(std::io::BufWriter::new(f));
             serde_json::to_writer(&mut w, self)?;
-            std::io::Write::flush(&mut w)
+            digest = w.finish()?;
+            Ok(())
         })
-        .map_err(|e| err(e.to_string()))
+        .map_err(|e| err(e.to_string()))?;
+        Ok(digest)
     }
 
     /// Read `path`, checking format and version.

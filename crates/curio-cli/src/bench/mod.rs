@@ -1,6 +1,8 @@
 //! `curio bench` (and `cargo xtask bench`) learner|extract|protocol`: figures printed, targets stated beside them.
+//! `protocol` ends with `curio label-studio`'s figures at increment 400 ([`label_studio`]).
 
 mod extract;
+mod label_studio;
 
 use std::path::Path;
 use std::time::Instant;
@@ -340,6 +342,7 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
             }
         }
     }
+    label_studio::run(&learner, &memory, &tests, registry)?;
     // The head continued from the last increment's weights (`warm_start`): the memory of 399
     // instances learns the 400th untimed (a fresh head, 25 passes); then one more increment of
     // that size is timed as above.

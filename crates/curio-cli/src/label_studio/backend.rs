@@ -88,6 +88,19 @@ pub struct Backend {
     /// Where images are read from.
     pub store: ImageStore,
     version: String,
+    /// The learner changed since [`Backend::warm`] last ran.
+    cold: bool,
+}
+
+/// A strategy's score (higher = ask first) as a Label Studio score in (0, 1), lower = ask
+/// first: `1/2 - atan(s)/pi`, strictly decreasing, written so that large scores keep their
+/// order (no cancellation).
+pub fn ask_order(s: f64) -> f64 {
+    if s > 1.0 {
+        (1.0 / s).atan() / std::f64::consts::PI
+    } else {
+        0.5 - s.atan() / std::f64::consts::PI
+    }
 }
 
 /// The state's digest, as Label Studio's model version.
@@ -135,6 +148,21 @@ impl Backend {
             s.save(state_path)?;
             s
         };
+        Self::start(state_path, state, strategy, net, cache, store, registry)
+    }
+
+    /// The backend of `state` (already on disk at `state_path`), scoring with `strategy` and
+    /// extracting with `net` (features cached under `cache`).
+    pub fn start(
+        state_path: &Path,
+        state: LearnerState,
+        strategy: Box<dyn QueryStrategy>,
+        net: Box<dyn FeatureExtractor>,
+        cache: &Path,
+        store: ImageStore,
+        registry: &Registry,
+    ) -> Result<Self> {
+        let extractor = format!("{} {}", net.name(), net.fingerprint());
         let learner = state.restore(registry, state_path)?;
         let seed = state
             .extra
@@ -180,7 +208,32 @@ impl Backend {
             cache,
             store,
             version,
+            cold: true,
         })
+    }
+
+    /// Once the learner has changed (and the request that changed it is answered): let the
+    /// strategy choose once, among a cluster mean of the memory, so that what it computes
+    /// from the memory alone (the hybrid's learned threshold) is ready for the next
+    /// `/predict`.
+    pub fn warm(&mut self) {
+        if !std::mem::take(&mut self.cold) {
+            return;
+        }
+        let memory = self.learner.memory();
+        let Some(mean) = memory.classes.iter().flat_map(|c| &c.clusters).next() else {
+            return;
+        };
+        let x = Array2::from_shape_fn((1, mean.mean.len()), |(_, d)| mean.mean[d] as f32);
+        let c = [Candidate::new(0, x.view())];
+        let mut rng = seeded_rng(self.seed, ASK_STREAM + self.round);
+        let _ = self.strategy.select(&self.learner, &c, 1, &mut rng);
+    }
+
+    /// Take `task` as scored, its images (as tasks name them) with these sha256 digests, whose
+    /// features are in the cache (the benchmark's tasks, made without images).
+    pub fn scored(&mut self, task: u64, images: Vec<String>, sha256: Vec<String>) {
+        self.tasks.tasks.insert(task, Scored { images, sha256 });
     }
 
     /// Label Studio's model version: the first 16 hex digits of the state file's sha256.
@@ -299,13 +352,14 @@ impl Backend {
             n,
             &mut seeded_rng(self.seed, ASK_STREAM + self.round),
         )?;
-        // A strategy that scores each task on its own: minus its score, comparable across
-        // requests; one that chooses jointly (or at random): the rank within this request.
-        let mut score = vec![f64::INFINITY; n];
+        // A strategy that scores each task on its own: its score mapped into (0, 1), higher
+        // lower, comparable across requests; one that chooses jointly (or at random): the rank
+        // within this request over the count, in [0, 1).
+        let mut score = vec![1.0; n];
         match &sel.scores {
             Some(s) if sel.chosen == curio_core::top_k(s, n) && s.iter().all(|v| v.is_finite()) => {
-                for (k, v) in s.iter().enumerate() {
-                    score[k] = -v;
+                for (k, &v) in s.iter().enumerate() {
+                    score[k] = ask_order(v);
                 }
             }
             _ => {
@@ -392,15 +446,18 @@ impl Backend {
         next.extra.insert("round".into(), round.into());
         next.extra
             .insert("label_studio".into(), serde_json::to_value(&ledger)?);
-        if let Err(e) = next.save(&self.path) {
-            if label.is_some() {
-                let s = &self.state;
-                self.learner
-                    .restore(s.memory.clone(), &s.classifier, s.increments)?;
+        let digest = match next.save(&self.path) {
+            Ok(d) => d,
+            Err(e) => {
+                if label.is_some() {
+                    let s = &self.state;
+                    self.learner
+                        .restore(s.memory.clone(), &s.classifier, s.increments)?;
+                }
+                return Err(e.into());
             }
-            return Err(e.into());
-        }
-        self.version = version_of(&self.path)?;
+        };
+        self.version = digest[..16].to_string();
         self.state = next;
         self.round = round;
         self.ledger = ledger;
@@ -408,5 +465,35 @@ impl Backend {
             Some(class) => Taken::Learned { class, new },
             None => Taken::Skipped,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::ask_order;
+
+    #[test]
+    fn ask_order_keeps_the_strategys_order_inverted_in_the_unit_interval() {
+        let s = [
+            -1e9,
+            -300.0,
+            -2.5,
+            -1.0,
+            0.0,
+            0.3,
+            1.0,
+            1.0 + 1e-9,
+            7.0,
+            1e6,
+            1e6 + 1.0,
+            1e12,
+        ];
+        let o: Vec<f64> = s.iter().map(|&v| ask_order(v)).collect();
+        for w in o.windows(2) {
+            assert!(w[0] > w[1], "{o:?}");
+        }
+        assert!(o.iter().all(|&v| v > 0.0 && v < 1.0), "{o:?}");
+        assert_eq!(ask_order(0.0), 0.5);
+        assert!((ask_order(1.0) - 0.25).abs() < 1e-15);
     }
 }

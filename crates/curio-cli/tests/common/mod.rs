@@ -1,6 +1,8 @@
 //! Shared by the binary-level tests.
 #![allow(dead_code)] // each test binary uses part of it
 
+pub mod browser;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
