@@ -498,6 +498,51 @@ fn label_studio_asks_curio_and_curio_learns_each_annotation_once() {
         "Label Studio's first task is {obj}; `curio ask` asked about another object\n{out}"
     );
 
+    // And back: a state `curio ask` taught further (the answer `car`) is one the backend opens.
+    let answers = dir.join("answers.txt");
+    std::fs::write(&answers, "car\n").unwrap();
+    common::run_ok(
+        common::curio(dir)
+            .args(["ask", "--config"])
+            .arg(&cfg)
+            .arg("--state")
+            .arg(&asked_state)
+            .arg("--answers")
+            .arg(&answers)
+            .args(["--rounds", "1"]),
+        "curio ask, answering",
+    );
+    let ask_port = free_port();
+    let ask_url = start_backend(
+        &mut daemons,
+        dir,
+        &cfg,
+        &asked_state,
+        ask_port,
+        &studio.url,
+        9,
+    );
+    let asked_task = listed["tasks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["id"] == top)
+        .cloned();
+    let one = json!({ "tasks": [asked_task.unwrap()], "label_config": LABELING });
+    let (s, v) = call(
+        "POST",
+        &format!("{ask_url}/predict"),
+        Some(&basic()),
+        Some(&one),
+    );
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(
+        v["results"][0]["result"][0]["value"]["choices"],
+        json!(["car"]),
+        "{v}"
+    );
+    daemons.stop_one("curio-9");
+
     // Label Studio's own sort by prediction score (a Data Manager tab ordered by it) puts that
     // object first among those not annotated.
     let view = studio.api(
