@@ -341,7 +341,8 @@ impl<'a> Session<'a> {
             &self.ids,
             &mut seeded_rng(self.seed, POOL_STREAM + self.round),
         );
-        let sel = self.strategy.select(
+        let sel = curio_core::select_checked(
+            self.strategy.as_ref(),
             &self.learner,
             &cands,
             1,

@@ -65,6 +65,15 @@ pub enum CurioError {
     /// A saved state that cannot be restored.
     #[error("invalid state: {0}")]
     State(String),
+    /// A query strategy's choice that is not one: positions out of range, repeated, or not as
+    /// many as asked for, or scores not one per candidate.
+    #[error("query strategy `{strategy}` chose badly: {message}")]
+    Selection {
+        /// The strategy's name.
+        strategy: String,
+        /// What is wrong with its choice.
+        message: String,
+    },
     /// Anything else a backbone or data source reports.
     #[error("{0}")]
     Other(String),

@@ -28,9 +28,9 @@ pub use memory::{ClassClusters, Cluster, ClusterMemory};
 pub use params::{check_finite, check_positive, check_range, Checked};
 pub use rng::{seeded_rng, CurioRng};
 pub use roles::{
-    argmax_rows, random_selection, select_by_scores, top_k, Candidate, Classifier, ClassifierState,
-    Clusterer, FeatureExtractor, LearnerView, Preprocessing, QueryStrategy, RehearsalGenerator,
-    Selection, TrainingSet,
+    argmax_rows, random_selection, select_by_scores, select_checked, top_k, Candidate, Classifier,
+    ClassifierState, Clusterer, FeatureExtractor, LearnerView, Preprocessing, QueryStrategy,
+    RehearsalGenerator, Selection, TrainingSet,
 };
 
 /// A class as the data set names it (a category index). The learner maps these to its own

@@ -252,6 +252,55 @@ pub struct Selection {
     pub gate: Option<bool>,
 }
 
+impl Selection {
+    /// Check `strategy`'s choice among `n` candidates when `k` were asked for: `min(k, n)`
+    /// distinct positions below `n`, and one score per candidate when it gives scores. Every
+    /// caller of a strategy it did not write (the protocol, `curio ask`, `curio label-studio`)
+    /// checks before using the positions.
+    pub fn check(self, strategy: &str, n: usize, k: usize) -> Result<Self> {
+        let bad = |message: String| {
+            Err(crate::CurioError::Selection {
+                strategy: strategy.to_string(),
+                message,
+            })
+        };
+        let want = k.min(n);
+        if self.chosen.len() != want {
+            return bad(format!(
+                "{} positions {:?} for {want} asked among {n} candidates",
+                self.chosen.len(),
+                self.chosen
+            ));
+        }
+        let mut seen = vec![false; n];
+        for &c in &self.chosen {
+            if c >= n {
+                return bad(format!("position {c} of {n} candidates"));
+            }
+            if std::mem::replace(&mut seen[c], true) {
+                return bad(format!("position {c} twice ({:?})", self.chosen));
+            }
+        }
+        if let Some(s) = self.scores.as_ref().filter(|s| s.len() != n) {
+            return bad(format!("{} scores for {n} candidates", s.len()));
+        }
+        Ok(self)
+    }
+}
+
+/// [`QueryStrategy::select`], its choice checked ([`Selection::check`]).
+pub fn select_checked(
+    strategy: &dyn QueryStrategy,
+    learner: &dyn LearnerView,
+    candidates: &[Candidate<'_>],
+    k: usize,
+    rng: &mut dyn RngCore,
+) -> Result<Selection> {
+    strategy
+        .select(learner, candidates, k, rng)?
+        .check(strategy.name(), candidates.len(), k)
+}
+
 /// Role 5: decides which `k` of the candidates to ask a person about.
 pub trait QueryStrategy: Send + Sync + Debug {
     /// A stable name, e.g. `curiosity`.
@@ -338,6 +387,32 @@ pub fn random_selection(n: usize, k: usize, rng: &mut dyn RngCore) -> Selection 
 #[cfg(test)]
 mod tests {
     use super::top_k;
+
+    #[test]
+    fn a_selection_is_checked_against_the_candidates_and_the_count_asked() {
+        let sel = |chosen: Vec<usize>, scores: Option<Vec<f64>>| super::Selection {
+            chosen,
+            scores,
+            ..Default::default()
+        };
+        assert!(sel(vec![2, 0], None).check("s", 3, 2).is_ok());
+        assert!(
+            sel(vec![0], Some(vec![1.0, 2.0])).check("s", 2, 5).is_err(),
+            "k > n: min(k, n)"
+        );
+        assert!(sel(vec![0, 1], Some(vec![1.0, 2.0]))
+            .check("s", 2, 5)
+            .is_ok());
+        for (bad, n, k) in [
+            (sel(vec![], None), 3, 1),
+            (sel(vec![3], None), 3, 1),
+            (sel(vec![1, 1], None), 3, 2),
+            (sel(vec![0], Some(vec![0.5])), 3, 1),
+        ] {
+            let e = bad.clone().check("mine", n, k).unwrap_err().to_string();
+            assert!(e.contains("`mine`"), "{bad:?}: {e}");
+        }
+    }
 
     #[test]
     fn top_k_orders_and_breaks_ties() {

@@ -104,9 +104,9 @@ pub fn run_protocol(
                 c.label = Some(prep.labels[i]);
             }
         }
-        let sel = strategy
-            .select(&learner, &cands, protocol.ask, &mut ask_rng)
-            .map_err(learn_err)?;
+        let sel =
+            curio_core::select_checked(strategy, &learner, &cands, protocol.ask, &mut ask_rng)
+                .map_err(learn_err)?;
         let chosen: Vec<usize> = sel.chosen.iter().map(|&c| ids[c]).collect();
         let novel_offered = ids.iter().any(|&i| is_new(&seen, i));
         let novel_asked = chosen.iter().filter(|&&i| is_new(&seen, i)).count();
@@ -167,4 +167,103 @@ pub fn run_protocol(
         seconds: start.elapsed().as_secs_f64(),
         kernels: curio_core::kernels::describe(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use curio_core::{Candidate, LearnerView, Selection};
+    use curio_registry::Component;
+    use ndarray::Array2;
+
+    /// A third party's strategy that picks `self.0` whatever it is offered.
+    #[derive(Debug)]
+    struct Picks(Vec<usize>);
+    impl QueryStrategy for Picks {
+        fn name(&self) -> &str {
+            "picks"
+        }
+        fn scores(
+            &self,
+            _: &dyn LearnerView,
+            _: &[Candidate<'_>],
+        ) -> curio_core::Result<Option<Vec<f64>>> {
+            Ok(None)
+        }
+        fn select(
+            &self,
+            _: &dyn LearnerView,
+            _: &[Candidate<'_>],
+            _: usize,
+            _: &mut dyn rand::RngCore,
+        ) -> curio_core::Result<Selection> {
+            Ok(Selection {
+                chosen: self.0.clone(),
+                ..Default::default()
+            })
+        }
+    }
+
+    #[test]
+    fn a_strategys_bad_pick_is_an_error_naming_it_not_a_panic_or_a_double_lesson() {
+        let blob = |c: usize, i: usize| {
+            Array2::from_shape_fn((3, 2), |(r, d)| (c * 10 + d) as f32 + 0.01 * (i + r) as f32)
+        };
+        let prep = Prepared {
+            names: (0..6).map(|i| format!("i{i}")).collect(),
+            sources: vec![Vec::new(); 6],
+            instances: (0..6).map(|i| blob(i % 2, i)).collect(),
+            labels: (0..6).map(|i| i % 2).collect(),
+            test_x: blob(0, 9),
+            test_y: vec![0; 3],
+            n_classes: 2,
+            features: None,
+        };
+        let learner = LearnerConfig {
+            clusterer: Component::kind("agg-var").with("threshold", 1.0),
+            rehearsal: Component::kind("gaussian"),
+            classifier: Component::kind("nearest-centroid"),
+            max_clusters: None,
+            rehearsal_budget: None,
+        };
+        let protocol = ProtocolConfig {
+            candidates: 3,
+            ask: 2,
+            increments: 2,
+            report_first: None,
+            seeds: vec![0],
+        };
+        let registry = Registry::with_builtins();
+        for (picks, says) in [
+            (vec![], "0 positions"),
+            (vec![0, 7], "position 7 of 3"),
+            (vec![1, 1], "position 1 twice"),
+            (vec![0, 1, 2], "3 positions"),
+        ] {
+            let e = run_protocol(
+                &prep,
+                &learner,
+                &Picks(picks.clone()),
+                "picks",
+                &protocol,
+                0,
+                &registry,
+                String::new(),
+            )
+            .unwrap_err()
+            .to_string();
+            assert!(e.contains("`picks`") && e.contains(says), "{picks:?}: {e}");
+        }
+        assert!(run_protocol(
+            &prep,
+            &learner,
+            &Picks(vec![2, 0]),
+            "picks",
+            &protocol,
+            0,
+            &registry,
+            String::new()
+        )
+        .is_ok());
+    }
 }

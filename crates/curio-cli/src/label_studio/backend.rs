@@ -346,7 +346,8 @@ impl Backend {
             .map(|(t, x)| Candidate::new(t.id as usize, x.view()))
             .collect();
         let n = cands.len();
-        let sel = self.strategy.select(
+        let sel = curio_core::select_checked(
+            self.strategy.as_ref(),
             &self.learner,
             &cands,
             n,
