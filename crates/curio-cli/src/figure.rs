@@ -48,6 +48,14 @@ pub fn run(config: &Path, root: Option<PathBuf>, out: &Path) -> Result<()> {
     if let Some(r) = root {
         cfg.root = r;
     }
+    // Before MNIST is read: digits that name no MNIST class.
+    if cfg.digits.is_empty() || cfg.digits.iter().any(|&d| d > 9) {
+        anyhow::bail!(
+            "{}: digits = {:?}: expected one or more MNIST digits, 0 to 9",
+            config.display(),
+            cfg.digits
+        );
+    }
     let d = curio_data::mnist::load(&cfg.root, curio_data::mnist::Split::Train)?;
     let idx: Vec<usize> = (0..d.len())
         .filter(|&i| cfg.digits.contains(&d.labels[i]))
@@ -128,4 +136,31 @@ pub fn run(config: &Path, root: Option<PathBuf>, out: &Path) -> Result<()> {
         stem.with_extension("svg").display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn digits_that_name_no_mnist_class_are_refused_naming_them() {
+        let dir = tempfile::tempdir().unwrap();
+        // Real MNIST when it is here, so that without the check the figure would be drawn
+        // from no image at all.
+        let root = curio_testkit::system::shared("data/mnist").unwrap_or_else(|| dir.path().into());
+        for digits in ["[12]", "[]", "[3, 10]"] {
+            let cfg = dir.path().join("figure.toml");
+            std::fs::write(
+                &cfg,
+                format!(
+                    "root = {:?}\ndigits = {digits}\ntarget_clusters = 5\nseed = 0\n",
+                    root.display().to_string()
+                ),
+            )
+            .unwrap();
+            let e = super::run(&cfg, None, dir.path()).unwrap_err().to_string();
+            assert!(
+                e.contains("digits") && e.contains("0 to 9"),
+                "{digits}: {e}"
+            );
+        }
+    }
 }

@@ -51,7 +51,8 @@ fn is_not_found(e: &(dyn std::error::Error + 'static)) -> bool {
         cur = c.source();
     }
     let text = e.to_string();
-    text.contains("No such file or directory") || text.contains("os error 2")
+    // `(os error 2)` whole: "os error 2" is also the start of errors 20 to 29 (28: no space).
+    text.contains("No such file or directory") || text.contains("(os error 2)")
 }
 
 impl From<curio_eval::EvalError> for Failure {
@@ -250,4 +251,32 @@ fn curio(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(run::evaluate, m)?)?;
     m.add_function(wrap_pyfunction!(features::save_features, m)?)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[derive(Debug)]
+    struct Said(&'static str);
+    impl std::fmt::Display for Said {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            f.write_str(self.0)
+        }
+    }
+    impl std::error::Error for Said {}
+
+    #[test]
+    fn only_a_missing_file_is_not_found() {
+        assert!(super::is_not_found(&Said(
+            "x.json: cannot open (os error 2)"
+        )));
+        assert!(super::is_not_found(&std::io::Error::from(
+            std::io::ErrorKind::NotFound
+        )));
+        for other in [
+            "x.json: No space left on device (os error 28)",
+            "Not a directory (os error 20)",
+        ] {
+            assert!(!super::is_not_found(&Said(other)), "{other}");
+        }
+    }
 }
