@@ -321,11 +321,16 @@ trait Lanes: Copy {
     const N: usize;
     fn zero() -> Self;
     fn splat(v: f32) -> Self;
-    /// Reads `LANES` values from `x[o..]`.
-    fn load(x: &[f32], o: usize) -> Self;
+    /// Reads `N` values from `x[o..]`.
+    /// # Safety
+    /// `o + N <= x.len()`, and the CPU has the instructions of the implementation.
+    unsafe fn load(x: &[f32], o: usize) -> Self;
     /// `a * b + c`, lane by lane.
     fn madd(a: Self, b: Self, c: Self) -> Self;
-    fn store(self, x: &mut [f32], o: usize);
+    /// Writes the `N` values to `x[o..]`.
+    /// # Safety
+    /// `o + N <= x.len()`, and the CPU has the instructions of the implementation.
+    unsafe fn store(self, x: &mut [f32], o: usize);
     /// The lanes' sum in a fixed order: `((v0 + v4) + (v2 + v6)) + ((v1 + v5) + (v3 + v7))`.
     fn sum(self) -> f32;
 }
@@ -348,7 +353,7 @@ impl Lanes for Portable {
         Portable([v; PORTABLE])
     }
     #[inline(always)]
-    fn load(x: &[f32], o: usize) -> Self {
+    unsafe fn load(x: &[f32], o: usize) -> Self {
         Portable(x[o..o + PORTABLE].try_into().expect("a block"))
     }
     #[inline(always)]
@@ -356,7 +361,7 @@ impl Lanes for Portable {
         Portable(std::array::from_fn(|l| a.0[l] * b.0[l] + c.0[l]))
     }
     #[inline(always)]
-    fn store(self, x: &mut [f32], o: usize) {
+    unsafe fn store(self, x: &mut [f32], o: usize) {
         x[o..o + PORTABLE].copy_from_slice(&self.0);
     }
     #[inline(always)]
@@ -375,12 +380,17 @@ fn dot_tile<V: Lanes, const R: usize, const K: usize>(
     ws: [usize; K],
     stride: usize,
 ) -> [[f32; K]; R] {
+    // What makes the loads below in bounds, checked once per tile.
+    assert!(stride.is_multiple_of(V::N));
+    assert!(xs.iter().all(|&r| r + stride <= x.len()) && ws.iter().all(|&k| k + stride <= w.len()));
     let mut acc = [[V::zero(); K]; R];
     let mut o = 0;
     while o < stride {
-        let xv: [V; R] = std::array::from_fn(|r| V::load(x, xs[r] + o));
+        // SAFETY: o + N <= stride, and every offset plus the stride is in bounds (asserted);
+        // the caller's instructions are enabled (see `Lanes`' implementations).
+        let xv: [V; R] = std::array::from_fn(|r| unsafe { V::load(x, xs[r] + o) });
         for k in 0..K {
-            let wv = V::load(w, ws[k] + o);
+            let wv = unsafe { V::load(w, ws[k] + o) };
             for r in 0..R {
                 acc[r][k] = V::madd(xv[r], wv, acc[r][k]);
             }
@@ -456,15 +466,20 @@ fn accumulate<V: Lanes, const R: usize, const K: usize>(
     let gk: [[V; K]; R] =
         std::array::from_fn(|r| std::array::from_fn(|k| V::splat(g[r * c + k0 + k])));
     let width = dw[0].len();
+    // What makes the loads and stores below in bounds, checked once per tile.
+    assert!(width.is_multiple_of(V::N) && dw.iter().all(|d| d.len() == width));
+    assert!(xs.iter().all(|&r| r + width <= x.len()));
     let mut o = 0;
     while o < width {
-        let xv: [V; R] = std::array::from_fn(|r| V::load(x, xs[r] + o));
+        // SAFETY: o + N <= width, every row offset plus the width is in `x`, every `dw[k]` is
+        // `width` long (asserted); the caller's instructions are enabled.
+        let xv: [V; R] = std::array::from_fn(|r| unsafe { V::load(x, xs[r] + o) });
         for k in 0..K {
-            let mut d = V::load(dw[k], o);
+            let mut d = unsafe { V::load(dw[k], o) };
             for (g, xr) in gk.iter().zip(&xv) {
                 d = V::madd(g[k], *xr, d);
             }
-            d.store(dw[k], o);
+            unsafe { d.store(dw[k], o) };
         }
         o += V::N;
     }
@@ -640,21 +655,29 @@ fn apply_update<V: Lanes>(
     first: bool,
 ) {
     let (vlr, vmu, vwd) = (V::splat(-lr), V::splat(mu), V::splat(wd));
+    // What makes the loads and stores below in bounds, checked once.
+    assert!(
+        w.len().is_multiple_of(V::N) && dw.len() == w.len() && (mu == 0.0 || buf.len() == w.len())
+    );
     let mut o = 0;
     while o < w.len() {
-        let wv = V::load(w, o);
-        let d = V::madd(wv, vwd, V::load(dw, o));
-        let dir = if mu == 0.0 {
-            d
-        } else if first {
-            d.store(buf, o);
-            d
-        } else {
-            let b = V::madd(V::load(buf, o), vmu, d);
-            b.store(buf, o);
-            b
-        };
-        V::madd(dir, vlr, wv).store(w, o);
+        // SAFETY: o + N <= w.len(), which is `dw`'s length and, when `buf` is used, its length
+        // (asserted); the caller's instructions are enabled.
+        unsafe {
+            let wv = V::load(w, o);
+            let d = V::madd(wv, vwd, V::load(dw, o));
+            let dir = if mu == 0.0 {
+                d
+            } else if first {
+                d.store(buf, o);
+                d
+            } else {
+                let b = V::madd(V::load(buf, o), vmu, d);
+                b.store(buf, o);
+                b
+            };
+            V::madd(dir, vlr, wv).store(w, o);
+        }
         o += V::N;
     }
 }
@@ -852,10 +875,9 @@ mod simd {
             Avx(unsafe { _mm256_set1_ps(v) })
         }
         #[inline(always)]
-        fn load(x: &[f32], o: usize) -> Self {
-            // `run` checked every row's offset; the column offsets stay below the stride.
+        unsafe fn load(x: &[f32], o: usize) -> Self {
             debug_assert!(o + Self::N <= x.len());
-            Avx(unsafe { _mm256_loadu_ps(x.as_ptr().add(o)) })
+            Avx(_mm256_loadu_ps(x.as_ptr().add(o)))
         }
         #[inline(always)]
         fn madd(a: Self, b: Self, c: Self) -> Self {
@@ -866,9 +888,9 @@ mod simd {
             unsafe { sum8(self.0) }
         }
         #[inline(always)]
-        fn store(self, x: &mut [f32], o: usize) {
+        unsafe fn store(self, x: &mut [f32], o: usize) {
             debug_assert!(o + Self::N <= x.len());
-            unsafe { _mm256_storeu_ps(x.as_mut_ptr().add(o), self.0) }
+            _mm256_storeu_ps(x.as_mut_ptr().add(o), self.0)
         }
     }
 
@@ -888,9 +910,9 @@ mod simd {
             Avx512(unsafe { _mm512_set1_ps(v) })
         }
         #[inline(always)]
-        fn load(x: &[f32], o: usize) -> Self {
+        unsafe fn load(x: &[f32], o: usize) -> Self {
             debug_assert!(o + Self::N <= x.len());
-            Avx512(unsafe { _mm512_loadu_ps(x.as_ptr().add(o)) })
+            Avx512(_mm512_loadu_ps(x.as_ptr().add(o)))
         }
         #[inline(always)]
         fn madd(a: Self, b: Self, c: Self) -> Self {
@@ -906,9 +928,9 @@ mod simd {
             }
         }
         #[inline(always)]
-        fn store(self, x: &mut [f32], o: usize) {
+        unsafe fn store(self, x: &mut [f32], o: usize) {
             debug_assert!(o + Self::N <= x.len());
-            unsafe { _mm512_storeu_ps(x.as_mut_ptr().add(o), self.0) }
+            _mm512_storeu_ps(x.as_mut_ptr().add(o), self.0)
         }
     }
 
