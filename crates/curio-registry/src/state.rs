@@ -177,8 +177,12 @@ impl LearnerState {
         }
         let version = head.get("version").and_then(|v| v.as_u64());
         if version != Some(STATE_VERSION as u64) {
+            let theirs = match head.get("version") {
+                Some(v) => format!("version {v}"),
+                None => "no version".into(),
+            };
             return Err(err(format!(
-                "state file version {version:?}; this build reads version {STATE_VERSION}"
+                "state file of {theirs}; this build reads version {STATE_VERSION}"
             )));
         }
         let state: Self =
@@ -197,9 +201,52 @@ impl LearnerState {
     pub fn validate(&self) -> Result<(), (String, String)> {
         /// Pseudo-rehearsal draws `count` vectors per cluster: bound what a file can make it allocate.
         const MAX_VALUES: u128 = 1 << 32;
+        /// Counters a file gives: far above any real run, far below an overflow.
+        const MAX_COUNT: u64 = 1 << 40;
         let m = &self.memory;
         let n_classes = m.classes.len();
         let bad = |f: String, msg: String| Err((f, msg));
+        for (i, name) in self.class_names.iter().enumerate() {
+            if self.class_names[..i].contains(name) {
+                return bad(
+                    format!("class_names[{i}]"),
+                    format!("`{name}` appears twice"),
+                );
+            }
+        }
+        if self.increments as u64 > MAX_COUNT {
+            return bad(
+                "increments".into(),
+                format!("{}: at most {MAX_COUNT}", self.increments),
+            );
+        }
+        // What `curio ask`, `curio label-studio` and the Python `Learner` read from `extra`.
+        for key in ["round", "seed"] {
+            match self.extra.get(key) {
+                None => {}
+                Some(v) if key == "seed" && v.is_u64() => {}
+                Some(v) if v.as_u64().is_some_and(|r| r <= MAX_COUNT) => {}
+                Some(v) => {
+                    let want = if key == "seed" {
+                        "a non-negative integer".to_string()
+                    } else {
+                        format!("an integer from 0 to {MAX_COUNT}")
+                    };
+                    return bad(format!("extra.{key}"), format!("{v}: expected {want}"));
+                }
+            }
+        }
+        if let Some(v) = self.extra.get("asked") {
+            let ok = v
+                .as_array()
+                .is_some_and(|a| a.iter().all(|x| x.is_string()));
+            if !ok {
+                return bad(
+                    "extra.asked".into(),
+                    format!("{v}: expected a list of instance names"),
+                );
+            }
+        }
         if n_classes > 0 && m.dim == 0 {
             return bad("memory.dim".into(), "0 with classes learned".into());
         }
@@ -404,6 +451,34 @@ mod tests {
                         serde_json::json!([3, 2]);
                 }),
                 "classifier.tensors.weight`: shape [3, 2], the memory needs [2, 3]",
+            ),
+            (
+                Box::new(|v| v["class_names"] = serde_json::json!(["a", "a"])),
+                "class_names[1]`: `a` appears twice",
+            ),
+            (
+                Box::new(|v| v["increments"] = u64::MAX.into()),
+                "increments`: 18446744073709551615: at most",
+            ),
+            (
+                Box::new(|v| v["extra"] = serde_json::json!({ "round": -1 })),
+                "extra.round`: -1: expected an integer from 0",
+            ),
+            (
+                Box::new(|v| v["extra"] = serde_json::json!({ "round": u64::MAX })),
+                "extra.round`: 18446744073709551615",
+            ),
+            (
+                Box::new(|v| v["extra"] = serde_json::json!({ "seed": "x" })),
+                "extra.seed`",
+            ),
+            (
+                Box::new(|v| v["extra"] = serde_json::json!({ "asked": [1, 2] })),
+                "extra.asked`: [1,2]: expected a list of instance names",
+            ),
+            (
+                Box::new(|v| v["version"] = 7.into()),
+                "state file of version 7; this build reads version",
             ),
         ];
         for (edit, want) in cases {
