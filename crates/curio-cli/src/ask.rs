@@ -93,6 +93,21 @@ fn images_folder(state: &Path) -> std::path::PathBuf {
     state.with_file_name(name)
 }
 
+/// `question-ID-K.png` or `.jpg`, as [`show`] names its copies.
+fn is_question_copy(name: &str) -> bool {
+    let Some(rest) = name.strip_prefix("question-") else {
+        return false;
+    };
+    let Some((stem, ext)) = rest.rsplit_once('.') else {
+        return false;
+    };
+    let digits = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
+    matches!(ext, "png" | "jpg")
+        && stem
+            .split_once('-')
+            .is_some_and(|(i, k)| digits(i) && digits(k))
+}
+
 /// Copies of the open question's first `n` images under names that say nothing
 /// (`question-ID-K.png`), replacing the last question's; their paths.
 fn show(
@@ -102,8 +117,15 @@ fn show(
     root: &Path,
     folder: &Path,
 ) -> Result<Vec<std::path::PathBuf>> {
-    let _ = std::fs::remove_dir_all(folder);
     std::fs::create_dir_all(folder)?;
+    // Only the copies this makes (`question-ID-K.ext`) are replaced; anything else put in the
+    // folder stays.
+    for e in std::fs::read_dir(folder)?.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if is_question_copy(&name) && e.file_type().is_ok_and(|t| t.is_file()) {
+            std::fs::remove_file(e.path())?;
+        }
+    }
     let mut out = Vec::new();
     for k in 0..n {
         if let Some((bytes, ext)) = session.open_image(id, k, root) {

@@ -370,11 +370,18 @@ kind = "margin"
         );
         text
     };
+    // A file of the user's beside the question's copies stays; an old copy is replaced.
+    let folder = dir.path().join("state.json.images");
+    std::fs::create_dir_all(&folder).unwrap();
+    std::fs::write(folder.join("my-notes.txt"), b"keep").unwrap();
+    std::fs::write(folder.join("question-9-1.png"), b"old").unwrap();
     let text = run(&feats, "state.json");
     assert!(
         text.contains("question 2:") && text.contains("new class `cup`"),
         "{text}"
     );
+    assert_eq!(std::fs::read(folder.join("my-notes.txt")).unwrap(), b"keep");
+    assert!(!folder.join("question-9-1.png").exists());
     let shown: Vec<&str> = text
         .lines()
         .filter(|l| l.contains("state.json.images/question-2-"))
