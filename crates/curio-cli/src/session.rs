@@ -65,6 +65,11 @@ impl Shown<'_> {
     /// `root` are read (symlinks resolved); an IDX image (`file#index`) is decoded and given as
     /// PNG.
     pub fn open_image(&self, id: u64, k: usize, root: &Path) -> Option<(Vec<u8>, &'static str)> {
+        // A root that is not absolute (say empty, when it could not be resolved) would let
+        // `starts_with` accept every path.
+        if !root.is_absolute() {
+            return None;
+        }
         let src = self.open.filter(|q| q.id == id)?.images.get(k)?;
         let under = |p: &Path| {
             let real = std::fs::canonicalize(p).ok()?;
@@ -651,5 +656,6 @@ mod image_tests {
         for k in 1..5 {
             assert!(s.open_image(id, k, &root).is_none(), "image {k}");
         }
+        assert!(s.open_image(id, 0, Path::new("")).is_none(), "an empty root is no root");
     }
 }
