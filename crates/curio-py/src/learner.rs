@@ -218,7 +218,15 @@ impl Learner {
     /// learner is the same, bit for bit, as without it. `rows` is how many feature rows the next
     /// instance is expected to bring (room is kept for them).
     fn draw_ahead(&mut self, py: Python<'_>, rows: usize) -> PyResult<()> {
+        /// Room kept for the next instance: at most this many values (16 GiB of float32).
+        const MAX_VALUES: u128 = 1 << 32;
         let o = self.owned("draw_ahead")?;
+        let dim = o.learner.memory().dim.max(1) as u128;
+        if rows as u128 * dim > MAX_VALUES {
+            return Err(PyValueError::new_err(format!(
+                "draw_ahead(rows={rows}): room for {rows} rows of {dim} values is more than {MAX_VALUES} values; give the number of feature rows the next instance brings"
+            )));
+        }
         let (learner, ahead, seed, round) = (&mut o.learner, &mut o.ahead, o.seed, o.round);
         py.allow_threads(|| ahead.draw(learner, seed, round, rows));
         Ok(())

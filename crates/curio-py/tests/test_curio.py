@@ -258,6 +258,9 @@ def test_bad_inputs_are_python_exceptions(tmp_path):
     assert np.array_equal(a.predict_proba(wide), a.predict_proba(np.ascontiguousarray(wide)))
     with pytest.raises(ValueError, match="7 columns"):
         a.learn(np.zeros((2, 7), np.float32), "two")
+    # Room for a trillion rows is refused, not an abort on a failed allocation.
+    with pytest.raises(ValueError, match=r"draw_ahead\(rows=1000000000000\)"):
+        a.draw_ahead(10**12)
     nan = x.copy()
     nan[1, 2] = np.nan
     with pytest.raises(ValueError, match="row 1, column 2"):
