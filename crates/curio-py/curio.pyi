@@ -71,7 +71,8 @@ def strategy(kind: str, **params: Any) -> Strategy:
     """The registered query strategy `kind` with its parameters (ValueError names a bad one)."""
 
 def kinds() -> Dict[str, List[str]]:
-    """Every registered kind, by role."""
+    """Every registered kind, by role; under "diagnostics", the query kinds that read the
+    candidates' true labels (bounds to compare with, never strategies to ask a person by)."""
 
 def extract(
     config: Config,

@@ -656,6 +656,9 @@ mod image_tests {
         for k in 1..5 {
             assert!(s.open_image(id, k, &root).is_none(), "image {k}");
         }
-        assert!(s.open_image(id, 0, Path::new("")).is_none(), "an empty root is no root");
+        assert!(
+            s.open_image(id, 0, Path::new("")).is_none(),
+            "an empty root is no root"
+        );
     }
 }

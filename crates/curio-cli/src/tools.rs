@@ -156,13 +156,27 @@ pub fn label_studio(
     crate::label_studio::serve(&mut cfg, cache, &opts, registry)
 }
 
-/// `list`: every registered kind, by role.
+/// `list`: every registered kind, by role; the diagnostics that read the true labels marked.
 pub fn list(registry: &Registry) -> String {
-    registry
+    let diagnostics = registry.diagnostics();
+    let mut out: String = registry
         .kinds()
         .into_iter()
-        .map(|(role, kinds)| format!("{role}: {}\n", kinds.join(", ")))
-        .collect()
+        .map(|(role, kinds)| {
+            let kinds: Vec<String> = kinds
+                .into_iter()
+                .map(|k| match diagnostics.contains(&k) {
+                    true => format!("{k}*"),
+                    false => k,
+                })
+                .collect();
+            format!("{role}: {}\n", kinds.join(", "))
+        })
+        .collect();
+    if !diagnostics.is_empty() {
+        out.push_str("* a diagnostic: it reads the candidates' true labels (a bound to compare with, never a strategy to ask a person by)\n");
+    }
+    out
 }
 
 /// The warning for an image smaller than the network's input on either side: it is upscaled,
@@ -224,6 +238,21 @@ pub fn classify(cache: &Path, images: &[PathBuf], input_size: usize) -> Result<(
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_diagnostics_are_marked_in_the_list() {
+        let out = super::list(&curio_registry::Registry::with_builtins());
+        let query = out.lines().find(|l| l.starts_with("query strategy: ")).unwrap();
+        assert!(
+            query.contains("oracle-novel*") && query.contains("oracle-gate*"),
+            "{out}"
+        );
+        assert!(
+            query.contains("margin,") && !query.contains("margin*"),
+            "{out}"
+        );
+        assert!(out.contains("* a diagnostic: it reads"), "{out}");
+    }
+
     #[test]
     fn a_small_image_is_warned_of() {
         let p = std::path::Path::new("dot.png");

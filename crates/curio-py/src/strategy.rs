@@ -67,14 +67,18 @@ pub fn strategy(kind: &str, params: Option<&Bound<'_, PyDict>>) -> PyResult<Stra
     Ok(Strategy { inner })
 }
 
-/// kinds() -> dict: every registered kind, by role.
+/// kinds() -> dict: every registered kind, by role; under "diagnostics", the query kinds that
+/// read the candidates' true labels (bounds to compare with, never strategies to ask by).
 #[pyfunction]
 pub fn kinds() -> std::collections::BTreeMap<String, Vec<String>> {
-    registry()
+    let r = registry();
+    let mut out: std::collections::BTreeMap<String, Vec<String>> = r
         .kinds()
         .into_iter()
         .map(|(r, k)| (r.to_string(), k))
-        .collect()
+        .collect();
+    out.insert("diagnostics".into(), r.diagnostics());
+    out
 }
 
 #[pymethods]

@@ -247,6 +247,12 @@ def test_drawing_ahead_on_a_thread_learns_the_same_bits(tmp_path):
     assert all(np.array_equal(a[k], b[k]) for k in ("means", "variances", "counts"))
 
 
+def test_kinds_mark_the_diagnostics():
+    k = curio.kinds()
+    assert {"oracle-novel", "oracle-gate"} <= set(k["diagnostics"]), k
+    assert "margin" in k["query strategy"] and "margin" not in k["diagnostics"], k
+
+
 def test_bad_inputs_are_python_exceptions(tmp_path):
     rng = np.random.default_rng(0)
     x = rng.normal(size=(4, 6)).astype(np.float32)

@@ -584,6 +584,18 @@ impl Registry {
         .collect()
     }
 
+    /// The query kinds that are diagnostics (built with their defaults, they
+    /// [read the true labels](QueryStrategy::reads_labels)), sorted.
+    pub fn diagnostics(&self) -> Vec<String> {
+        self.kinds_of(role::QUERY)
+            .into_iter()
+            .filter(|k| {
+                self.query(&Component::kind(k))
+                    .is_ok_and(|q| q.reads_labels())
+            })
+            .collect()
+    }
+
     /// The registered kinds of `role` (a [`role`] constant), sorted; none for another name.
     pub fn kinds_of(&self, role: &str) -> Vec<String> {
         fn keys<T: ?Sized>(t: &Table<T>) -> Vec<String> {
