@@ -241,6 +241,8 @@ pub(crate) fn exists_or_not_found(p: &Path, what: &str) -> PyResult<()> {
 /// features; `evaluate` runs Curio's protocol with built-in and Python strategies.
 #[pymodule]
 fn curio(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    // Refused as the command line refuses it, before anything runs with the kernels it meant.
+    curio_core::kernels::setting().map_err(PyValueError::new_err)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_class::<learner::Learner>()?;
     m.add_class::<strategy::Strategy>()?;

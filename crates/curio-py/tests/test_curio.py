@@ -247,6 +247,18 @@ def test_drawing_ahead_on_a_thread_learns_the_same_bits(tmp_path):
     assert all(np.array_equal(a[k], b[k]) for k in ("means", "variances", "counts"))
 
 
+def test_a_bad_kernel_setting_is_refused_at_import():
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, CURIO_KERNELS="fastest")
+    run = subprocess.run([sys.executable, "-c", "import curio"], env=env, capture_output=True, text=True)
+    assert run.returncode != 0 and 'CURIO_KERNELS = "fastest"' in run.stderr, run.stderr
+    env["CURIO_KERNELS"] = "portable"
+    assert subprocess.run([sys.executable, "-c", "import curio"], env=env).returncode == 0
+
+
 def test_kinds_mark_the_diagnostics():
     k = curio.kinds()
     assert {"oracle-novel", "oracle-gate"} <= set(k["diagnostics"]), k
