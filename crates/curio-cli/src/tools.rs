@@ -241,7 +241,10 @@ mod tests {
     #[test]
     fn the_diagnostics_are_marked_in_the_list() {
         let out = super::list(&curio_registry::Registry::with_builtins());
-        let query = out.lines().find(|l| l.starts_with("query strategy: ")).unwrap();
+        let query = out
+            .lines()
+            .find(|l| l.starts_with("query strategy: "))
+            .unwrap();
         assert!(
             query.contains("oracle-novel*") && query.contains("oracle-gate*"),
             "{out}"

@@ -24,6 +24,23 @@ pub struct Preprocessing {
     pub scale: f32,
 }
 
+impl std::fmt::Display for Preprocessing {
+    /// As a person reads it: `224 px after resizing the shorter side to 256, pixels x 0.0039,
+    /// minus mean [0.485, 0.456, 0.406], over std [0.229, 0.224, 0.225]`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} px", self.input_size)?;
+        match self.resize_shorter {
+            Some(r) => write!(f, " after resizing the shorter side to {r}")?,
+            None => write!(f, " (resized straight)")?,
+        }
+        write!(
+            f,
+            ", pixels x {}, minus mean {:?}, over std {:?}",
+            self.scale, self.mean, self.std
+        )
+    }
+}
+
 /// Role 1: turns decoded RGB images into feature vectors (one row per image).
 pub trait FeatureExtractor: Send + Sync {
     /// A stable name, e.g. `efficientnet-lite0`.

@@ -210,8 +210,8 @@ impl Extraction {
             ),
             (
                 "preprocessing",
-                format!("{:?}", meta.preprocessing),
-                format!("{:?}", self.net.preprocessing()),
+                meta.preprocessing.to_string(),
+                self.net.preprocessing().to_string(),
             ),
             ("data set", meta.dataset.clone(), self.index.name.clone()),
             ("split", meta.split.clone(), self.index.split.clone()),
@@ -458,6 +458,14 @@ mod tests {
         other.split = "every 3rd view".into();
         let e = ex.check(&other, &path).unwrap_err().to_string();
         assert!(e.contains("split") && e.contains("every 3rd view"), "{e}");
+        let mut other = file.meta.clone();
+        other.preprocessing.input_size = 3;
+        let e = ex.check(&other, &path).unwrap_err().to_string();
+        assert!(
+            e.contains("preprocessing `3 px (resized straight), pixels x 1, minus mean [0.0, 0.0, 0.0], over std [1.0, 1.0, 1.0]`")
+                && e.contains("`2 px") && !e.contains("Preprocessing {"),
+            "{e}"
+        );
         let mut other = file.meta.clone();
         other.instances.pop();
         let e = ex.check(&other, &path).unwrap_err().to_string();
