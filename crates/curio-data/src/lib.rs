@@ -119,9 +119,16 @@ impl DatasetSpec {
     pub fn load(&self) -> Result<DatasetIndex, DataError> {
         let root = self.root();
         if !root.exists() {
+            let mut what = "the data set root (dataset.root, or --root)".to_string();
+            if root.is_relative() {
+                let here = std::env::current_dir().map_or("?".into(), |d| d.display().to_string());
+                what = format!(
+                    "the data set root, relative to the folder curio runs in ({here}); give --root /path/to/the/data set or an absolute dataset.root"
+                );
+            }
             return Err(DataError::NotFound {
                 path: root.to_path_buf(),
-                what: "the data set root (dataset.root, or --root)".into(),
+                what,
             });
         }
         match self {
@@ -177,5 +184,29 @@ impl DataError {
             path: path.into(),
             message: message.into(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_missing_relative_root_says_what_it_is_relative_to() {
+        let spec = |root: &str| DatasetSpec::Eth80 {
+            root: root.into(),
+            split: Default::default(),
+        };
+        let e = spec("data/no-such-eth80").load().unwrap_err().to_string();
+        let here = std::env::current_dir().unwrap().display().to_string();
+        assert!(
+            e.contains("data/no-such-eth80") && e.contains(&here) && e.contains("--root"),
+            "{e}"
+        );
+        let e = spec("/no/such/eth80").load().unwrap_err().to_string();
+        assert!(
+            e.contains("/no/such/eth80") && e.contains("dataset.root, or --root"),
+            "{e}"
+        );
     }
 }
