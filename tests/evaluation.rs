@@ -622,3 +622,55 @@ fn a_default_changed_in_code_is_a_new_run_and_a_parameter_as_written_counts_too(
     assert_ne!(written, changed);
     assert!(!reused);
 }
+
+/// A strategy that fails at its first choice, counting its calls.
+#[derive(Debug)]
+struct Fails(std::sync::Arc<std::sync::atomic::AtomicUsize>);
+
+impl curio_core::QueryStrategy for Fails {
+    fn name(&self) -> &str {
+        "fails"
+    }
+    fn scores(
+        &self,
+        _: &dyn curio_core::LearnerView,
+        _: &[curio_core::Candidate<'_>],
+    ) -> curio_core::Result<Option<Vec<f64>>> {
+        self.0.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        // Long enough that the runs under way overlap.
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        Err(curio_core::CurioError::Other("the strategy broke".into()))
+    }
+}
+
+#[test]
+fn a_failing_run_stops_the_evaluation_instead_of_running_every_other_first() {
+    let Some(prep) = prepared() else { return };
+    let cfg = CONFIG
+        .replace(
+            "seeds = [0, 1]",
+            "seeds = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11]",
+        )
+        .replace(
+            "name = \"softmax\"\nkind = \"softmax\"",
+            "name = \"fails\"\nkind = \"fails\"",
+        );
+    let cfg = EvalConfig::parse(&cfg, "inline.toml".as_ref()).unwrap();
+    let calls = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let mut r = registry();
+    let c = calls.clone();
+    r.register_query(
+        "fails",
+        Box::new(move |_| Ok(Box::new(Fails(c.clone())) as Box<dyn curio_core::QueryStrategy>)),
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let e = evaluate(&cfg, &prep, dir.path(), &r, &EvalOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("the strategy broke"), "{e}");
+    let n = calls.load(std::sync::atomic::Ordering::SeqCst);
+    // Each failing run calls it once; after the first failure only the runs under way finish.
+    assert!(
+        n <= rayon::current_num_threads(),
+        "{n} failing runs of 12 started on {} threads",
+        rayon::current_num_threads()
+    );
+}

@@ -318,6 +318,8 @@ pub fn evaluate_selected(
         ));
     }
     let computed = std::sync::atomic::AtomicUsize::new(0);
+    // Set by the first run that fails: no run starts after it (those under way finish).
+    let failed = std::sync::atomic::AtomicBool::new(false);
     let stopped = || {
         opts.stop
             .as_ref()
@@ -331,16 +333,20 @@ pub fn evaluate_selected(
         );
         b
     });
-    let results: Vec<Result<RunRecord, EvalError>> = jobs
+    // `Ok(None)`: not run, because another run had failed.
+    let results: Vec<Result<Option<RunRecord>, EvalError>> = jobs
         .into_par_iter()
-        .map(|job| {
+        .map(|job| -> Result<Option<RunRecord>, EvalError> {
             let (name, strat, _) = &strategies[job.strategy];
             let (seed, fp, path) = (job.seed, job.fingerprint, job.path);
             if let Some(r) = job.done {
                 if let Some(b) = &bar {
                     b.inc(1);
                 }
-                return Ok(r);
+                return Ok(Some(r));
+            }
+            if failed.load(std::sync::atomic::Ordering::SeqCst) {
+                return Ok(None);
             }
             if stopped() {
                 return Err(EvalError::Interrupted {
@@ -362,7 +368,8 @@ pub fn evaluate_selected(
                 seed,
                 registry,
                 fp,
-            )?;
+            )
+            .inspect_err(|_| failed.store(true, std::sync::atomic::Ordering::SeqCst))?;
             write_atomic(
                 &path,
                 serde_json::to_string_pretty(&r).expect("json").as_bytes(),
@@ -379,22 +386,34 @@ pub fn evaluate_selected(
             } else {
                 opts.say(&format!("  {line}"));
             }
-            Ok(r)
+            Ok(Some(r))
         })
         .collect();
+    let finished = results.iter().filter(|r| matches!(r, Ok(Some(_)))).count();
     if let Some(b) = &bar {
-        b.finish();
+        // The bar shows what finished, not its full length, when runs are missing.
+        match finished == results.len() {
+            true => b.finish(),
+            false => {
+                b.abandon_with_message(format!("{finished} of {} runs finished", results.len()))
+            }
+        }
     }
     if results
         .iter()
         .any(|r| matches!(r, Err(EvalError::Interrupted { .. })))
     {
         return Err(EvalError::Interrupted {
-            finished: results.iter().filter(|r| r.is_ok()).count(),
+            finished,
             total: results.len(),
         });
     }
-    let runs: Vec<RunRecord> = results.into_iter().collect::<Result<_, _>>()?;
+    let runs: Vec<RunRecord> = results
+        .into_iter()
+        .collect::<Result<Vec<_>, _>>()?
+        .into_iter()
+        .collect::<Option<_>>()
+        .ok_or_else(|| EvalError::Other("a run failed".into()))?;
     if matches!(select, Select::Only(_)) {
         return Ok(None);
     }
