@@ -231,6 +231,12 @@ impl QueryStrategy for PyStrategy {
                         scores.len()
                     )));
                 }
+                // A NaN would silently sort last (always the same pick, no fallback counted).
+                if let Some(k) = scores.iter().position(|v| v.is_nan()) {
+                    return Err(PyValueError::new_err(format!(
+                        "{name}.scores returned NaN for candidate {k}: return None when there is no information (a random choice, counted as a fallback)"
+                    )));
+                }
                 Ok(Some(scores))
             },
         )

@@ -307,6 +307,11 @@ class WrongCount:
         return [0.0] * (len(candidates) + 1)
 
 
+class NaNScores:
+    def scores(self, learner, candidates):
+        return [float("nan")] * len(candidates)
+
+
 class Raises:
     def __init__(self):
         self.calls = 0
@@ -324,6 +329,9 @@ def test_broken_python_strategies_stop_the_evaluation_with_their_error(tmp_path)
     with pytest.raises(ValueError, match="returned 6 scores for 5 candidates"):
         curio.evaluate(str(config), out=tmp_path / "wrong", cache_dir=CACHE,
                        strategies={"wrong": WrongCount()}, progress=False)
+    with pytest.raises(ValueError, match="returned NaN for candidate 0"):
+        curio.evaluate(str(config), out=tmp_path / "nan", cache_dir=CACHE,
+                       strategies={"nan": NaNScores()}, progress=False)
     with pytest.raises(KeyError, match="my strategy broke") as e:
         curio.evaluate(str(config), out=tmp_path / "raises", cache_dir=CACHE,
                        strategies={"raises": Raises()}, progress=False)
