@@ -141,6 +141,32 @@ pub fn guess(
     Ok(Some((name, mean[best] as f64)))
 }
 
+/// The state after a round: `learner` (which learned the round's answer when `learned`) with
+/// `names` and `before`'s extra changed by `edit`, written atomically to `path`; it and the
+/// sha256 of what was written. When writing fails the learner is put back as `before` holds it,
+/// so nothing is learned that is not on disk. Shared by `curio ask` and `curio label-studio`.
+pub(crate) fn save_round(
+    learner: &mut Learner,
+    before: &LearnerState,
+    names: Vec<String>,
+    path: &Path,
+    learned: bool,
+    edit: impl FnOnce(&mut serde_json::Map<String, serde_json::Value>),
+) -> Result<(LearnerState, String)> {
+    let mut next = LearnerState::capture(learner, &before.learner, names);
+    next.extra = before.extra.clone();
+    edit(&mut next.extra);
+    match next.save(path) {
+        Ok(digest) => Ok((next, digest)),
+        Err(e) => {
+            if learned {
+                learner.restore(before.memory.clone(), &before.classifier, before.increments)?;
+            }
+            Err(e.into())
+        }
+    }
+}
+
 /// The extractor that made the features (its name and weights fingerprint), when known.
 fn extractor_id(prep: &curio_eval::Prepared) -> Option<String> {
     prep.features
@@ -439,19 +465,18 @@ impl<'a> Session<'a> {
             asked.push(self.prep.names[q.instance].clone());
         }
         let round = self.round + 1;
-        let mut next = LearnerState::capture(&self.learner, &self.state.learner, names);
-        next.extra = self.state.extra.clone();
-        next.extra.insert("round".into(), round.into());
-        next.extra
-            .insert("asked".into(), serde_json::to_value(&asked)?);
-        if let Err(e) = next.save(&self.path) {
-            if answer.is_some() {
-                let s = &self.state;
-                self.learner
-                    .restore(s.memory.clone(), &s.classifier, s.increments)?;
-            }
-            return Err(e.into());
-        }
+        let asked_json = serde_json::to_value(&asked)?;
+        let (next, _) = save_round(
+            &mut self.learner,
+            &self.state,
+            names,
+            &self.path,
+            answer.is_some(),
+            |extra| {
+                extra.insert("round".into(), round.into());
+                extra.insert("asked".into(), asked_json);
+            },
+        )?;
         self.state = next;
         self.round = round;
         self.asked = asked;

@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
+use common::{host_of, http};
 use curio_testkit::system::shared;
 
 mod common;
@@ -83,38 +84,6 @@ fn start(cfg: &Path, feats: &Path, state: &Path) -> (Running, String) {
 }
 
 /// `host:port` of a URL.
-fn host_of(url: &str) -> String {
-    url.trim_start_matches("http://")
-        .split('/')
-        .next()
-        .unwrap()
-        .to_string()
-}
-
-/// One HTTP/1.1 request with `Connection: close`: (status, body).
-fn http(url: &str, method: &str, path: &str, body: &[u8]) -> (u16, String) {
-    let host = host_of(url);
-    let mut s = TcpStream::connect(&host).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
-    write!(
-        s,
-        "{method} {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
-        body.len()
-    )
-    .unwrap();
-    s.write_all(body).unwrap();
-    let mut raw = Vec::new();
-    let _ = s.read_to_end(&mut raw);
-    let text = String::from_utf8_lossy(&raw).into_owned();
-    let status = text
-        .split_whitespace()
-        .nth(1)
-        .and_then(|c| c.parse().ok())
-        .unwrap_or(0);
-    let body = text.split_once("\r\n\r\n").map_or("", |x| x.1).to_string();
-    (status, body)
-}
-
 /// The response headers of a GET, lower-cased.
 fn raw_headers(url: &str, path: &str) -> String {
     let host = host_of(url);

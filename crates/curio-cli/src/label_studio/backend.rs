@@ -442,22 +442,18 @@ impl Backend {
             )?;
         }
         let round = self.round + 1;
-        let mut next = LearnerState::capture(&self.learner, &self.state.learner, names);
-        next.extra = self.state.extra.clone();
-        next.extra.insert("round".into(), round.into());
-        next.extra
-            .insert("label_studio".into(), serde_json::to_value(&ledger)?);
-        let digest = match next.save(&self.path) {
-            Ok(d) => d,
-            Err(e) => {
-                if label.is_some() {
-                    let s = &self.state;
-                    self.learner
-                        .restore(s.memory.clone(), &s.classifier, s.increments)?;
-                }
-                return Err(e.into());
-            }
-        };
+        let ledger_json = serde_json::to_value(&ledger)?;
+        let (next, digest) = crate::session::save_round(
+            &mut self.learner,
+            &self.state,
+            names,
+            &self.path,
+            label.is_some(),
+            |extra| {
+                extra.insert("round".into(), round.into());
+                extra.insert("label_studio".into(), ledger_json);
+            },
+        )?;
         self.version = digest[..16].to_string();
         self.state = next;
         self.round = round;

@@ -64,7 +64,12 @@ pub fn launch(url: &str, dir: &Path) -> (Browser, DevTools) {
         .next()
         .unwrap()
         .to_string();
-    let (_, list) = get(&format!("127.0.0.1:{port}"), "/json/list");
+    let (_, list) = super::http(
+        &format!("http://127.0.0.1:{port}"),
+        "GET",
+        "/json/list",
+        b"",
+    );
     let targets: serde_json::Value = serde_json::from_str(&list).unwrap();
     let page_ws = targets
         .as_array()
@@ -76,30 +81,6 @@ pub fn launch(url: &str, dir: &Path) -> (Browser, DevTools) {
         .to_string();
     let (ws, _) = tungstenite::connect(page_ws.as_str()).unwrap();
     (browser, DevTools { ws, next: 0 })
-}
-
-/// A plain GET with `Connection: close`: (status, body).
-fn get(host: &str, path: &str) -> (u16, String) {
-    use std::io::{Read, Write};
-    let mut s = TcpStream::connect(host).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
-    write!(
-        s,
-        "GET {path} HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n"
-    )
-    .unwrap();
-    let mut raw = Vec::new();
-    let _ = s.read_to_end(&mut raw);
-    let text = String::from_utf8_lossy(&raw).into_owned();
-    let status = text
-        .split_whitespace()
-        .nth(1)
-        .and_then(|c| c.parse().ok())
-        .unwrap_or(0);
-    (
-        status,
-        text.split_once("\r\n\r\n").map_or("", |x| x.1).to_string(),
-    )
 }
 
 /// Chromium's DevTools over a WebSocket.
