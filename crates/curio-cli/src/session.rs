@@ -141,6 +141,17 @@ pub fn guess(
     Ok(Some((name, mean[best] as f64)))
 }
 
+/// The label of the class `name` in `names`, added at the end when new; and whether it was.
+pub(crate) fn label_for(names: &mut Vec<String>, name: &str) -> (usize, bool) {
+    match names.iter().position(|c| c == name) {
+        Some(l) => (l, false),
+        None => {
+            names.push(name.to_string());
+            (names.len() - 1, true)
+        }
+    }
+}
+
 /// The state after a round: `learner` (which learned the round's answer when `learned`) with
 /// `names` and `before`'s extra changed by `edit`, written atomically to `path`; it and the
 /// sha256 of what was written. When writing fails the learner is put back as `before` holds it,
@@ -451,14 +462,8 @@ impl<'a> Session<'a> {
             self.ahead.discard(&mut self.learner);
         }
         if let Some(name) = answer {
-            let label = match names.iter().position(|c| c == name) {
-                Some(l) => l,
-                None => {
-                    names.push(name.to_string());
-                    new = true;
-                    names.len() - 1
-                }
-            };
+            let (label, added) = label_for(&mut names, name);
+            new = added;
             let features = self.prep.instances[q.instance].view();
             self.ahead
                 .learn(&mut self.learner, self.seed, self.round, features, label)?;

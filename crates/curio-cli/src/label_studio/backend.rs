@@ -425,14 +425,8 @@ impl Backend {
                 .collect();
             self.features_of(&images)?;
             let x = self.matrix(&scored.sha256);
-            let label_id = match names.iter().position(|c| c == l) {
-                Some(k) => k,
-                None => {
-                    names.push(l.clone());
-                    new = true;
-                    names.len() - 1
-                }
-            };
+            let (label_id, added) = crate::session::label_for(&mut names, l);
+            new = added;
             RoundDraws::default().learn(
                 &mut self.learner,
                 self.seed,
