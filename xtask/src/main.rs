@@ -42,7 +42,7 @@ fn main_job(cache: &std::path::Path, out: PathBuf, registry: &curio_cli::Registr
     eprintln!("setup: Fashion-MNIST at {}", data.display());
     let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     let eval = curio_cli::Command::Eval {
-        out,
+        out: Some(out),
         inputs: curio_cli::cli::EvalInputs {
             config: repo.join("configs/default.toml"),
             root: Some(data),

@@ -27,9 +27,9 @@ pub enum Command {
     /// Run an evaluation: every strategy of the config for every seed, then results.json,
     /// report.md and the figures (resumes from finished runs).
     Eval {
-        /// Output directory.
-        #[arg(long)]
-        out: PathBuf,
+        /// Output directory (with `--slurm DIR`, the plan's folder is the output instead).
+        #[arg(long, required_unless_present = "slurm", conflicts_with = "slurm")]
+        out: Option<PathBuf>,
         /// The config and how it runs.
         #[command(flatten)]
         inputs: EvalInputs,
@@ -314,4 +314,27 @@ pub struct LabelStudioArgs {
     /// Read tasks' local image paths under this folder (none are read otherwise).
     #[arg(long)]
     pub local_root: Option<PathBuf>,
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    #[test]
+    fn eval_takes_out_or_slurm_and_not_both() {
+        let parse = |args: &[&str]| {
+            super::Cli::try_parse_from(["curio", "eval", "--config", "c.toml"].iter().chain(args))
+        };
+        assert!(
+            parse(&["--slurm", "plan"]).is_ok(),
+            "--slurm DIR is the output"
+        );
+        assert!(parse(&["--out", "runs"]).is_ok());
+        let e = parse(&[]).unwrap_err().to_string();
+        assert!(e.contains("--out"), "{e}");
+        let e = parse(&["--out", "runs", "--slurm", "plan"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--out") && e.contains("--slurm"), "{e}");
+    }
 }

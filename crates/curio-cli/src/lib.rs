@@ -99,7 +99,13 @@ pub fn run(cmd: Command, cache: &Path, registry: &Registry) -> anyhow::Result<()
     use cli::SlurmCmd;
     curio_core::kernels::setting().map_err(anyhow::Error::msg)?;
     match cmd {
-        Command::Eval { out, inputs } => evaluate::eval(cache, &inputs, &out, registry),
+        Command::Eval { out, inputs } => {
+            // Without --out, --slurm DIR is given (clap requires one): the plan holds the output.
+            let out = out
+                .or_else(|| inputs.slurm.slurm.clone())
+                .unwrap_or_default();
+            evaluate::eval(cache, &inputs, &out, registry)
+        }
         Command::Sweep { out, inputs } => evaluate::sweep(cache, &inputs, &out, registry),
         Command::Merge { dir } => evaluate::merge(&dir, registry),
         Command::Compare { first, second } => evaluate::compare(&first, &second),

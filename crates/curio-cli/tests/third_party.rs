@@ -358,8 +358,6 @@ fn a_third_party_strategy_runs_through_every_command() {
             "eval",
             "--config",
             &s(&config),
-            "--out",
-            &s(&work.join("unused")),
             "--slurm",
             &s(&plan_dir),
             "--runs-per-task",
