@@ -9,7 +9,7 @@ use std::net::SocketAddr;
 use std::sync::mpsc;
 
 use anyhow::{Context, Result};
-use http_body_util::{BodyExt, Full, Limited};
+use http_body_util::{BodyExt, Full};
 use hyper::body::{Bytes, Incoming};
 use hyper::server::conn::http1;
 use hyper::service::service_fn;
@@ -110,17 +110,39 @@ async fn accept(listener: std::net::TcpListener, tx: mpsc::Sender<Call>, max_bod
     }
 }
 
+/// How much of a body over the cap is read (and dropped) so that the client, still sending,
+/// gets the answer rather than a reset connection.
+const DRAIN: usize = 64 * 1024 * 1024;
+
+/// The body, or `None` when it is over `max` bytes (then up to [`DRAIN`] more are read and
+/// dropped) or cannot be read.
+async fn read_capped(mut body: Incoming, max: usize) -> Option<Vec<u8>> {
+    let mut out = Vec::new();
+    let mut seen = 0usize;
+    while let Some(frame) = body.frame().await {
+        let frame = frame.ok()?;
+        if let Some(data) = frame.data_ref() {
+            seen += data.len();
+            if seen <= max {
+                out.extend_from_slice(data);
+            } else if seen > max + DRAIN {
+                return None;
+            }
+        }
+    }
+    (seen <= max).then_some(out)
+}
+
 async fn handle(
     req: Request<Incoming>,
     tx: mpsc::Sender<Call>,
     max_body: usize,
 ) -> Result<Response<Full<Bytes>>, Infallible> {
     let (parts, body) = req.into_parts();
-    let body = tokio::time::timeout(BODY_TIMEOUT, Limited::new(body, max_body).collect())
+    let body = tokio::time::timeout(BODY_TIMEOUT, read_capped(body, max_body))
         .await
         .ok()
-        .and_then(|b| b.ok())
-        .map(|b| b.to_bytes().to_vec());
+        .flatten();
     let url = parts
         .uri
         .path_and_query()
