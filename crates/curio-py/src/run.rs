@@ -157,9 +157,11 @@ fn code_digest(py: Python<'_>, obj: &Bound<'_, PyAny>) -> PyResult<Option<String
 /// optionally `select(learner, candidates, k, seed)`); they run after the config's strategies,
 /// inside the protocol, see only the learner (read-only) and the candidates' features, and are
 /// reported and compared seed by seed like any other. An exception in one stops the evaluation
-/// and is raised with its traceback; finished runs stay on disk. Python strategies' code is not
-/// part of a run's fingerprint: its class's source and plain attributes are (a class whose source
-/// cannot be read is run afresh every time).
+/// and is raised with its traceback; finished runs stay on disk. A Python strategy's code is
+/// part of its runs' fingerprints: the source of its class and of every base class, the source
+/// of the modules defining them (their helper functions), and its attributes (`__dict__` and
+/// `__slots__`; arrays by dtype, shape and bytes). A class whose source cannot be read is run
+/// afresh every time.
 #[pyfunction]
 #[pyo3(signature = (config, *, out, root=None, features=None, strategies=None, cache_dir=None, skip_unreadable=false, progress=true))]
 #[allow(clippy::too_many_arguments)]

@@ -399,6 +399,57 @@ def test_ctrl_c_stops_evaluate_and_keeps_the_finished_runs(tmp_path):
     assert len(res["runs"]) == 12
 
 
+def test_a_strategys_bases_helpers_slots_and_arrays_are_in_its_fingerprint(tmp_path, monkeypatch):
+    import importlib
+    import sys
+
+    config = tmp_path / "eval.toml"
+    config.write_text(CONFIG.replace("seeds = [0, 1]", "seeds = [0]"))
+    module = tmp_path / "my_strategies.py"
+    source = """
+import numpy as np
+
+
+def helper():
+    return 0.0
+
+
+class Base:
+    def bonus(self):
+        return 0.0
+
+
+class Mine(Base):
+    __slots__ = ("weight", "w")
+
+    def __init__(self, weight, w):
+        self.weight = weight
+        self.w = w
+
+    def scores(self, learner, candidates):
+        return [float(c.shape[0]) + self.bonus() + helper() for c in candidates]
+"""
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(sys, "dont_write_bytecode", True)  # rewritten within a second
+
+    def fingerprint(text, weight=1.0, w=(1.0, 2.0)):
+        module.write_text(text)
+        mod = importlib.reload(importlib.import_module("my_strategies"))
+        res = curio.evaluate(str(config), out=tmp_path / "out", cache_dir=CACHE,
+                             strategies={"mine": mod.Mine(weight, np.array(w))}, progress=False)
+        return [r["fingerprint"] for r in res["runs"] if r["strategy"] == "mine"]
+
+    first = fingerprint(source)
+    assert fingerprint(source) == first  # the same code and values: reused
+    for what, other in [
+        ("a base class", fingerprint(source.replace("return 0.0\n\n\nclass Mine", "return 1.0\n\n\nclass Mine"))),
+        ("a helper", fingerprint(source.replace("def helper():\n    return 0.0", "def helper():\n    return 2.0"))),
+        ("a slot", fingerprint(source, weight=2.0)),
+        ("an array", fingerprint(source, w=(1.0, 3.0))),
+    ]:
+        assert other != first, what
+
+
 def test_runs_of_a_changed_python_strategy_are_not_reused(tmp_path):
     config = tmp_path / "eval.toml"
     config.write_text(CONFIG.replace("seeds = [0, 1]", "seeds = [0]"))
