@@ -57,9 +57,9 @@ class Strategy:
 
     @property
     def name(self) -> str: ...
-    def scores(self, learner: Learner, candidates: Sequence[ArrayLike]) -> Optional[List[float]]:
+    def scores(self, learner: Learner, candidates: List[ArrayLike]) -> Optional[List[float]]:
         """One score per candidate (higher is asked first), or None: no information."""
-    def select(self, learner: Learner, candidates: Sequence[ArrayLike], k: int, seed: int) -> List[int]:
+    def select(self, learner: Learner, candidates: List[ArrayLike], k: int, seed: int) -> List[int]:
         """The positions of the k chosen candidates, best first."""
 
 class PythonStrategy(Protocol):
