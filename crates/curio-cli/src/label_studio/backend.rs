@@ -246,16 +246,27 @@ impl Backend {
         &self.state.class_names
     }
 
+    /// Whether the features of the image with sha256 `digest` are in memory, reading them
+    /// from the cache into memory when they are there.
+    fn held(&mut self, digest: &str) -> bool {
+        if self.features.contains_key(digest) {
+            return true;
+        }
+        match self.cache.get(digest) {
+            Some(f) => {
+                self.features.insert(digest.to_string(), f);
+                true
+            }
+            None => false,
+        }
+    }
+
     /// The features of images given as (task, reference, sha256, bytes): from memory, the
     /// cache, or the backbone (undecodable bytes are refused naming the task and the image).
     fn features_of(&mut self, images: &[(u64, String, String, Option<Vec<u8>>)]) -> Result<()> {
-        let mut todo: Vec<(String, image::RgbImage)> = Vec::new();
+        let (mut digests, mut decoded): (Vec<String>, Vec<image::RgbImage>) = Default::default();
         for (task, reference, digest, bytes) in images {
-            if self.features.contains_key(digest) || todo.iter().any(|(d, _)| d == digest) {
-                continue;
-            }
-            if let Some(f) = self.cache.get(digest) {
-                self.features.insert(digest.clone(), f);
+            if digests.contains(digest) || self.held(digest) {
                 continue;
             }
             let bytes = match bytes {
@@ -271,12 +282,12 @@ impl Backend {
                     format!("task {task}: image `{reference}` cannot be decoded: {e}"),
                 )
             })?;
-            todo.push((digest.clone(), img.to_rgb8()));
+            digests.push(digest.clone());
+            decoded.push(img.to_rgb8());
         }
-        for chunk in todo.chunks(32) {
-            let imgs: Vec<image::RgbImage> = chunk.iter().map(|(_, i)| i.clone()).collect();
-            let x = self.net.extract(&imgs)?;
-            for ((digest, _), row) in chunk.iter().zip(x.rows()) {
+        for (ds, imgs) in digests.chunks(32).zip(decoded.chunks(32)) {
+            let x = self.net.extract(imgs)?;
+            for (digest, row) in ds.iter().zip(x.rows()) {
                 let row = row.to_vec();
                 if row.iter().any(|v| !v.is_finite()) {
                     bail!(
@@ -307,13 +318,14 @@ impl Backend {
         let mut images = Vec::new();
         let mut scored = Vec::new();
         for t in tasks {
-            let known = self.tasks.tasks.get(&t.id).filter(|s| s.images == t.images);
+            let known = self
+                .tasks
+                .tasks
+                .get(&t.id)
+                .filter(|s| s.images == t.images)
+                .cloned();
             let sha256: Vec<String> = match known {
-                Some(s)
-                    if s.sha256
-                        .iter()
-                        .all(|d| self.features.contains_key(d) || self.cache.get(d).is_some()) =>
-                {
+                Some(s) if s.sha256.iter().all(|d| self.held(d)) => {
                     for (r, d) in s.images.iter().zip(&s.sha256) {
                         images.push((t.id, r.clone(), d.clone(), None));
                     }
