@@ -106,11 +106,15 @@ impl ImageStore {
     }
 
     fn get(&self, url: &str, to_studio: bool) -> Result<Vec<u8>, String> {
-        let agent = ureq::Agent::config_builder()
-            .timeout_global(Some(TIMEOUT))
-            .http_status_as_error(false)
-            .build()
-            .new_agent();
+        // One agent for the process: its connections are kept and reused across images.
+        static AGENT: std::sync::OnceLock<ureq::Agent> = std::sync::OnceLock::new();
+        let agent = AGENT.get_or_init(|| {
+            ureq::Agent::config_builder()
+                .timeout_global(Some(TIMEOUT))
+                .http_status_as_error(false)
+                .build()
+                .new_agent()
+        });
         let mut req = agent.get(url);
         if let (true, Some(key)) = (to_studio, &self.key) {
             req = req.header("Authorization", format!("Token {key}"));
