@@ -61,6 +61,8 @@ class Strategy:
         """One score per candidate (higher is asked first), or None: no information."""
     def select(self, learner: Learner, candidates: List[ArrayLike], k: int, seed: int) -> List[int]:
         """The positions of the k chosen candidates, best first."""
+    def __deepcopy__(self, memo: Any) -> "Strategy":
+        """The same kind and parameters, built afresh."""
 
 class PythonStrategy(Protocol):
     """What `evaluate(strategies=...)` accepts: `scores`, and optionally `select`."""

@@ -284,16 +284,23 @@ impl EvalConfig {
         &self,
         registry: &Registry,
     ) -> Result<Vec<Box<dyn curio_core::QueryStrategy>>, EvalError> {
-        self.strategies
-            .iter()
-            .enumerate()
-            .map(|(i, s)| {
-                registry.query(&s.component).map_err(|e| {
-                    self.origin
-                        .locate(&format!("strategies[{i}] (`{}`)", s.display()), e)
-                })
-            })
+        (0..self.strategies.len())
+            .map(|i| self.build_strategy(i, registry))
             .collect()
+    }
+
+    /// Strategy number `i`, built afresh through `registry` (each run gets its own, so a
+    /// strategy that remembers what it saw cannot carry it from one run into another).
+    pub fn build_strategy(
+        &self,
+        i: usize,
+        registry: &Registry,
+    ) -> Result<Box<dyn curio_core::QueryStrategy>, EvalError> {
+        let s = &self.strategies[i];
+        registry.query(&s.component).map_err(|e| {
+            self.origin
+                .locate(&format!("strategies[{i}] (`{}`)", s.display()), e)
+        })
     }
 
     /// The `(role, kind)` pairs the config names, each once: the learner's three components,

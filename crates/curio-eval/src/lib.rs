@@ -20,7 +20,6 @@ pub mod sweep;
 
 use std::path::{Path, PathBuf};
 
-use curio_core::QueryStrategy;
 use curio_registry::Registry;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -284,11 +283,8 @@ pub fn evaluate_selected(
         &runs_dir,
         &resume::Built::of(&cfg, registry, &built)?,
     );
-    let strategies: Vec<(String, Box<dyn QueryStrategy>, &StrategyConfig)> = built
-        .into_iter()
-        .zip(&cfg.strategies)
-        .map(|(q, s)| (s.display(), q, s))
-        .collect();
+    // The display names; each run builds its own strategy.
+    let names: Vec<String> = cfg.strategies.iter().map(|s| s.display()).collect();
     let jobs: Vec<Job> = match select {
         Select::All => jobs,
         Select::Only(which) => jobs
@@ -299,7 +295,7 @@ pub fn evaluate_selected(
             let missing: Vec<String> = jobs
                 .iter()
                 .filter(|j| j.done.is_none())
-                .map(|j| format!("{} seed {}", strategies[j.strategy].0, j.seed))
+                .map(|j| format!("{} seed {}", names[j.strategy], j.seed))
                 .collect();
             if !missing.is_empty() {
                 return Err(EvalError::Missing {
@@ -337,7 +333,7 @@ pub fn evaluate_selected(
     let results: Vec<Result<Option<RunRecord>, EvalError>> = jobs
         .into_par_iter()
         .map(|job| -> Result<Option<RunRecord>, EvalError> {
-            let (name, strat, _) = &strategies[job.strategy];
+            let name = &names[job.strategy];
             let (seed, fp, path) = (job.seed, job.fingerprint, job.path);
             if let Some(r) = job.done {
                 if let Some(b) = &bar {
@@ -359,6 +355,11 @@ pub fn evaluate_selected(
                     return Err(EvalError::Other("stopped by the test hook".into()));
                 }
             }
+            // Each run its own strategy object: runs stay independent of the others and of
+            // the order the pool runs them in.
+            let strat = cfg
+                .build_strategy(job.strategy, registry)
+                .inspect_err(|_| failed.store(true, std::sync::atomic::Ordering::SeqCst))?;
             let r = run_protocol(
                 prep,
                 &cfg.learner,
@@ -425,7 +426,7 @@ pub fn evaluate_selected(
             ));
         }
     }
-    let order: Vec<String> = strategies.iter().map(|s| s.0.clone()).collect();
+    let order: Vec<String> = names;
     let mut summaries = summarise(&runs, &order, cfg.protocol.report_first);
     summary::close_gaps(&mut summaries, &runs, &baseline, cfg.protocol.increments);
     let comparisons = stats::compare(
@@ -466,4 +467,90 @@ pub fn evaluate_selected(
     figures::figure3(&res, &out.join("fig3"))?;
     write_atomic(&out.join("report.md"), report::markdown(&res).as_bytes())?;
     Ok(Some(res))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use curio_core::{Candidate, LearnerView, QueryStrategy};
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    /// A strategy that remembers what it saw: it picks by how many calls it has had.
+    #[derive(Debug, Default)]
+    struct Remembers(AtomicUsize);
+    impl QueryStrategy for Remembers {
+        fn name(&self) -> &str {
+            "remembers"
+        }
+        fn scores(
+            &self,
+            _: &dyn LearnerView,
+            c: &[Candidate<'_>],
+        ) -> curio_core::Result<Option<Vec<f64>>> {
+            let calls = self.0.fetch_add(1, Ordering::SeqCst);
+            Ok(Some(
+                (0..c.len())
+                    .map(|i| ((i + calls) % c.len()) as f64)
+                    .collect(),
+            ))
+        }
+    }
+
+    #[test]
+    fn a_strategy_that_remembers_gives_each_run_what_it_gives_that_run_alone() {
+        let mut registry = Registry::with_builtins();
+        registry.register_query(
+            "remembers",
+            Box::new(|_| Ok(Box::new(Remembers::default()) as Box<dyn QueryStrategy>)),
+        );
+        let config = |seeds: &str| {
+            EvalConfig::parse(
+                &format!(
+                    r#"name = "t"
+                    [backbone]
+                    kind = "precomputed"
+                    file = "/nowhere.safetensors"
+                    [learner]
+                    clusterer = {{ kind = "agg-var", threshold = 1.0 }}
+                    rehearsal = {{ kind = "gaussian" }}
+                    classifier = {{ kind = "nearest-centroid" }}
+                    [protocol]
+                    candidates = 3
+                    ask = 1
+                    increments = 4
+                    seeds = {seeds}
+                    [[strategies]]
+                    kind = "remembers"
+                    "#
+                ),
+                "t.toml".as_ref(),
+            )
+            .unwrap()
+        };
+        let prep = protocol::tests::two_blobs();
+        let dir = tempfile::tempdir().unwrap();
+        let runs = |seeds: &str, out: &str| {
+            evaluate(
+                &config(seeds),
+                &prep,
+                &dir.path().join(out),
+                &registry,
+                &Default::default(),
+            )
+            .unwrap()
+            .runs
+            .into_iter()
+            .map(|r| (r.seed, r.increments))
+            .collect::<Vec<_>>()
+        };
+        let together = runs("[0, 1, 2]", "together");
+        for seed in 0..3 {
+            let alone = runs(&format!("[{seed}]"), &format!("alone{seed}"));
+            assert_eq!(
+                alone[..],
+                together[seed as usize..=seed as usize],
+                "seed {seed}"
+            );
+        }
+    }
 }

@@ -170,7 +170,7 @@ pub fn run_protocol(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use curio_core::{Candidate, LearnerView, Selection};
     use curio_registry::Component;
@@ -204,12 +204,12 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_strategys_bad_pick_is_an_error_naming_it_not_a_panic_or_a_double_lesson() {
+    /// Six instances of two well-separated classes, 3 views x 2 dims each.
+    pub(crate) fn two_blobs() -> Prepared {
         let blob = |c: usize, i: usize| {
             Array2::from_shape_fn((3, 2), |(r, d)| (c * 10 + d) as f32 + 0.01 * (i + r) as f32)
         };
-        let prep = Prepared {
+        Prepared {
             names: (0..6).map(|i| format!("i{i}")).collect(),
             sources: vec![Vec::new(); 6],
             instances: (0..6).map(|i| blob(i % 2, i)).collect(),
@@ -218,7 +218,12 @@ mod tests {
             test_y: vec![0; 3],
             n_classes: 2,
             features: None,
-        };
+        }
+    }
+
+    #[test]
+    fn a_strategys_bad_pick_is_an_error_naming_it_not_a_panic_or_a_double_lesson() {
+        let prep = two_blobs();
         let learner = LearnerConfig {
             clusterer: Component::kind("agg-var").with("threshold", 1.0),
             rehearsal: Component::kind("gaussian"),

@@ -2,7 +2,7 @@
 //! format; also the read-only view of the evaluation's learner that Python strategies are given.
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 
 use curio_core::LearnerView;
@@ -26,17 +26,62 @@ struct Owned {
     ahead: RoundDraws,
 }
 
+/// Whether a lent learner may still be read, and how many readers it has now.
+#[derive(Default)]
+struct Loan {
+    alive: AtomicBool,
+    readers: AtomicUsize,
+}
+
+impl Loan {
+    /// Wait (without the GIL, so readers can finish) until no reader is left, having refused
+    /// new ones.
+    fn end(&self, py: Python<'_>) {
+        self.alive.store(false, Ordering::SeqCst);
+        while self.readers.load(Ordering::SeqCst) > 0 {
+            py.allow_threads(std::thread::yield_now);
+        }
+    }
+}
+
 /// The evaluation's learner, lent to a Python strategy for one call.
 pub(crate) struct Lent {
     view: *const (dyn LearnerView + 'static),
-    alive: Arc<AtomicBool>,
+    loan: Arc<Loan>,
 }
 
-// SAFETY: `view` is dereferenced only while `alive` is set, which the lender clears before the
-// borrowed learner can change or be dropped (see `Learner::lend`); what the evaluation lends is
-// a `curio_learner::Learner`, whose components are all Send + Sync.
+// SAFETY: `view` is dereferenced only through a `Reading`, taken while the loan is alive; the
+// lender ends the loan and waits for every `Reading` to drop before the borrowed learner can
+// change or be dropped (see `Learner::lend`). What the evaluation lends is a
+// `curio_learner::Learner`, whose components are all Send + Sync.
 unsafe impl Send for Lent {}
 unsafe impl Sync for Lent {}
+
+/// The learner as strategies see it, readable for as long as this lives (from any thread,
+/// with or without the GIL: a loan cannot end while a `Reading` of it exists).
+pub(crate) struct Reading<'a> {
+    view: &'a (dyn LearnerView + 'static),
+    loan: Option<&'a Loan>,
+}
+
+// SAFETY: the views read here are `curio_learner::Learner`s, which are Sync; a lent one stays
+// valid while the `Reading` lives (see `Lent`).
+unsafe impl Send for Reading<'_> {}
+
+impl std::ops::Deref for Reading<'_> {
+    type Target = dyn LearnerView + 'static;
+    fn deref(&self) -> &Self::Target {
+        self.view
+    }
+}
+
+impl Drop for Reading<'_> {
+    fn drop(&mut self) {
+        if let Some(l) = self.loan {
+            l.readers.fetch_sub(1, Ordering::SeqCst);
+        }
+    }
+}
 
 enum Inner {
     Owned(Box<Owned>),
@@ -63,34 +108,51 @@ impl Learner {
         view: &dyn LearnerView,
         f: impl FnOnce(Bound<'_, Learner>) -> PyResult<R>,
     ) -> PyResult<R> {
-        let alive = Arc::new(AtomicBool::new(true));
-        // SAFETY: only the lifetime is erased; `alive` is cleared before `view` goes out of use.
+        let loan = Arc::new(Loan {
+            alive: AtomicBool::new(true),
+            readers: AtomicUsize::new(0),
+        });
+        // SAFETY: only the lifetime is erased; the loan ends, with no reader left, before `view`
+        // goes out of use.
         let view: *const (dyn LearnerView + 'static) = unsafe { std::mem::transmute(view) };
         let obj = Bound::new(
             py,
             Learner {
                 inner: Inner::Lent(Lent {
                     view,
-                    alive: alive.clone(),
+                    loan: loan.clone(),
                 }),
             },
-        )?;
-        let out = f(obj);
-        alive.store(false, Ordering::SeqCst);
+        );
+        let out = obj.and_then(f);
+        loan.end(py);
         out
     }
 
-    /// The learner as strategies see it.
-    pub(crate) fn view(&self) -> PyResult<&dyn LearnerView> {
+    /// The learner as strategies see it; a lent learner whose call has returned raises.
+    pub(crate) fn view(&self) -> PyResult<Reading<'_>> {
         match &self.inner {
-            Inner::Owned(o) => Ok(&o.learner),
-            Inner::Lent(l) if l.alive.load(Ordering::SeqCst) => {
-                // SAFETY: alive (see `lend`).
-                Ok(unsafe { &*l.view })
+            Inner::Owned(o) => Ok(Reading {
+                view: &o.learner,
+                loan: None,
+            }),
+            Inner::Lent(l) => {
+                // Counted first, then checked: `Loan::end` clears `alive` first, then waits for
+                // the count, so either this sees the loan ended or the lender sees this reader.
+                l.loan.readers.fetch_add(1, Ordering::SeqCst);
+                let reading = Reading {
+                    // SAFETY: the loan is alive (checked below before use) and cannot end while
+                    // `reading` counts as a reader.
+                    view: unsafe { &*l.view },
+                    loan: Some(&l.loan),
+                };
+                if !l.loan.alive.load(Ordering::SeqCst) {
+                    return Err(PyRuntimeError::new_err(
+                        "this learner was lent to a strategy for one call, which has returned: it can no longer be read (keep what you need from it during the call)",
+                    ));
+                }
+                Ok(reading)
             }
-            Inner::Lent(_) => Err(PyRuntimeError::new_err(
-                "this learner was lent to a strategy for one call and is no longer valid",
-            )),
         }
     }
 
@@ -103,23 +165,24 @@ impl Learner {
         }
     }
 
-    /// Class names in column order of `predict_proba`.
+    /// Class names in column order of `predict_proba`. A lent learner's classes are numbered
+    /// in the order it learned them ("0", "1", …), not by the data set's labels, whose gaps
+    /// would tell a strategy that unseen classes remain.
     fn column_names(&self) -> PyResult<Vec<String>> {
-        let names = match &self.inner {
-            Inner::Owned(o) => Some(&o.names),
-            Inner::Lent(_) => None,
-        };
-        Ok(self
-            .view()?
-            .memory()
-            .classes
-            .iter()
-            .map(|c| {
-                names
-                    .and_then(|n| n.get(c.label).cloned())
-                    .unwrap_or_else(|| c.label.to_string())
-            })
-            .collect())
+        let view = self.view()?;
+        let classes = &view.memory().classes;
+        Ok(match &self.inner {
+            Inner::Owned(o) => classes
+                .iter()
+                .map(|c| {
+                    o.names
+                        .get(c.label)
+                        .cloned()
+                        .unwrap_or_else(|| c.label.to_string())
+                })
+                .collect(),
+            Inner::Lent(_) => (0..classes.len()).map(|i| i.to_string()).collect(),
+        })
     }
 
     fn rows(&self, x: &Bound<'_, PyAny>) -> PyResult<ndarray::Array2<f32>> {
@@ -246,14 +309,9 @@ impl Learner {
                 "predict_proba: nothing has been learned yet",
             ));
         }
-        let p = match &self.inner {
-            Inner::Owned(o) => {
-                let l = &o.learner;
-                py.allow_threads(|| l.predict_proba(rows.view()))
-            }
-            Inner::Lent(_) => view.predict_proba(rows.view()),
-        }
-        .map_err(py_err)?;
+        let p = py
+            .allow_threads(move || view.predict_proba(rows.view()))
+            .map_err(py_err)?;
         Ok(p.into_pyarray(py))
     }
 
@@ -273,7 +331,7 @@ impl Learner {
     }
 
     /// The class names, in column order of `predict_proba` (the evaluation's learner, lent to
-    /// a strategy, has numbered classes: "0", "1", …).
+    /// a strategy, numbers its classes in the order it learned them: "0", "1", …).
     #[getter]
     fn classes(&self) -> PyResult<Vec<String>> {
         self.column_names()
@@ -307,7 +365,8 @@ impl Learner {
     /// (clusters,) int64 and `classes` (clusters,) int64, the column (index into `classes`) of
     /// each cluster's class.
     fn memory<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let mem = self.view()?.memory();
+        let view = self.view()?;
+        let mem = view.memory();
         let dim = mem.dim;
         let (mut means, mut vars, mut counts, mut classes) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());

@@ -198,11 +198,18 @@ pub fn evaluate<'py>(
                     nonce.iter().map(|b| format!("{b:02x}")).collect()
                 }
             };
-            let shared = strat.clone();
+            let template = Python::with_gil(|py| strat.for_run(py))?;
+            let factory_kind = kind.clone();
             registry.register_query(
                 &kind,
                 Box::new(move |_c: &Component| {
-                    Ok(Box::new(shared.clone()) as Box<dyn curio_core::QueryStrategy>)
+                    Python::with_gil(|py| template.for_run(py))
+                        .map(|s| Box::new(s) as Box<dyn curio_core::QueryStrategy>)
+                        .map_err(|e| curio_registry::RegistryError::Build {
+                            role: "query strategy",
+                            kind: factory_kind.clone(),
+                            message: format!("copying the strategy for a run: {e}"),
+                        })
                 }),
             );
             cfg.strategies.push(StrategyConfig {
@@ -260,7 +267,7 @@ pub fn evaluate<'py>(
             curio_eval::evaluate(&cfg, &prep, &out, &registry, &opts)
         });
     for s in &python {
-        if let Some(e) = s.0.failure.lock().unwrap_or_else(|p| p.into_inner()).take() {
+        if let Some(e) = s.take_failure() {
             return Err(e);
         }
     }

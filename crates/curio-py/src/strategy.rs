@@ -29,20 +29,32 @@ fn candidate_rows(
 }
 
 /// `f` with the learner as strategies see it and `candidates` as Curio's candidates (ids are
-/// their positions).
-fn with_candidates<R>(
+/// their positions). The candidates are converted first (which may run Python code), then the
+/// learner is read, with the GIL released: a built-in strategy may use the thread pool, whose
+/// workers may be waiting for the GIL to run another evaluation's Python strategy.
+fn with_candidates<R: Send>(
+    py: Python<'_>,
     learner: &Learner,
     candidates: &Bound<'_, PyAny>,
-    f: impl FnOnce(&dyn LearnerView, &[Candidate<'_>]) -> curio_core::Result<R>,
+    f: impl FnOnce(&dyn LearnerView, &[Candidate<'_>]) -> curio_core::Result<R> + Send,
 ) -> PyResult<R> {
+    let dim = learner.view()?.memory().dim;
+    let rows = candidate_rows(candidates, dim)?;
     let view = learner.view()?;
-    let rows = candidate_rows(candidates, view.memory().dim)?;
-    let cands: Vec<Candidate<'_>> = rows
-        .iter()
-        .enumerate()
-        .map(|(i, r)| Candidate::new(i, r.view()))
-        .collect();
-    f(view, &cands).map_err(py_err)
+    if view.memory().dim != dim {
+        return Err(PyValueError::new_err(
+            "the learner changed while the candidates were read",
+        ));
+    }
+    py.allow_threads(move || {
+        let cands: Vec<Candidate<'_>> = rows
+            .iter()
+            .enumerate()
+            .map(|(i, r)| Candidate::new(i, r.view()))
+            .collect();
+        f(&*view, &cands)
+    })
+    .map_err(py_err)
 }
 
 /// A query strategy: `curio.strategy(kind, **params)` builds any registered kind, e.g.
@@ -50,6 +62,7 @@ fn with_candidates<R>(
 /// `curio.strategy("hybrid", inner={"kind": "margin"})`.
 #[pyclass(module = "curio", frozen)]
 pub struct Strategy {
+    component: Component,
     inner: Box<dyn QueryStrategy>,
 }
 
@@ -64,7 +77,10 @@ pub fn strategy(kind: &str, params: Option<&Bound<'_, PyDict>>) -> PyResult<Stra
         c.params = toml::from_str(&text).map_err(|e| PyValueError::new_err(e.to_string()))?;
     }
     let inner = registry().query(&c).map_err(py_err)?;
-    Ok(Strategy { inner })
+    Ok(Strategy {
+        component: c,
+        inner,
+    })
 }
 
 /// kinds() -> dict: every registered kind, by role; under "diagnostics", the query kinds that
@@ -97,9 +113,9 @@ impl Strategy {
         learner: PyRef<'_, Learner>,
         candidates: &Bound<'_, PyAny>,
     ) -> PyResult<Option<Vec<f64>>> {
-        // Strategies score a few candidates: the GIL is kept (a lent learner is not Sync).
-        with_candidates(&learner, candidates, |view, cands| {
-            self.inner.scores(view, cands)
+        let inner = &self.inner;
+        with_candidates(learner.py(), &learner, candidates, |view, cands| {
+            inner.scores(view, cands)
         })
     }
 
@@ -113,21 +129,35 @@ impl Strategy {
         seed: u64,
     ) -> PyResult<Vec<usize>> {
         let mut rng = curio_core::seeded_rng(seed, 3);
-        with_candidates(&learner, candidates, |view, cands| {
-            self.inner.select(view, cands, k, &mut rng)
+        let inner = &self.inner;
+        with_candidates(learner.py(), &learner, candidates, move |view, cands| {
+            inner.select(view, cands, k, &mut rng)
         })
         .map(|s| s.chosen)
     }
 
+    /// A strategy of the same kind and parameters, built afresh (what each run of
+    /// `curio.evaluate` gets when a Python strategy holds this one).
+    fn __deepcopy__(&self, _memo: &Bound<'_, PyAny>) -> PyResult<Strategy> {
+        let inner = registry().query(&self.component).map_err(py_err)?;
+        Ok(Strategy {
+            component: self.component.clone(),
+            inner,
+        })
+    }
+
+    /// The kind and its parameters, e.g. `Strategy(curiosity(probability=distance))`: what a
+    /// Python strategy's fingerprint records of a strategy it holds.
     fn __repr__(&self) -> String {
-        format!("Strategy({})", self.inner.name())
+        format!("Strategy({})", self.component.label())
     }
 }
 
-/// What a Python strategy shares with the evaluation that runs it.
+/// What the runs of one Python strategy share.
 pub(crate) struct PyStrategyInner {
     name: String,
-    obj: Py<PyAny>,
+    /// The object the user passed; each run calls a copy of it.
+    template: Py<PyAny>,
     has_select: bool,
     /// The first exception a call raised, re-raised (with its traceback) when the evaluation
     /// stops.
@@ -136,17 +166,21 @@ pub(crate) struct PyStrategyInner {
 
 /// A Python object with `scores(learner, candidates)` (and optionally `select(learner,
 /// candidates, k, seed)`) as a query strategy. It is shown what a label-free built-in strategy
-/// is shown: the learner (read-only) and the candidates' features, no labels and no ids.
-#[derive(Clone)]
-pub(crate) struct PyStrategy(pub(crate) Arc<PyStrategyInner>);
+/// is shown: the learner (read-only) and the candidates' features, no labels and no ids. Each
+/// run gets its own deep copy of the object, so what it remembers stays within the run.
+pub(crate) struct PyStrategy {
+    shared: Arc<PyStrategyInner>,
+    obj: Py<PyAny>,
+}
 
 impl std::fmt::Debug for PyStrategy {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "PyStrategy({})", self.0.name)
+        write!(f, "PyStrategy({})", self.shared.name)
     }
 }
 
 impl PyStrategy {
+    /// `obj` as strategy `name`, checked: it has a `scores` method and can be copied.
     pub(crate) fn new(name: &str, obj: &Bound<'_, PyAny>) -> PyResult<Self> {
         let callable = |m: &str| obj.getattr(m).map(|a| a.is_callable()).unwrap_or(false);
         if !callable("scores") {
@@ -154,12 +188,41 @@ impl PyStrategy {
                 "strategies[{name:?}]: expected an object with a scores(learner, candidates) method"
             )));
         }
-        Ok(Self(Arc::new(PyStrategyInner {
-            name: name.to_string(),
-            has_select: callable("select"),
+        let s = Self {
+            shared: Arc::new(PyStrategyInner {
+                name: name.to_string(),
+                has_select: callable("select"),
+                template: obj.clone().unbind(),
+                failure: Mutex::new(None),
+            }),
             obj: obj.clone().unbind(),
-            failure: Mutex::new(None),
-        })))
+        };
+        s.for_run(obj.py()).map_err(|e| {
+            PyTypeError::new_err(format!(
+                "strategies[{name:?}]: each run is given its own copy of the strategy (copy.deepcopy), and this one cannot be copied ({e}); give its class a __deepcopy__ method"
+            ))
+        })?;
+        Ok(s)
+    }
+
+    /// A fresh copy of the object the user passed, for one run.
+    pub(crate) fn for_run(&self, py: Python<'_>) -> PyResult<Self> {
+        let copy = py
+            .import("copy")?
+            .call_method1("deepcopy", (self.shared.template.bind(py),))?;
+        Ok(Self {
+            shared: self.shared.clone(),
+            obj: copy.unbind(),
+        })
+    }
+
+    /// The first exception a run's call raised, taken.
+    pub(crate) fn take_failure(&self) -> Option<PyErr> {
+        self.shared
+            .failure
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .take()
     }
 
     /// Call `method` with the lent learner and the candidates (copied into NumPy arrays).
@@ -182,22 +245,26 @@ impl PyStrategy {
                 let mut args: Vec<PyObject> = vec![l.into_any().unbind(), list.into_any().unbind()];
                 args.extend(rest);
                 let args = pyo3::types::PyTuple::new(py, args)?;
-                let out = self.0.obj.bind(py).call_method1(method, args)?;
+                let out = self.obj.bind(py).call_method1(method, args)?;
                 read(&out)
             })
         })
         .map_err(|e: PyErr| {
             let text = e.to_string();
-            let mut slot = self.0.failure.lock().unwrap_or_else(|p| p.into_inner());
+            let mut slot = self
+                .shared
+                .failure
+                .lock()
+                .unwrap_or_else(|p| p.into_inner());
             slot.get_or_insert(e);
-            CurioError::Other(format!("Python strategy `{}`: {text}", self.0.name))
+            CurioError::Other(format!("Python strategy `{}`: {text}", self.shared.name))
         })
     }
 }
 
 impl QueryStrategy for PyStrategy {
     fn name(&self) -> &str {
-        &self.0.name
+        &self.shared.name
     }
 
     fn scores(
@@ -206,7 +273,7 @@ impl QueryStrategy for PyStrategy {
         candidates: &[Candidate<'_>],
     ) -> curio_core::Result<Option<Vec<f64>>> {
         let n = candidates.len();
-        let name = self.0.name.clone();
+        let name = self.shared.name.clone();
         self.call(
             learner,
             candidates,
@@ -250,12 +317,12 @@ impl QueryStrategy for PyStrategy {
         rng: &mut dyn RngCore,
     ) -> curio_core::Result<Selection> {
         let k = k.min(candidates.len());
-        if !self.0.has_select {
+        if !self.shared.has_select {
             let scores = self.scores(learner, candidates)?;
             return Ok(select_by_scores(scores, candidates.len(), k, rng));
         }
         let seed = rng.next_u64();
-        let (n, name) = (candidates.len(), self.0.name.clone());
+        let (n, name) = (candidates.len(), self.shared.name.clone());
         let chosen = self.call(
             learner,
             candidates,

@@ -265,6 +265,16 @@ def test_kinds_mark_the_diagnostics():
     assert "margin" in k["query strategy"] and "margin" not in k["diagnostics"], k
 
 
+def test_a_held_strategy_is_copied_afresh_and_shows_its_parameters():
+    import copy
+
+    s = curio.strategy("curiosity", probability="distance")
+    assert repr(s) == "Strategy(curiosity(probability=distance))"
+    c = copy.deepcopy(s)
+    assert c is not s and repr(c) == repr(s)
+    assert repr(curio.strategy("margin")) == "Strategy(margin)"
+
+
 def test_bad_inputs_are_python_exceptions(tmp_path):
     rng = np.random.default_rng(0)
     x = rng.normal(size=(4, 6)).astype(np.float32)
@@ -341,6 +351,22 @@ def test_broken_python_strategies_stop_the_evaluation_with_their_error(tmp_path)
     with pytest.raises(TypeError, match="scores"):
         curio.evaluate(str(config), out=tmp_path / "none", cache_dir=CACHE,
                        strategies={"nothing": object()}, progress=False)
+    with pytest.raises(TypeError, match="cannot be copied"):
+        curio.evaluate(str(config), out=tmp_path / "locked", cache_dir=CACHE,
+                       strategies={"locked": Locked()}, progress=False)
+    assert not (tmp_path / "locked" / "runs").exists()
+
+
+class Locked:
+    """Holds what copy.deepcopy cannot copy."""
+
+    def __init__(self):
+        import threading
+
+        self.lock = threading.Lock()
+
+    def scores(self, learner, candidates):
+        return None
 
 
 def test_every_public_name_has_a_docstring_and_a_type_stub():
@@ -467,3 +493,167 @@ def test_runs_of_a_changed_python_strategy_are_not_reused(tmp_path):
     assert [r["fingerprint"] for r in json.loads((out / "results.json").read_text())["runs"]
             if r["strategy"] == "mine"] == changed
 
+
+
+HYBRID = dict(
+    novelty={"score": "mahalanobis"},
+    gate={"rule": "known-quantile", "quantile": 0.9, "reference": "instances", "learn": True,
+          "miss_cost": 3.0},
+    inner={"kind": "margin"},
+)
+
+
+class Remembers:
+    """Keeps state across calls: its picks depend on how many calls it has had."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def scores(self, learner, candidates):
+        self.calls += 1
+        return [float((i + self.calls) % len(candidates)) for i in range(len(candidates))]
+
+
+def test_a_strategy_that_remembers_gives_the_same_runs_at_1_and_2_threads_and_alone(tmp_path):
+    import sys
+
+    config = tmp_path / "eval.toml"
+    config.write_text(CONFIG.replace("seeds = [0, 1]", "seeds = [0, 1, 2, 3]"))
+    script = tmp_path / "run.py"
+    script.write_text(
+        "import json, sys, curio, test_curio\n"
+        "res = curio.evaluate(sys.argv[1], out=sys.argv[2], cache_dir=sys.argv[3],\n"
+        "                     strategies={'remembers': test_curio.Remembers()}, progress=False)\n"
+        "print(json.dumps(test_curio.records(res, 'remembers')))\n"
+    )
+    got = {}
+    for threads in ["1", "2"]:
+        env = dict(os.environ, RAYON_NUM_THREADS=threads,
+                   PYTHONPATH=os.path.dirname(__file__))
+        out = subprocess.run([sys.executable, str(script), str(config), str(tmp_path / threads), CACHE],
+                             env=env, capture_output=True, text=True, check=True)
+        got[threads] = json.loads(out.stdout)
+    assert got["1"] == got["2"]
+    alone = tmp_path / "alone.toml"
+    alone.write_text(CONFIG.replace("seeds = [0, 1]", "seeds = [2]"))
+    res = curio.evaluate(str(alone), out=tmp_path / "alone", cache_dir=CACHE,
+                         strategies={"remembers": Remembers()}, progress=False)
+    assert [r for r in got["1"] if r[0] == 2] == json.loads(json.dumps(records(res, "remembers")))
+
+
+STRESS = '''
+import json, sys, threading, time, numpy as np, curio, test_curio
+
+config, out, cache, which = sys.argv[1:5]
+STALE = []
+STASH = []
+
+class Hybrid:
+    def __init__(self):
+        self.hybrid = curio.strategy("hybrid", **test_curio.HYBRID)
+    def scores(self, learner, candidates):
+        return self.hybrid.scores(learner, candidates)
+    def select(self, learner, candidates, k, seed):
+        return self.hybrid.select(learner, candidates, k, seed)
+
+class Stashes:
+    """Scores by margin, and reads every learner it was lent before (any run's, any thread's)."""
+    def __init__(self):
+        self.margin = curio.strategy("margin")
+    def scores(self, learner, candidates):
+        for old in list(STASH):
+            try:
+                old.predict_proba(candidates[0]) if old.classes else old.dim
+            except RuntimeError as e:
+                STALE.append(str(e))
+        STASH.append(learner)
+        return self.margin.scores(learner, candidates)
+
+class RaisesThird:
+    def __init__(self):
+        self.calls = 0
+    def scores(self, learner, candidates):
+        time.sleep(0.02)
+        self.calls += 1
+        if self.calls == 3:
+            raise LookupError("third call")
+        return [0.0] * len(candidates)
+
+KINDS = {"hybrid": Hybrid, "stashes": Stashes, "raises": RaisesThird}
+results = {}
+
+def run(name):
+    try:
+        res = curio.evaluate(config, out=f"{out}/{name}", cache_dir=cache,
+                             strategies={name: KINDS[name]()}, progress=False)
+        results[name] = test_curio.records(res, name)
+    except LookupError as e:
+        results[name] = "raised: " + str(e)
+
+names = which.split(",")
+threads = [threading.Thread(target=run, args=(n,)) for n in names]
+for t in threads:
+    t.start()
+# Meanwhile this thread asks the hybrid directly about a learner of its own, taught one more
+# instance each time (so its learned gate is fitted afresh, on the thread pool).
+data = curio.extract(config, cache_dir=cache, progress=False)
+x, instance = data["features"], data["instance"]
+inst = [x[instance == i] for i in range(instance.max() + 1)]
+labels = {i: data["labels"][instance == i][0] for i in range(len(inst))}
+own, hybrid, direct = curio.Learner(seed=0), curio.strategy("hybrid", **test_curio.HYBRID), 0
+while any(t.is_alive() for t in threads) and direct < len(inst) - 4:
+    own.learn(inst[direct], int(labels[direct]))
+    picked = hybrid.select(own, inst[direct + 1:direct + 5], 1, direct)
+    assert len(picked) == 1
+    direct += 1
+for t in threads:
+    t.join()
+print(json.dumps({"results": results, "stale": len(STALE), "stale_text": STALE[:1],
+                  "direct": direct}))
+'''
+
+
+def test_python_doors_under_stress_neither_deadlock_nor_crash_and_give_the_runs_made_alone(tmp_path):
+    import sys
+
+    config = tmp_path / "eval.toml"
+    config.write_text(CONFIG)
+    script = tmp_path / "stress.py"
+    script.write_text(STRESS)
+    env = dict(os.environ, PYTHONPATH=os.path.dirname(__file__))
+
+    def run(names, out):
+        # A deadlock is a timeout (the process is killed), a crash a non-zero exit.
+        p = subprocess.run([sys.executable, str(script), str(config), str(tmp_path / out), CACHE, names],
+                           env=env, capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr
+        return json.loads(p.stdout)
+
+    together = run("hybrid,stashes,raises", "together")
+    assert together["results"]["raises"] == "raised: third call", together
+    assert together["direct"] > 0
+    assert together["stale"] > 0, together  # a stashed learner raised, as a Python exception
+    assert "no longer be read" in together["stale_text"][0]
+    for name in ["hybrid", "stashes"]:
+        alone = run(name, f"alone-{name}")
+        assert together["results"][name] == alone["results"][name], name
+
+
+SEEN_CLASSES = []
+
+
+class SeesClasses:
+    def scores(self, learner, candidates):
+        SEEN_CLASSES.append(learner.classes)
+        return None
+
+
+def test_a_lent_learner_numbers_its_classes_in_the_order_it_learned_them(tmp_path):
+    config = tmp_path / "eval.toml"
+    config.write_text(CONFIG.replace("seeds = [0, 1]", "seeds = [0]"))
+    SEEN_CLASSES.clear()
+    curio.evaluate(str(config), out=tmp_path / "out", cache_dir=CACHE,
+                   strategies={"sees": SeesClasses()}, progress=False)
+    assert len(SEEN_CLASSES) == 8 and SEEN_CLASSES[-1], SEEN_CLASSES
+    for c in SEEN_CLASSES:
+        assert c == [str(i) for i in range(len(c))], SEEN_CLASSES

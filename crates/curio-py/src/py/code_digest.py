@@ -15,6 +15,8 @@ def _plain(v):
     if isinstance(v, dict):
         items = sorted(v.items(), key=lambda kv: repr(kv[0]))
         return "{" + ",".join(_plain(k) + ":" + _plain(x) for k, x in items) + "}"
+    if type(v).__module__ == "curio":
+        return repr(v)  # e.g. Strategy(curiosity(probability=distance))
     if all(hasattr(v, a) for a in ("dtype", "shape", "tobytes")):
         data = hashlib.sha256(v.tobytes()).hexdigest()
         return f"<array {v.dtype} {tuple(v.shape)} {data}>"
