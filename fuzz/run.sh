@@ -7,13 +7,13 @@ set -euo pipefail
 cd "$(dirname "$0")"
 secs=${1:-600}
 shift || true
-targets=("${@:-legacy idx features state config}")
+targets=("${@:-legacy idx features state config plan}")
 targets=(${targets[@]})
 command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --locked
 export RUSTC_BOOTSTRAP=1
 cargo fuzz build -O
 py=${PYTHON:-python3}
-[ -d corpus/state ] || "$py" seeds.py "${SHARED:-../../shared}" "${CURIO_CACHE_DIR:-$HOME/.cache/curio}"
+[ -d corpus/plan ] || "$py" seeds.py "${SHARED:-../../shared}" "${CURIO_CACHE_DIR:-$HOME/.cache/curio}"
 bin=target/x86_64-unknown-linux-gnu/release
 mkdir -p logs
 for t in "${targets[@]}"; do

@@ -8,6 +8,8 @@ idx: the first images of the real MNIST t10k file, plain and gzipped.
 features, state: written by the `curio` Python package (extract on a few ETH-80 images with
 the real backbone; a Learner taught two classes, saved).
 config: the shipped configs.
+plan: the plan `curio eval --slurm` writes for configs/eth80.toml (the binary CURIO_BIN, by
+default the workspace's release build).
 """
 
 import collections
@@ -17,6 +19,7 @@ import os
 import pickle
 import shutil
 import struct
+import subprocess
 import sys
 import tempfile
 import types
@@ -126,6 +129,17 @@ write("idx", "two-images.gz", gzip.compress(idx, mtime=0))
 configs = os.path.join(HERE, "..", "configs")
 for c in sorted(os.listdir(configs)):
     shutil.copy(os.path.join(configs, c), os.path.join(target("config"), c))
+
+# --- plan -------------------------------------------------------------------------------------
+curio_bin = os.environ.get("CURIO_BIN", os.path.join(HERE, "..", "target", "release", "curio"))
+plan_dir = tempfile.mkdtemp()
+try:
+    subprocess.run([curio_bin, "eval", "--config", os.path.join(configs, "eth80.toml"),
+                    "--root", os.path.join(shared, "data/eth80-128"),
+                    "--slurm", os.path.join(plan_dir, "p")], check=True, capture_output=True)
+    shutil.copy(os.path.join(plan_dir, "p", "plan.json"), os.path.join(target("plan"), "eth80.json"))
+finally:
+    shutil.rmtree(plan_dir)
 
 # --- features and state (the curio package) ---------------------------------------------------
 import curio  # noqa: E402

@@ -17,9 +17,11 @@ class Learner:
     """A continual learner (CBCL-PR): Agg-Var clusters per class, pseudo-rehearsal from their
     statistics, a linear head rebuilt at every increment. Its `[learner]` section comes from
     `config` (the default learner when None); `seed` seeds the learning draws as `curio ask`
-    does."""
+    does. A config with `[calibrate]` has D calibrated on `features` (a dict from `extract` or
+    `load_features`, or a feature file path) as `curio ask` does; without them it warns."""
 
-    def __init__(self, config: Optional[Config] = None, *, seed: int = 0) -> None: ...
+    def __init__(self, config: Optional[Config] = None, *, seed: int = 0,
+                 features: Union[None, Dict[str, Any], str, os.PathLike] = None) -> None: ...
     def learn(self, x: ArrayLike, label: Union[str, int]) -> None:
         """Learn one instance: `x` is (views, dim); a new label is a new class. float64,
         integer and strided arrays are converted to a float32 copy; NaN, infinity or a wrong
@@ -30,8 +32,12 @@ class Learner:
         feature rows the next instance is expected to bring."""
     def predict_proba(self, x: ArrayLike) -> npt.NDArray[np.float32]:
         """(rows, classes) probabilities, columns in the order of `classes`."""
-    def predict(self, x: ArrayLike) -> npt.NDArray[np.int64]:
+    def predict(self, x: ArrayLike) -> npt.NDArray[np.str_]:
+        """For each row, the name of the most probable class (scikit-learn's `predict`)."""
+    def predict_columns(self, x: ArrayLike) -> npt.NDArray[np.int64]:
         """For each row, the column of `classes` with the highest probability."""
+    def score(self, x: ArrayLike, y: Sequence[Union[str, int]]) -> float:
+        """The share of rows predicted as `y` says (scikit-learn's `score`)."""
     @property
     def classes(self) -> List[str]:
         """Class names in column order."""

@@ -91,11 +91,15 @@ enum Inner {
 /// A continual learner (CBCL-PR): Agg-Var clusters per class, pseudo-rehearsal from their
 /// statistics, and a linear head rebuilt at every increment.
 ///
-/// `Learner(config=None, *, seed=0)`: `config` is a config file path, TOML text or a dict; its
-/// `[learner]` section is used (or the whole of it, when it is a learner section itself); none
-/// gives the default learner (Agg-Var D = 17.5, Gaussian rehearsal, linear head). `seed` seeds
-/// the learning draws: the n-th call of `learn` uses the stream `curio ask` uses for its n-th
-/// answer, so equal seeds and answers give equal learners.
+/// `Learner(config=None, *, seed=0, features=None)`: `config` is a config file path, TOML text
+/// or a dict; its `[learner]` section is used (or the whole of it, when it is a learner section
+/// itself); none gives the default learner (Agg-Var D = 17.5, Gaussian rehearsal, linear head).
+/// A config with `[calibrate]` has its threshold D calibrated on `features` (the dict of
+/// `curio.extract(config)` or `load_features`, or a feature file path) exactly as `curio ask`
+/// calibrates it, so both make the same learner; without `features` it warns (UserWarning) and
+/// uses the threshold the config writes. `seed` seeds the learning draws: the n-th call of
+/// `learn` uses the stream `curio ask` uses for its n-th answer, so equal seeds and answers
+/// give equal learners.
 #[pyclass(module = "curio")]
 pub struct Learner {
     inner: Inner,
@@ -185,20 +189,97 @@ impl Learner {
         })
     }
 
+    /// The column of the highest probability, per row of `x`.
+    fn best_columns(&self, py: Python<'_>, x: &Bound<'_, PyAny>) -> PyResult<Vec<usize>> {
+        let p = self.predict_proba(py, x)?;
+        Ok(curio_core::argmax_rows(p.readonly().as_array()))
+    }
+
     fn rows(&self, x: &Bound<'_, PyAny>) -> PyResult<ndarray::Array2<f32>> {
         let dim = self.view()?.memory().dim;
         matrix(x, "x", (dim > 0).then_some(dim))
     }
 }
 
-/// The `[learner]` section of a config (or the config itself when it is one).
-fn learner_config(config: Option<&Bound<'_, PyAny>>) -> PyResult<LearnerConfig> {
+/// A class name as `learn` takes it: a str, or an int (its decimal digits).
+fn class_name(label: &Bound<'_, PyAny>, what: &str) -> PyResult<String> {
+    if let Ok(s) = label.extract::<String>() {
+        Ok(s)
+    } else if let Ok(i) = label.extract::<i64>() {
+        Ok(i.to_string())
+    } else {
+        Err(PyTypeError::new_err(format!(
+            "{what}: expected a class name (str) or an int, got {}",
+            label.get_type().name()?
+        )))
+    }
+}
+
+/// The `[learner]` section of a config (or the config itself when it is one), with its
+/// Agg-Var threshold calibrated on `features` when the config has a `[calibrate]` section, as
+/// `curio ask` and `curio eval` calibrate it; without features such a config is warned of.
+fn learner_config(
+    py: Python<'_>,
+    config: Option<&Bound<'_, PyAny>>,
+    features: Option<&Bound<'_, PyAny>>,
+) -> PyResult<LearnerConfig> {
     let Some(config) = config else {
+        if features.is_some() {
+            return Err(PyValueError::new_err(
+                "features: they calibrate a config's [calibrate] section, and no config was given",
+            ));
+        }
         return Ok(LearnerConfig::default());
     };
     let (text, origin) = config_text(config)?;
     let mut table: toml::Table = toml::from_str(&text)
         .map_err(|e| PyValueError::new_err(format!("{}: {e}", origin.display())))?;
+    if table.contains_key("calibrate") {
+        let mut cfg = curio_eval::EvalConfig::parse(&text, &origin).map_err(py_err)?;
+        let Some(features) = features else {
+            let threshold = cfg
+                .learner
+                .clusterer
+                .params
+                .get("threshold")
+                .map(|t| t.to_string());
+            let warning = format!(
+                "{}: [calibrate] is not applied: this learner uses the threshold the config writes ({}), while `curio ask` and `curio eval` calibrate D on the data set's features; pass features=curio.extract(config) to calibrate as they do",
+                origin.display(),
+                threshold.map_or("the clusterer's default".into(), |t| format!("D = {t}"))
+            );
+            let category = py.get_type::<pyo3::exceptions::PyUserWarning>();
+            PyErr::warn(
+                py,
+                &category,
+                &std::ffi::CString::new(warning).expect("no NUL"),
+                1,
+            )?;
+            return Ok(cfg.learner);
+        };
+        let file = match features.downcast::<PyDict>() {
+            Ok(d) => crate::features::file_of_dict(d)?,
+            Err(_) => {
+                let path: PathBuf = features.extract().map_err(|_| {
+                    PyTypeError::new_err(
+                        "features: expected a dict of arrays or a feature file path",
+                    )
+                })?;
+                crate::exists_or_not_found(&path, "feature file")?;
+                py.allow_threads(|| curio_features::load(&path))
+                    .map_err(py_err)?
+            }
+        };
+        let prep = curio_eval::Prepared::from_features(&file, None);
+        curio_eval::calibrate(&mut cfg, &prep).map_err(py_err)?;
+        return Ok(cfg.learner);
+    }
+    if features.is_some() {
+        return Err(PyValueError::new_err(format!(
+            "features: {} has no [calibrate] section, so there is nothing to calibrate on them",
+            origin.display()
+        )));
+    }
     let section = match table.remove("learner") {
         Some(toml::Value::Table(t)) => t,
         Some(_) => {
@@ -219,9 +300,14 @@ fn learner_config(config: Option<&Bound<'_, PyAny>>) -> PyResult<LearnerConfig> 
 #[pymethods]
 impl Learner {
     #[new]
-    #[pyo3(signature = (config=None, *, seed=0))]
-    fn new(config: Option<&Bound<'_, PyAny>>, seed: u64) -> PyResult<Self> {
-        let config = learner_config(config)?;
+    #[pyo3(signature = (config=None, *, seed=0, features=None))]
+    fn new(
+        py: Python<'_>,
+        config: Option<&Bound<'_, PyAny>>,
+        seed: u64,
+        features: Option<&Bound<'_, PyAny>>,
+    ) -> PyResult<Self> {
+        let config = learner_config(py, config, features)?;
         let learner = registry()
             .learner(&config)
             .map_err(|e| PyValueError::new_err(format!("[learner]: {e}")))?;
@@ -250,16 +336,7 @@ impl Learner {
         label: &Bound<'_, PyAny>,
     ) -> PyResult<()> {
         let rows = self.rows(x)?;
-        let name: String = if let Ok(s) = label.extract::<String>() {
-            s
-        } else if let Ok(i) = label.extract::<i64>() {
-            i.to_string()
-        } else {
-            return Err(PyTypeError::new_err(format!(
-                "label: expected a class name (str) or an int, got {}",
-                label.get_type().name()?
-            )));
-        };
+        let name = class_name(label, "label")?;
         let o = self.owned("learn")?;
         let (index, new) = match o.names.iter().position(|n| *n == name) {
             Some(i) => (i, false),
@@ -315,19 +392,57 @@ impl Learner {
         Ok(p.into_pyarray(py))
     }
 
-    /// predict(x) -> (rows,) int64 array: for each row the column of `classes` with the highest
-    /// probability (`[learner.classes[i] for i in learner.predict(x)]` gives the names).
-    fn predict<'py>(
+    /// predict(x) -> (rows,) array of str: the most probable class of each row, by name (as
+    /// scikit-learn's `predict` returns labels); `predict_columns` gives the columns.
+    fn predict<'py>(&self, py: Python<'py>, x: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+        let names = self.column_names()?;
+        let best = self.best_columns(py, x)?;
+        let named: Vec<&str> = best.iter().map(|&i| names[i].as_str()).collect();
+        py.import("numpy")?.call_method1("array", (named, "U"))
+    }
+
+    /// predict_columns(x) -> (rows,) int64 array: for each row the column of `classes` (and of
+    /// `predict_proba`) with the highest probability.
+    fn predict_columns<'py>(
         &self,
         py: Python<'py>,
         x: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray1<i64>>> {
-        let p = self.predict_proba(py, x)?;
-        let best: Vec<i64> = curio_core::argmax_rows(p.readonly().as_array())
+        let best: Vec<i64> = self
+            .best_columns(py, x)?
             .into_iter()
             .map(|i| i as i64)
             .collect();
         Ok(best.into_pyarray(py))
+    }
+
+    /// score(x, y) -> float: the share of rows whose predicted class is `y`'s (class names, or
+    /// ints naming classes by their decimal digits, as `learn` takes them), scikit-learn's
+    /// `score`. A label the learner does not know counts as wrong.
+    fn score(&self, py: Python<'_>, x: &Bound<'_, PyAny>, y: &Bound<'_, PyAny>) -> PyResult<f64> {
+        let truth: Vec<String> = y
+            .try_iter()
+            .map_err(|_| PyTypeError::new_err("y: expected a sequence of class names or ints"))?
+            .map(|v| class_name(&v?, "y"))
+            .collect::<PyResult<_>>()?;
+        let names = self.column_names()?;
+        let best = self.best_columns(py, x)?;
+        if truth.len() != best.len() {
+            return Err(PyValueError::new_err(format!(
+                "y: {} labels for {} rows of x",
+                truth.len(),
+                best.len()
+            )));
+        }
+        if best.is_empty() {
+            return Err(PyValueError::new_err("score: x has no rows"));
+        }
+        let right = best
+            .iter()
+            .zip(&truth)
+            .filter(|(&i, t)| names[i] == **t)
+            .count();
+        Ok(right as f64 / best.len() as f64)
     }
 
     /// The class names, in column order of `predict_proba` (the evaluation's learner, lent to

@@ -209,6 +209,7 @@ def test_a_learner_taught_from_python_predicts_as_one_loaded_from_curio_ask(tmp_
     ours.save(tmp_path / "ours.json")
     again = curio.Learner.load(tmp_path / "ours.json")
     assert np.array_equal(again.predict(test), ours.predict(test))
+    assert np.array_equal(again.predict_columns(test), ours.predict_columns(test))
     mem = again.memory()
     assert mem["counts"].max() > 1, mem["counts"]
     assert mem["means"].shape == mem["variances"].shape == (len(mem["counts"]), test.shape[1])
@@ -657,3 +658,46 @@ def test_a_lent_learner_numbers_its_classes_in_the_order_it_learned_them(tmp_pat
     assert len(SEEN_CLASSES) == 8 and SEEN_CLASSES[-1], SEEN_CLASSES
     for c in SEEN_CLASSES:
         assert c == [str(i) for i in range(len(c))], SEEN_CLASSES
+
+
+def test_predict_gives_class_names_and_score_their_accuracy(tmp_path):
+    f = curio.extract(CONFIG, cache_dir=CACHE, progress=False)
+    learner = curio.Learner(CONFIG, seed=0)
+    for i in range(12):
+        learner.learn(f["features"][f["instance"] == i], f["classes"][f["labels"][f["instance"] == i][0]])
+    test = f["features"][f["test"]]
+    truth = [f["classes"][l] for l in f["labels"][f["test"]]]
+    names, columns = learner.predict(test), learner.predict_columns(test)
+    assert names.dtype.kind == "U" and columns.dtype == np.int64
+    assert names.tolist() == [learner.classes[c] for c in columns]
+    assert set(names.tolist()) <= set(learner.classes)
+    expected = float(np.mean([n == t for n, t in zip(names.tolist(), truth)]))
+    assert learner.score(test, truth) == expected and 0 < expected < 1
+    with pytest.raises(ValueError, match="3 labels for"):
+        learner.score(test, truth[:3])
+    # Ints name classes by their digits, as learn takes them.
+    digits = curio.Learner(seed=0)
+    digits.learn(test[:2], 7)
+    assert digits.predict(test[:3]).tolist() == ["7", "7", "7"]
+    assert digits.score(test[:3], np.array([7, 7, 3])) == 2 / 3
+
+
+def test_a_learner_calibrates_as_curio_ask_does_or_warns(tmp_path):
+    config = tmp_path / "ask.toml"
+    config.write_text(CONFIG + "[calibrate]\nmemory_ratio = 0.3\ninstances = 20\n")
+    (tmp_path / "answers.txt").write_text("cup\n")
+    state = tmp_path / "state.json"
+    subprocess.run(
+        [CURIO, "--cache-dir", CACHE, "ask", "--config", str(config), "--state", str(state),
+         "--answers", str(tmp_path / "answers.txt"), "--rounds", "1"],
+        check=True, capture_output=True,
+    )
+    asked = curio.Learner.load(state).threshold
+    assert asked is not None and asked != 10.0
+    f = curio.extract(str(config), cache_dir=CACHE, progress=False)
+    assert curio.Learner(str(config), features=f).threshold == asked
+    assert curio.Learner(str(config), features=f["path"]).threshold == asked
+    with pytest.warns(UserWarning, match=r"\[calibrate\] is not applied.*D = 10"):
+        assert curio.Learner(str(config)).threshold == 10.0
+    with pytest.raises(ValueError, match="no \\[calibrate\\] section"):
+        curio.Learner(CONFIG, features=f)

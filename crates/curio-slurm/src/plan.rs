@@ -390,8 +390,12 @@ impl Plan {
         let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
         let version = v.get("version").and_then(|v| v.as_u64());
         if version != Some(PLAN_VERSION as u64) {
+            let found = match v.get("version") {
+                Some(x) => format!("version {x}"),
+                None => "no version".into(),
+            };
             return Err(bad(format!(
-                "plan version {version:?}, this curio reads version {PLAN_VERSION}; plan again with --slurm"
+                "the plan has {found}, this curio reads version {PLAN_VERSION}; plan again with --slurm"
             )));
         }
         let plan: Plan = serde_json::from_value(v).map_err(|e| bad(e.to_string()))?;
@@ -412,6 +416,26 @@ impl Plan {
                 r.seed,
                 r.cell,
                 plan.cells.len()
+            )));
+        }
+        for (c, cell) in plan.cells.iter().enumerate() {
+            cell.config
+                .validate()
+                .map_err(|e| bad(format!("cell {c}: {e}")))?;
+        }
+        // A run its cell does not have would be skipped by every task, silently.
+        if let Some(r) = plan.runs.iter().find(|r| {
+            let cfg = &plan.cells[r.cell].config;
+            r.strategy >= cfg.strategies.len() || !cfg.protocol.seeds.contains(&r.seed)
+        }) {
+            return Err(bad(format!(
+                "run `{} seed {}` (strategy {}) is not a run of cell {}, which has {} strategies and seeds {:?}",
+                r.name,
+                r.seed,
+                r.strategy,
+                r.cell,
+                plan.cells[r.cell].config.strategies.len(),
+                plan.cells[r.cell].config.protocol.seeds
             )));
         }
         Ok(plan)
@@ -464,5 +488,21 @@ mod tests {
             e.contains("plan.json") && e.contains("runs-per-task = 0"),
             "{e}"
         );
+        plan.resources = Resources::default();
+        // Runs that are not runs of their cell, which every task would skip, silently.
+        for (strategy, seed, says) in [(1, 0, "strategy 1"), (0, 5, "seed 5")] {
+            plan.runs[0].strategy = strategy;
+            plan.runs[0].seed = seed;
+            save(&plan);
+            let e = Plan::load(dir.path()).unwrap_err().to_string();
+            assert!(
+                e.contains("is not a run of cell 0") && e.contains(says),
+                "{e}"
+            );
+        }
+        // The version as the file has it, not Rust's debug text.
+        std::fs::write(Plan::path(dir.path()), r#"{"version": 7}"#).unwrap();
+        let e = Plan::load(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("the plan has version 7,"), "{e}");
     }
 }
