@@ -88,6 +88,20 @@ pub enum Command {
         #[arg(long, default_value_t = 128)]
         input_size: usize,
     },
+    /// A saved learner state's guess for new images: class, probability and how novel each
+    /// image looks against what the learner holds.
+    Predict {
+        /// The state file (of `curio ask`, `curio label-studio` or `curio.Learner.save`).
+        #[arg(long)]
+        state: PathBuf,
+        /// The config the state was made with (its [backbone] is used); needed only for a state
+        /// that does not record its backbone.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Image files, each predicted on its own.
+        #[arg(required = true)]
+        images: Vec<PathBuf>,
+    },
     /// Extract the features of a config's data set with its backbone into a feature file.
     Extract {
         /// An evaluation config (its [dataset] and [backbone] are used).

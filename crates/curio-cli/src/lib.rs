@@ -22,6 +22,7 @@ pub mod cli;
 mod evaluate;
 mod figure;
 mod label_studio;
+pub mod predict;
 mod session;
 mod tools;
 mod web;
@@ -117,6 +118,15 @@ pub fn run(cmd: Command, cache: &Path, registry: &Registry) -> anyhow::Result<()
         Command::FigureMnist { config, root, out } => figure::run(&config, root, &out),
         Command::Weights { cmd } => tools::weights(cache, cmd),
         Command::Classify { images, input_size } => tools::classify(cache, &images, input_size),
+        Command::Predict {
+            state,
+            config,
+            images,
+        } => {
+            let p = predict::predict(cache, config.as_deref(), &state, &images, registry)?;
+            print!("{}", predict::lines(&p));
+            Ok(())
+        }
         Command::Extract {
             config,
             root,

@@ -285,6 +285,9 @@ impl<'a> Session<'a> {
         let mut s = LearnerState::capture(&learner, &cfg.learner, Vec::new());
         s.extra.insert("config_learner".into(), written);
         s.extra.insert("extractor".into(), extractor.into());
+        // The backbone as the config writes it, so `curio predict` can run it from the state.
+        s.extra
+            .insert("backbone".into(), serde_json::to_value(&cfg.backbone)?);
         s.extra.insert("seed".into(), seed.into());
         s.extra.insert("round".into(), 0u64.into());
         s.extra

@@ -246,20 +246,7 @@ impl EvalConfig {
 
     /// The backbone section for the registry (with `cache_dir` filled in) and the batch size.
     pub fn backbone_section(&self, cache: &Path) -> Result<(Component, usize), EvalError> {
-        let mut c = self.backbone.clone();
-        let batch = match c.params.remove("batch_size") {
-            None => 32,
-            Some(toml::Value::Integer(b)) if b > 0 => b as usize,
-            Some(other) => {
-                return Err(EvalError::Other(format!(
-                    "backbone.batch_size: expected an integer >= 1, found {other}"
-                )))
-            }
-        };
-        c.params
-            .entry("cache_dir")
-            .or_insert_with(|| toml::Value::String(cache.display().to_string()));
-        Ok((c, batch))
+        backbone_section(&self.backbone, cache)
     }
 
     /// Build the learner and every strategy through `registry`, so that an unknown kind or a
@@ -476,6 +463,28 @@ impl EvalConfig {
         }
         Ok(())
     }
+}
+
+/// A `[backbone]` section as the registry builds it: `batch_size` taken out (default 32) and
+/// `cache_dir` set to `cache` unless given.
+pub fn backbone_section(
+    backbone: &Component,
+    cache: &Path,
+) -> Result<(Component, usize), EvalError> {
+    let mut c = backbone.clone();
+    let batch = match c.params.remove("batch_size") {
+        None => 32,
+        Some(toml::Value::Integer(b)) if b > 0 => b as usize,
+        Some(other) => {
+            return Err(EvalError::Other(format!(
+                "backbone.batch_size: expected an integer >= 1, found {other}"
+            )))
+        }
+    };
+    c.params
+        .entry("cache_dir")
+        .or_insert_with(|| toml::Value::String(cache.display().to_string()));
+    Ok((c, batch))
 }
 
 #[cfg(test)]
