@@ -257,23 +257,58 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), FeatureError> {
     curio_core::write_atomic(path, bytes).map_err(|e| file_err(path, e))
 }
 
-/// The lock of the extraction into `out` (`OUT.lock`, left in place), held until dropped; an
-/// error when another process holds it.
-fn lock(out: &Path) -> Result<std::fs::File, FeatureError> {
+/// The lock of the extraction into `out`: `OUT.lock`, locked while this lives and removed
+/// when it drops (while still locked, so no one else can hold it then).
+struct OutLock {
+    path: PathBuf,
+    _file: std::fs::File,
+}
+
+impl Drop for OutLock {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+/// Whether `f` is still the file at `path` (not one removed by the holder that just finished).
+fn still_at(f: &std::fs::File, path: &Path) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        match (f.metadata(), std::fs::metadata(path)) {
+            (Ok(a), Ok(b)) => a.ino() == b.ino() && a.dev() == b.dev(),
+            _ => false,
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = (f, path);
+        true
+    }
+}
+
+/// Take the lock of the extraction into `out`; an error when another process holds it.
+fn lock(out: &Path) -> Result<OutLock, FeatureError> {
     let path = out.with_extension("lock");
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
     }
-    let f = std::fs::OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(&path)
-        .map_err(|e| file_err(&path, e))?;
-    match f.try_lock() {
-        Ok(()) => Ok(f),
-        Err(std::fs::TryLockError::WouldBlock) => Err(FeatureError::Busy(out.to_path_buf())),
-        Err(std::fs::TryLockError::Error(e)) => Err(file_err(&path, e)),
+    loop {
+        let f = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .map_err(|e| file_err(&path, e))?;
+        match f.try_lock() {
+            // Locked a file its holder removed on finishing: open the path again.
+            Ok(()) if !still_at(&f, &path) => continue,
+            Ok(()) => return Ok(OutLock { path, _file: f }),
+            Err(std::fs::TryLockError::WouldBlock) => {
+                return Err(FeatureError::Busy(out.to_path_buf()))
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(file_err(&path, e)),
+        }
     }
 }
 

@@ -202,4 +202,12 @@ fn a_second_extraction_into_the_same_file_is_refused() {
     );
     drop(held);
     extract(&job, &out, &opts).unwrap();
+    // The finished extraction leaves no lock file behind.
+    assert!(!out.with_extension("lock").exists());
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".lock"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
 }
