@@ -172,11 +172,14 @@ fn oracles_hybrid_and_paired_statistics_on_real_data() {
     }
     let csv = std::fs::read_to_string(dir.path().join("results.csv")).unwrap();
     assert!(csv.starts_with("strategy,diagnostic,seed,increment"));
-    // A baseline that names no strategy is refused before anything runs.
+    // A baseline that names no strategy is refused before anything runs (when the components
+    // are checked, before any feature is prepared; `curio ask` uses no baseline).
     let e = EvalConfig::parse(
         &CONFIG.replace("baseline = \"margin\"", "baseline = \"margn\""),
         "d.toml".as_ref(),
     )
+    .unwrap()
+    .check_components(&curio_registry::Registry::with_builtins())
     .unwrap_err()
     .to_string();
     assert!(

@@ -31,14 +31,11 @@ pub fn run(
         // No instance name or image path: they may carry the class (e.g. the folder name).
         writeln!(
             out,
-            "question {}: what is this instance? ({} images{})",
+            "question {}: what is this instance? ({}{})",
             q.id,
-            prep.instances[q.instance].nrows(),
-            if q.fallback {
-                ", chosen at random: nothing learned yet"
-            } else {
-                ""
-            }
+            crate::session::count(prep.instances[q.instance].nrows(), "image", "images"),
+            q.random_reason()
+                .map_or(String::new(), |r| format!(", {r}"))
         )?;
         if let Some(root) = &root {
             for p in show(&session, q.id, q.images.len().min(3), root, &shown)? {
@@ -48,8 +45,8 @@ pub fn run(
         if !session.class_names().is_empty() {
             writeln!(out, "  known classes: {}", session.class_names().join(", "))?;
         }
-        if let Some((name, p)) = &q.guess {
-            writeln!(out, "  my guess: `{name}` ({:.0}%)", 100.0 * p)?;
+        if let Some(g) = q.guess_text() {
+            writeln!(out, "  my guess: {g}")?;
         }
         write!(out, "> ")?;
         out.flush()?;
@@ -67,6 +64,17 @@ pub fn run(
             break;
         }
         let answer = line.trim();
+        if answer == "undo" {
+            match session.undo()? {
+                true => writeln!(
+                    out,
+                    "  took back the last answer; state saved to {}",
+                    state_path.display()
+                )?,
+                false => writeln!(out, "  nothing to take back in this session")?,
+            }
+            continue;
+        }
         let skipped = answer.is_empty() || answer == "skip";
         let new = session.answer(q.id, (!skipped).then_some(answer))?;
         if new {
@@ -76,10 +84,9 @@ pub fn run(
         let p = session.progress()?;
         writeln!(
             out,
-            "  {}; {} classes, {} clusters; state saved to {}",
+            "  {}; {}; state saved to {} (`undo` takes it back)",
             if skipped { "skipped" } else { "learned" },
-            p.classes,
-            p.clusters,
+            p.summary(),
             state_path.display()
         )?;
     }

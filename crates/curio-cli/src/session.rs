@@ -29,6 +29,52 @@ pub struct Question {
     pub guess: Option<(String, f64)>,
     /// Chosen at random: the strategy had no information yet.
     pub fallback: bool,
+    /// Classes known when it was asked.
+    pub known: usize,
+}
+
+/// `n` and the noun, singular or plural: "1 class", "2 classes".
+pub fn count(n: usize, one: &str, many: &str) -> String {
+    format!("{n} {}", if n == 1 { one } else { many })
+}
+
+impl Question {
+    /// Why it was chosen at random, when it was.
+    pub fn random_reason(&self) -> Option<String> {
+        self.fallback.then(|| match self.known {
+            0 => "chosen at random: nothing learned yet".to_string(),
+            k => format!(
+                "chosen at random: with {} known, the strategy has nothing to go on yet",
+                count(k, "class", "classes")
+            ),
+        })
+    }
+
+    /// The learner's guess as the person is told it; `None` before anything is learned. With
+    /// one class known, its probability says nothing, so it is not given.
+    pub fn guess_text(&self) -> Option<String> {
+        let (name, p) = self.guess.as_ref()?;
+        Some(match self.known {
+            1 => format!("`{name}`, the only class I know so far"),
+            _ => format!("`{name}` ({:.0}%)", 100.0 * p),
+        })
+    }
+}
+
+impl Progress {
+    /// "2 classes, 5 clusters, 3 increments learned; test accuracy 61.0%".
+    pub fn summary(&self) -> String {
+        format!(
+            "{}, {}, {} learned{}",
+            count(self.classes, "class", "classes"),
+            count(self.clusters, "cluster", "clusters"),
+            count(self.increments, "increment", "increments"),
+            self.accuracy.map_or(String::new(), |a| format!(
+                "; test accuracy {:.1}%",
+                100.0 * a
+            ))
+        )
+    }
 }
 
 /// What the learner holds, for display.
@@ -111,10 +157,20 @@ pub struct Session<'a> {
     /// The open question's pseudo-exemplars drawn ahead ([`Session::draw_ahead_while`]; only
     /// the open question is drawn for, and answering it takes them).
     ahead: RoundDraws,
+    /// The state before the last answer or skip of this session, for [`Session::undo`].
+    previous: Option<LearnerState>,
 }
 
 fn extra_u64(s: &LearnerState, key: &str) -> Option<u64> {
     s.extra.get(key).and_then(|v| v.as_u64())
+}
+
+/// The instances a state was told about, in order.
+fn asked_of(s: &LearnerState) -> Vec<String> {
+    s.extra
+        .get("asked")
+        .and_then(|a| serde_json::from_value(a.clone()).ok())
+        .unwrap_or_default()
 }
 
 /// The learner's guess for an instance (one row per image): the class of the highest mean
@@ -343,11 +399,7 @@ impl<'a> Session<'a> {
         let learner = state.restore(registry, state_path)?;
         let seed = extra_u64(&state, "seed").context("state file lacks extra.seed")?;
         let round = extra_u64(&state, "round").unwrap_or(0);
-        let asked: Vec<String> = state
-            .extra
-            .get("asked")
-            .and_then(|a| serde_json::from_value(a.clone()).ok())
-            .unwrap_or_default();
+        let asked = asked_of(&state);
         let strategy = Self::strategy(cfg, registry)?;
         Ok(Self {
             prep,
@@ -363,6 +415,7 @@ impl<'a> Session<'a> {
             ids: curio_eval::CandidateIds::new(prep.instances.len(), seed),
             idx: Default::default(),
             ahead: RoundDraws::default(),
+            previous: None,
         })
     }
 
@@ -405,6 +458,7 @@ impl<'a> Session<'a> {
             images: prep.sources.get(i).cloned().unwrap_or_default(),
             guess,
             fallback: sel.fallback,
+            known: self.learner.labels().len(),
         };
         self.open = Some(q.clone());
         Ok(Some(q))
@@ -485,11 +539,38 @@ impl<'a> Session<'a> {
                 extra.insert("asked".into(), asked_json);
             },
         )?;
-        self.state = next;
+        self.previous = Some(std::mem::replace(&mut self.state, next));
         self.round = round;
         self.asked = asked;
         self.open = None;
         Ok(new)
+    }
+
+    /// Whether [`Session::undo`] has an answer to take back.
+    pub fn can_undo(&self) -> bool {
+        self.previous.is_some()
+    }
+
+    /// Take back the last answer (or skip) of this session: the state from before it is written
+    /// back and its question is asked again (the same question: the questions follow from the
+    /// seed and what was asked). One step only; `false` when there is nothing to take back.
+    /// When the write fails nothing changes.
+    pub fn undo(&mut self) -> Result<bool> {
+        let Some(prev) = self.previous.take() else {
+            return Ok(false);
+        };
+        if let Err(e) = prev.save(&self.path) {
+            self.previous = Some(prev);
+            return Err(e.into());
+        }
+        self.ahead.discard(&mut self.learner);
+        self.learner
+            .restore(prev.memory.clone(), &prev.classifier, prev.increments)?;
+        self.round = extra_u64(&prev, "round").unwrap_or(0);
+        self.asked = asked_of(&prev);
+        self.state = prev;
+        self.open = None;
+        Ok(true)
     }
 
     /// What the person is shown of the open question ([`Shown::open_image`]).
@@ -622,6 +703,56 @@ kind = "random"
                 assert!(p.1 == g.1, "{ahead:?}: the heads differ after {round}");
             }
         }
+    }
+
+    #[test]
+    fn undo_takes_back_the_last_answer_and_asks_its_question_again() {
+        let dir = tempfile::tempdir().unwrap();
+        // Margin has nothing to go on before two classes are known.
+        let text = CONFIG.replace("kind = \"random\"", "kind = \"margin\"");
+        let mut cfg = curio_eval::EvalConfig::parse(&text, "t.toml".as_ref()).unwrap();
+        let prep = prepared();
+        let path = dir.path().join("s.json");
+        let registry = Registry::with_builtins();
+        let mut s = Session::open(&mut cfg, &prep, &path, 2, &registry).unwrap();
+        assert!(!s.can_undo() && !s.undo().unwrap());
+        let q1 = s.question().unwrap().unwrap();
+        assert_eq!(
+            q1.random_reason().as_deref(),
+            Some("chosen at random: nothing learned yet")
+        );
+        assert_eq!(q1.guess_text(), None);
+        s.answer(q1.id, Some("cup")).unwrap();
+        let after_first = std::fs::read(&path).unwrap();
+        let q2 = s.question().unwrap().unwrap();
+        // One class known: the random pick and the guess say so, not "nothing learned".
+        assert_eq!(
+            q2.random_reason().as_deref(),
+            Some("chosen at random: with 1 class known, the strategy has nothing to go on yet")
+        );
+        assert_eq!(
+            q2.guess_text().as_deref(),
+            Some("`cup`, the only class I know so far")
+        );
+        assert!(s.progress().unwrap().summary().starts_with("1 class, "));
+        s.draw_ahead_while(q2.id, |_| ());
+        s.answer(q2.id, Some("pen")).unwrap();
+        let memory = s.learner.memory().clone();
+        assert!(s.undo().unwrap());
+        // The state on disk and the learner are as after the first answer; the second question
+        // is asked again.
+        assert_eq!(std::fs::read(&path).unwrap(), after_first);
+        assert_eq!(s.class_names(), ["cup"]);
+        assert_eq!(s.round(), 1);
+        assert_ne!(s.learner.memory(), &memory);
+        let again = s.question().unwrap().unwrap();
+        assert_eq!((again.id, again.instance), (q2.id, q2.instance));
+        assert!(!s.undo().unwrap(), "one step only");
+        // Answering again learns as if the taken-back answer had never been given.
+        s.answer(again.id, Some("pen")).unwrap();
+        assert_eq!(s.learner.memory(), &memory);
+        let reopened = Session::open(&mut cfg, &prep, &path, 2, &registry).unwrap();
+        assert_eq!(reopened.class_names(), ["cup", "pen"]);
     }
 
     #[test]

@@ -101,6 +101,8 @@ pub fn extract(
 /// both built through `registry` before any feature is prepared or read.
 pub fn ask(cache: &Path, a: crate::cli::AskArgs, registry: &Registry) -> Result<()> {
     let mut cfg = curio_eval::EvalConfig::load(&a.config)?;
+    // Asking compares nothing: the evaluation's baseline is not used (nor checked).
+    cfg.baseline = None;
     if let Some(r) = a.root {
         cfg.set_root(r)?;
     }
@@ -145,6 +147,7 @@ pub fn label_studio(
     registry: &Registry,
 ) -> Result<()> {
     let mut cfg = curio_eval::EvalConfig::load(&a.config)?;
+    cfg.baseline = None; // as for `ask`: nothing is compared
     cfg.check_components(registry)?;
     let opts = crate::label_studio::LabelStudioOptions {
         bind: a.bind,

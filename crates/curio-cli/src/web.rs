@@ -102,6 +102,18 @@ pub fn serve(session: &mut Session<'_>, opts: &WebOptions) -> Result<()> {
                 Err(e) => json_reply(req, 500, json!({ "error": e.to_string() })),
             },
             Api::Answer(req) => answer(session, req),
+            Api::Undo(req) => match session
+                .undo()
+                .and_then(|done| Ok((done, state_json(session)?)))
+            {
+                Ok((true, s)) => json_reply(req, 200, s),
+                Ok((false, _)) => json_reply(
+                    req,
+                    409,
+                    json!({ "error": "nothing to take back in this session" }),
+                ),
+                Err(e) => json_reply(req, 500, json!({ "error": e.to_string() })),
+            },
         }
         // While the person looks at the question, its answer's pseudo-exemplars are drawn; the
         // page and the question's images are served meanwhile, and the next call that needs the
@@ -123,6 +135,8 @@ enum Api {
     Question(Call),
     /// `POST /api/answer`.
     Answer(Call),
+    /// `POST /api/undo`: take back the last answer.
+    Undo(Call),
 }
 
 /// Answer what needs no learner: the page, a call without the token, an image of the open
@@ -141,6 +155,7 @@ fn serve_shown(req: Call, shown: &Shown<'_>, root: &Path, token: &str) -> Option
         _ if !authorised => req.respond(403, "text/plain", b"a valid token is required".to_vec()),
         (Method::GET, "/api/question") => return Some(Api::Question(req)),
         (Method::POST, "/api/answer") => return Some(Api::Answer(req)),
+        (Method::POST, "/api/undo") => return Some(Api::Undo(req)),
         (Method::GET, p) if p.starts_with("/image/") => {
             // Only the open question's images, by question id: nothing else is browsable.
             let parts: Vec<&str> = p["/image/".len()..].split('/').collect();
@@ -179,7 +194,9 @@ fn state_json(session: &mut Session<'_>) -> Result<serde_json::Value> {
             "images": (0..q.images.len()).map(|k| format!("/image/{}/{k}", q.id)).collect::<Vec<_>>(),
             "guess": q.guess.as_ref().map(|(n, _)| n),
             "probability": q.guess.as_ref().map(|(_, p)| p),
+            "guess_text": q.guess_text(),
             "random": q.fallback,
+            "random_reason": q.random_reason(),
         })),
         "classes": session.class_names(),
         "progress": {
@@ -187,7 +204,9 @@ fn state_json(session: &mut Session<'_>) -> Result<serde_json::Value> {
             "clusters": p.clusters,
             "increments": p.increments,
             "accuracy": p.accuracy,
+            "summary": p.summary(),
         },
+        "can_undo": session.can_undo(),
     }))
 }
 

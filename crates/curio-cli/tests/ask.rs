@@ -271,6 +271,14 @@ fn ask_refuses_foreign_features_and_refuses_early() {
         !ok && err.contains("state.json") && err.contains("6.0"),
         "{err}"
     );
+    // Asking compares nothing: an evaluation's baseline that is not among the strategies is
+    // no reason to refuse.
+    let baseline = format!("baseline = \"margin\"\n{CONFIG}");
+    let (ok, out, err) = ask_with(dir.path(), &feats, &baseline, "zero\nundo\nzero\n", 2);
+    assert!(ok, "{out}\n{err}");
+    // `undo` takes the answer back and the same question comes again.
+    assert!(out.contains("took back the last answer"), "{out}");
+    assert_eq!(out.matches("question 2:").count(), 2, "{out}");
 }
 
 /// Features made elsewhere, with the image paths: `curio ask` asks about them and shows the

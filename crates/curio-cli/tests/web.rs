@@ -206,6 +206,17 @@ fn web_ask_serves_only_the_data_set_and_learns_each_answer_once() {
             .increments,
         1
     );
+    // Undo takes the skip back (one step), and the question is asked again.
+    let (code, back) = http(&url, "POST", &api("/api/undo"), b"");
+    assert_eq!(code, 200, "{back}");
+    let back: serde_json::Value = serde_json::from_str(&back).unwrap();
+    assert_eq!(back["question"]["id"], id + 1);
+    assert_eq!(back["can_undo"], false);
+    assert_eq!(http(&url, "POST", &api("/api/undo"), b"").0, 409);
+    assert_eq!(
+        http(&url, "POST", &api("/api/answer"), skip.as_bytes()).0,
+        200
+    );
     drop(child);
 
     // Restarted, it continues from the state file with a new token.
@@ -263,9 +274,27 @@ fn browser_answers_three_questions_by_typing_and_clicking() {
             && said.ends_with(" s."),
         "{said}"
     );
+    // One class known: the guess does not pretend to a probability, the counts are singular.
+    assert_eq!(
+        dt.eval("document.getElementById('guess').textContent"),
+        "My guess: `mug<b>`, the only class I know so far"
+    );
+    assert_eq!(
+        dt.eval("document.getElementById('stats').textContent.startsWith('1 class, ')"),
+        true
+    );
     dt.type_into("#new-class", "horse");
     dt.click("#add");
-    // Question 3: a known class, by its button.
+    // Question 3: a known class, by its button; then undone and answered again.
+    dt.wait_for("document.getElementById('question').textContent.startsWith('Question 3')");
+    dt.click("#class-0");
+    dt.wait_for("document.getElementById('stats').textContent.includes('3 increments')");
+    dt.click("#undo");
+    dt.wait_for("document.getElementById('stats').textContent.includes('2 increments')");
+    assert_eq!(
+        dt.eval("document.getElementById('learned').textContent"),
+        "Took back the last answer."
+    );
     dt.wait_for("document.getElementById('question').textContent.startsWith('Question 3')");
     dt.click("#class-0");
     dt.wait_for("document.getElementById('stats').textContent.includes('3 increments')");

@@ -224,7 +224,15 @@ impl EvalConfig {
             Some(b) => {
                 let i = (0..self.strategies.len())
                     .find(|&i| &named(i) == b)
-                    .ok_or_else(|| self.origin.error(format!("baseline = {b:?} names no strategy")))?;
+                    .ok_or_else(|| {
+                        self.origin.error(format!(
+                            "baseline = {b:?} names no strategy; the strategies are {}",
+                            (0..self.strategies.len())
+                                .map(|i| format!("{:?}", named(i)))
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        ))
+                    })?;
                 if built[i].reads_labels() {
                     return Err(self.origin.error(format!(
                         "baseline = {b:?} is a diagnostic (`{}` reads the candidates' true labels): compare with a strategy that does not",
@@ -448,18 +456,6 @@ impl EvalConfig {
         }
         if let Err(m) = self.check_names() {
             return bad(m);
-        }
-        if let Some(b) = &self.baseline {
-            if !self.strategies.iter().any(|s| &s.display() == b) {
-                return bad(format!(
-                    "baseline = {b:?} names no strategy; the strategies are {}",
-                    self.strategies
-                        .iter()
-                        .map(|s| format!("{:?}", s.display()))
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ));
-            }
         }
         Ok(())
     }
