@@ -200,9 +200,7 @@ pub fn sweep(cache: &Path, inputs: &EvalInputs, out: &Path, registry: &Registry)
                 ..Default::default()
             },
         )?;
-        for s in res.summaries {
-            rows.push((cell.values.clone(), s));
-        }
+        rows.extend(curio_eval::sweep::rows(&cell.values, &res));
     }
     let md = curio_eval::sweep::write_table(out, &sweep.keys, &rows)?;
     println!("\n{md}");

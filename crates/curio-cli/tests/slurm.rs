@@ -375,7 +375,7 @@ fn slurm_runs_a_sweep_as_job_arrays_merges_it_and_resumes_a_killed_task() {
             &Default::default(),
         )
         .unwrap();
-        rows.extend(res.summaries.into_iter().map(|s| (cell.values.clone(), s)));
+        rows.extend(curio_eval::sweep::rows(&cell.values, &res));
         let (a, b) = (sweep.cell_dir(&plan_dir, c), sweep.cell_dir(&local, c));
         for f in ["results.csv", "report.md", "fig3.svg"] {
             let (x, y) = (

@@ -123,6 +123,7 @@ fn ok(bin: &Path, cache: &Path, args: &[&str]) -> String {
 }
 
 const CONFIG: &str = r#"
+baseline = "margin"
 name = "third-party"
 [dataset]
 kind = "eth80"
@@ -249,11 +250,12 @@ fn a_third_party_strategy_runs_through_every_command() {
             || report.contains("nearest-mean(quantile=0.5) |")
     );
 
-    // A sweep over the strategy's own parameter.
+    // A sweep over the strategy's own parameter, as docs/extending.md writes it: margin stays
+    // in every cell as the baseline, and each row gives its paired difference from it.
     let sweep_cfg = work.join("sweep.toml");
     std::fs::write(
         &sweep_cfg,
-        format!("{text}\n[sweep]\nstrategy = [{{ kind = \"nearest-mean\", quantile = 0.0 }}, {{ kind = \"nearest-mean\", quantile = 1.0 }}]\n"),
+        format!("{text}\n[sweep]\n\"strategies.nearest-mean.quantile\" = [0.0, 1.0]\n"),
     )
     .unwrap();
     let sweep_dir = work.join("sweep");
@@ -263,9 +265,29 @@ fn a_third_party_strategy_runs_through_every_command() {
         &["sweep", "--config", &s(&sweep_cfg), "--out", &s(&sweep_dir)],
     );
     let table = std::fs::read_to_string(sweep_dir.join("sweep.md")).unwrap();
-    for q in ["nearest-mean(quantile=0.0)", "nearest-mean(quantile=1.0)"] {
+    for q in [
+        "0.0 | nearest-mean(quantile=0.0) | 2 |",
+        "1.0 | nearest-mean(quantile=1.0) | 2 |",
+    ] {
         assert!(table.contains(q), "{q} not in\n{table}");
     }
+    assert_eq!(table.matches("| margin | 2 |").count(), 2, "{table}");
+    assert_eq!(table.matches("| (baseline) |").count(), 2, "{table}");
+    assert_eq!(table.matches("] vs margin |").count(), 2, "{table}");
+    // The strategy axis keeps the baseline too.
+    std::fs::write(
+        &sweep_cfg,
+        format!("{text}\n[sweep]\nstrategy = [{{ kind = \"nearest-mean\", quantile = 0.0 }}, {{ kind = \"nearest-mean\", quantile = 1.0 }}]\n"),
+    )
+    .unwrap();
+    let axis_dir = work.join("sweep-axis");
+    ok(
+        &bin,
+        &cache,
+        &["sweep", "--config", &s(&sweep_cfg), "--out", &s(&axis_dir)],
+    );
+    let axis = std::fs::read_to_string(axis_dir.join("sweep.md")).unwrap();
+    assert_eq!(axis.matches("] vs margin |").count(), 2, "{axis}");
 
     // `ask` with the new strategy first.
     let ask_cfg = work.join("ask.toml");

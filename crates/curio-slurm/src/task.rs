@@ -249,9 +249,7 @@ pub fn merge(dir: &Path, registry: &Registry) -> Result<Vec<curio_eval::Results>
             Select::Nothing,
         )?
         .expect("a merge gives results");
-        for s in &res.summaries {
-            rows.push((plan.cells[c].values.clone(), s.clone()));
-        }
+        rows.extend(curio_eval::sweep::rows(&plan.cells[c].values, &res));
         results.push(res);
     }
     if let Some(keys) = &plan.sweep_keys {
