@@ -6,6 +6,10 @@ use std::io::Read;
 use curio_tests::shared_path;
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn core50_tree_from_the_real_inventory() {
     let Some(meta) = shared_path("data/core50-sample/meta") else {
         return;

@@ -37,6 +37,10 @@ kind = "hybrid"
 "#;
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn oracles_hybrid_and_paired_statistics_on_real_data() {
     let Some(prep) = curio_tests::mnist_instances(8) else {
         return;

@@ -61,6 +61,10 @@ fn registry() -> curio_registry::Registry {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn interrupted_evaluation_resumes_to_identical_results() {
     let Some(prep) = prepared() else { return };
     let cfg = EvalConfig::parse(CONFIG, "inline.toml".as_ref()).unwrap();
@@ -151,6 +155,10 @@ fn interrupted_evaluation_resumes_to_identical_results() {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn unknown_strategy_or_key_is_a_clear_error() {
     let Some(prep) = prepared() else { return };
     let bad = CONFIG.replace("kind = \"softmax\"", "kind = \"sofmax\"");
@@ -231,6 +239,10 @@ fn unknown_strategy_or_key_is_a_clear_error() {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn another_report_window_is_not_reused() {
     let Some(prep) = prepared() else { return };
     let dir = tempfile::tempdir().unwrap();
@@ -255,6 +267,10 @@ fn another_report_window_is_not_reused() {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn progress_lines_warnings_and_resume_are_reported() {
     let Some(prep) = prepared() else { return };
     let dir = tempfile::tempdir().unwrap();
@@ -297,6 +313,10 @@ fn progress_lines_warnings_and_resume_are_reported() {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn runs_on_other_features_are_not_reused() {
     let Some(mut prep) = prepared() else { return };
     let dir = tempfile::tempdir().unwrap();
@@ -327,6 +347,10 @@ fn run_files_that_would_collide_are_refused_by_name() {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn a_diagnostic_is_never_the_baseline() {
     let oracle = "[[strategies]]\nname = \"oracle\"\nkind = \"oracle-novel\"\n";
     let first = CONFIG.replacen("[[strategies]]", &format!("{oracle}[[strategies]]"), 1);
@@ -410,6 +434,10 @@ impl curio_core::QueryStrategy for Recorder {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn label_free_strategies_see_no_labels_and_ids_that_say_nothing_of_the_class() {
     let Some(prep) = prepared() else { return };
     let log = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
@@ -485,6 +513,10 @@ fn a_bad_component_parameter_names_the_file_and_the_line() {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn runs_record_their_kernels_and_mixed_kernels_are_reported() {
     let Some(prep) = prepared() else { return };
     let dir = tempfile::tempdir().unwrap();
@@ -512,6 +544,10 @@ fn runs_record_their_kernels_and_mixed_kernels_are_reported() {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn calibration_samples_the_pool_not_the_first_classes() {
     let Some(prep) = prepared() else { return };
     // The index is ordered by class: its first 10 instances are one class.
@@ -580,6 +616,10 @@ impl curio_core::QueryStrategy for Tunable {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn a_default_changed_in_code_is_a_new_run_and_a_parameter_as_written_counts_too() {
     let prep = prepared().expect("MNIST in ../shared");
     let dir = tempfile::tempdir().unwrap();
@@ -644,6 +684,10 @@ impl curio_core::QueryStrategy for Fails {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn a_failing_run_stops_the_evaluation_instead_of_running_every_other_first() {
     let Some(prep) = prepared() else { return };
     let cfg = CONFIG

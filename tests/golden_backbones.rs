@@ -53,16 +53,28 @@ fn check(kind: BackboneKind) {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn efficientnet_lite0_matches_reference_features() {
     check(BackboneKind::EfficientnetLite0);
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn mobilenet_v2_matches_reference_features() {
     check(BackboneKind::MobilenetV2);
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn efficientnet_lite0_head_recognises_the_images() {
     let Some(dir) = shared_path("golden") else {
         return;

@@ -63,6 +63,10 @@ fn data() -> Option<(Digits, Digits)> {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn rehearsal_keeps_old_digits_and_no_rehearsal_forgets_them() {
     let Some((train, test)) = data() else { return };
     let mut head = LinearHeadParams::default().check().unwrap();
@@ -100,6 +104,10 @@ fn rehearsal_keeps_old_digits_and_no_rehearsal_forgets_them() {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn same_seed_gives_identical_predictions() {
     let Some((train, test)) = data() else { return };
     let (a, pa) = run(&train, &test, true, 9);
@@ -111,6 +119,10 @@ fn same_seed_gives_identical_predictions() {
 /// The fused training step against the step as first written, on the whole scenario: the
 /// summation order differs, so single predictions may too, but accuracy stays within 0.005.
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn the_fused_head_step_keeps_the_scenario_accuracy_within_0_005() {
     let Some((train, test)) = data() else { return };
     for seed in [1, 2, 3] {

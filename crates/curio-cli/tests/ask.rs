@@ -84,6 +84,10 @@ fn ask_with(
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn ask_rounds_equal_learning_in_one_program() {
     let dir = tempfile::tempdir().unwrap();
     let Some(feats) = features(dir.path()) else {
@@ -225,6 +229,10 @@ fn ask_rounds_equal_learning_in_one_program() {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn damaged_or_foreign_state_files_are_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("s.json");
@@ -242,6 +250,10 @@ fn damaged_or_foreign_state_files_are_clear_errors() {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn ask_refuses_foreign_features_and_refuses_early() {
     let dir = tempfile::tempdir().unwrap();
     let Some(feats) = features(dir.path()) else {
@@ -284,6 +296,10 @@ fn ask_refuses_foreign_features_and_refuses_early() {
 /// Features made elsewhere, with the image paths: `curio ask` asks about them and shows the
 /// images, with no `[dataset]` in its config; without paths it asks all the same.
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn ask_on_precomputed_features_shows_the_images_the_file_names() {
     let Some(eth) = curio_testkit::system::shared("data/eth80-128") else {
         return;

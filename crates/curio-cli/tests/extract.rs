@@ -38,6 +38,10 @@ fn extract(dir: &Path, out: &str) -> Command {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn interrupted_extraction_says_how_to_resume_and_a_second_one_is_refused() {
     let Some(eth) = curio_testkit::system::shared("data/eth80-128") else {
         return;
@@ -106,6 +110,10 @@ fn interrupted_extraction_says_how_to_resume_and_a_second_one_is_refused() {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn files_that_are_not_images_are_named_in_the_report() {
     let Some(eth) = curio_testkit::system::shared("data/eth80-128") else {
         return;
@@ -168,6 +176,10 @@ fn an_unknown_kernel_setting_is_refused_before_any_work() {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn an_interrupted_evaluation_keeps_its_runs_and_exits_130() {
     let Some(eth) = curio_testkit::system::shared("data/eth80-128") else {
         return;

@@ -234,6 +234,10 @@ fn start_backend(
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn label_studio_asks_curio_and_curio_learns_each_annotation_once() {
     let eth = curio_testkit::system::shared("data/eth80-128")
         .expect("../shared/data/eth80-128 (the ETH-80 images) is needed");

@@ -52,6 +52,10 @@ fn max_diff(a: &Array2<f32>, b: &Array2<f32>) -> f32 {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn onnx_files_of_the_shipped_cnns_give_the_features_of_curios_own_engines() {
     let Some(eth) = shared("data/eth80-128") else {
         return;
@@ -141,6 +145,10 @@ fn onnx_files_of_the_shipped_cnns_give_the_features_of_curios_own_engines() {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn a_small_vision_transformer_gives_the_features_of_onnx_runtime() {
     let Some(eth) = shared("data/eth80-128") else {
         return;
@@ -220,6 +228,10 @@ print(t.shape)
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn a_fused_backbone_gives_its_parts_rows_side_by_side() {
     let Some(eth) = shared("data/eth80-128") else {
         return;

@@ -63,6 +63,10 @@ fn ask(dir: &Path, cfg: &Path, state: &Path, answers: &[String], rounds: usize) 
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn a_saved_state_names_unseen_objects_and_says_how_novel_each_looks() {
     let Some(eth) = curio_testkit::system::shared("data/eth80-128") else {
         return;

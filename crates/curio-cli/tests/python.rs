@@ -11,6 +11,10 @@ mod common;
 use common::{cache_with_weights, repo, run_ok as run, venv};
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn the_python_package_installs_and_passes_its_tests() {
     let Some(eth) = shared("data/eth80-128") else {
         return;

@@ -239,6 +239,10 @@ fn untimed(path: &Path) -> serde_json::Value {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn slurm_runs_a_sweep_as_job_arrays_merges_it_and_resumes_a_killed_task() {
     let Some(eth) = shared("data/eth80-128") else {
         return;

@@ -70,6 +70,10 @@ fn features(args: &[&str]) -> BTreeMap<String, String> {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn curio_cli_alone_resolves_the_features_of_the_test_build() {
     let alone = features(&["-p", "curio-cli", "-e", "normal,build"]);
     let workspace = features(&["--workspace", "-e", "normal,build,dev"]);
@@ -150,6 +154,10 @@ quantile = 0.5
 "#;
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn a_third_party_strategy_runs_through_every_command() {
     let Some(eth) = shared("data/eth80-128") else {
         return;

@@ -105,6 +105,10 @@ fn token_of(url: &str) -> String {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn web_ask_serves_only_the_data_set_and_learns_each_answer_once() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let Some(eth) = shared("data/eth80-128") else {
@@ -236,6 +240,10 @@ fn web_ask_serves_only_the_data_set_and_learns_each_answer_once() {
 }
 
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn browser_answers_three_questions_by_typing_and_clicking() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let Some(eth) = shared("data/eth80-128") else {
@@ -335,6 +343,10 @@ fn browser_answers_three_questions_by_typing_and_clicking() {
 /// before any response is read, all answered within 20 s. (tiny_http's thread pool, used
 /// before, could leave connections of such a burst unserved until another one closed.)
 #[test]
+#[cfg_attr(
+    curio_shared_absent,
+    ignore = "../shared is absent (CURIO_SKIP_MISSING_DATA)"
+)]
 fn a_burst_of_open_connections_is_served_at_once() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let Some(eth) = shared("data/eth80-128") else {
