@@ -204,6 +204,27 @@ impl Drop for Daemons {
     }
 }
 
+/// The cfg a build script sets ([`declare_skip_cfg`]) when `../shared` is absent and
+/// [`SKIP_VAR`] asks for skipping.
+pub const SHARED_ABSENT_CFG: &str = "curio_shared_absent";
+
+/// For the build script of a crate whose tests read `../shared`: declare the cfg
+/// [`SHARED_ABSENT_CFG`] and set it when `../shared` is absent and [`SKIP_VAR`] asks for
+/// skipping. Tests marked `#[cfg_attr(curio_shared_absent, ignore = "…")]` are then reported by
+/// the test harness as ignored: a skip shows as a skip, not as "ok". (Data missing only in part
+/// is still found at run time by [`shared`].)
+pub fn declare_skip_cfg() {
+    println!("cargo::rustc-check-cfg=cfg({SHARED_ABSENT_CFG})");
+    println!("cargo::rerun-if-env-changed={SKIP_VAR}");
+    let skip = skip_requested(std::env::var_os(SKIP_VAR).as_deref()).unwrap_or(false);
+    if skip && !shared_dir().exists() {
+        println!("cargo::rustc-cfg={SHARED_ABSENT_CFG}");
+        println!(
+            "cargo::warning=../shared is absent and {SKIP_VAR} is set: the tests that read it are ignored"
+        );
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -222,27 +243,6 @@ mod tests {
         assert!(
             e.contains("CURIO_SKIP_MISSING_DATA") && e.contains("sometimes"),
             "{e}"
-        );
-    }
-}
-
-/// The cfg a build script sets ([`declare_skip_cfg`]) when `../shared` is absent and
-/// [`SKIP_VAR`] asks for skipping.
-pub const SHARED_ABSENT_CFG: &str = "curio_shared_absent";
-
-/// For the build script of a crate whose tests read `../shared`: declare the cfg
-/// [`SHARED_ABSENT_CFG`] and set it when `../shared` is absent and [`SKIP_VAR`] asks for
-/// skipping. Tests marked `#[cfg_attr(curio_shared_absent, ignore = "…")]` are then reported by
-/// the test harness as ignored: a skip shows as a skip, not as "ok". (Data missing only in part
-/// is still found at run time by [`shared`].)
-pub fn declare_skip_cfg() {
-    println!("cargo::rustc-check-cfg=cfg({SHARED_ABSENT_CFG})");
-    println!("cargo::rerun-if-env-changed={SKIP_VAR}");
-    let skip = skip_requested(std::env::var_os(SKIP_VAR).as_deref()).unwrap_or(false);
-    if skip && !shared_dir().exists() {
-        println!("cargo::rustc-cfg={SHARED_ABSENT_CFG}");
-        println!(
-            "cargo::warning=../shared is absent and {SKIP_VAR} is set: the tests that read it are ignored"
         );
     }
 }
