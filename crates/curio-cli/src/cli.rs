@@ -311,6 +311,10 @@ pub struct LabelStudioArgs {
     /// An evaluation config: its learner, its backbone and its first strategy.
     #[arg(long)]
     pub config: PathBuf,
+    /// Override the data set root (read only to calibrate a new state's threshold, when the
+    /// config has [calibrate]).
+    #[arg(long)]
+    pub root: Option<PathBuf>,
     /// The learner state file (as `curio ask` writes it), created if absent and rewritten after
     /// every annotation.
     #[arg(long)]

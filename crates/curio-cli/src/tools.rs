@@ -148,6 +148,9 @@ pub fn label_studio(
 ) -> Result<()> {
     let mut cfg = curio_eval::EvalConfig::load(&a.config)?;
     cfg.baseline = None; // as for `ask`: nothing is compared
+    if let Some(r) = &a.root {
+        cfg.set_root(r.clone())?;
+    }
     cfg.check_components(registry)?;
     let opts = crate::label_studio::LabelStudioOptions {
         bind: a.bind,
