@@ -247,12 +247,10 @@ fn predict(body: &Value, backend: &mut Backend, ui: &mut Option<Interface>) -> R
 }
 
 fn webhook(body: &Value, backend: &mut Backend, ui: &mut Option<Interface>) -> Result<Value> {
-    let action = body.get("action").and_then(Value::as_str).unwrap_or("");
-    if !matches!(action, "ANNOTATION_CREATED" | "ANNOTATION_UPDATED") {
-        return match action {
-            "" => Err(ProtocolError::Body("a webhook body without `action`".into()).into()),
-            a => Ok(json!({ "status": "ignored", "action": a })),
-        };
+    // Other actions need no labeling config: they are answered before it is read.
+    let (action, learns) = Event::action(body)?;
+    if !learns {
+        return Ok(json!({ "status": "ignored", "action": action }));
     }
     let ui = interface(body, "label_config", ui)?;
     let Event::Annotation { annotation, .. } = Event::parse(body, &ui)? else {

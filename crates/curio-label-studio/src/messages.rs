@@ -91,17 +91,26 @@ pub enum Event {
 }
 
 impl Event {
-    /// Read a webhook body; the answer is read through the labeling config's `Choices`.
-    pub fn parse(v: &Value, ui: &Interface) -> Result<Self, ProtocolError> {
+    /// A webhook body's action, and whether it is one Curio learns from (an annotation created
+    /// or updated: only then is the labeling config needed to read it).
+    pub fn action(v: &Value) -> Result<(&str, bool), ProtocolError> {
         let action = v
             .get("action")
             .and_then(Value::as_str)
             .ok_or_else(|| ProtocolError::Body("a webhook body without `action`".into()))?;
-        let updated = match action {
-            "ANNOTATION_CREATED" => false,
-            "ANNOTATION_UPDATED" => true,
-            other => return Ok(Event::Other(other.to_string())),
-        };
+        Ok((
+            action,
+            matches!(action, "ANNOTATION_CREATED" | "ANNOTATION_UPDATED"),
+        ))
+    }
+
+    /// Read a webhook body; the answer is read through the labeling config's `Choices`.
+    pub fn parse(v: &Value, ui: &Interface) -> Result<Self, ProtocolError> {
+        let (action, learns) = Self::action(v)?;
+        if !learns {
+            return Ok(Event::Other(action.to_string()));
+        }
+        let updated = action == "ANNOTATION_UPDATED";
         let a = v
             .get("annotation")
             .ok_or_else(|| ProtocolError::Body(format!("{action} without `annotation`")))?;

@@ -163,11 +163,18 @@ impl LearnerState {
 
     /// Read `path`, checking format and version.
     pub fn load(path: &Path) -> Result<Self, StateError> {
+        Self::load_with_digest(path).map(|(s, _)| s)
+    }
+
+    /// [`LearnerState::load`], with the sha256 (hex) of the bytes read: the digest
+    /// [`LearnerState::save`] returns for the same file.
+    pub fn load_with_digest(path: &Path) -> Result<(Self, String), StateError> {
         let err = |m: String| StateError::File {
             path: path.to_path_buf(),
             message: m,
         };
         let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+        let digest = curio_core::sha256_hex(text.as_bytes());
         let head: serde_json::Value =
             serde_json::from_str(&text).map_err(|e| err(format!("damaged state file: {e}")))?;
         if head.get("format").and_then(|f| f.as_str()) != Some(STATE_FORMAT) {
@@ -194,7 +201,7 @@ impl LearnerState {
                 field,
                 message,
             })?;
-        Ok(state)
+        Ok((state, digest))
     }
 
     /// Every field the learner will index or allocate from, checked: `(field, what is wrong)`.
@@ -381,6 +388,15 @@ mod tests {
         s.save(&p).unwrap();
         let v = serde_json::to_value(&s).unwrap();
         (p, v)
+    }
+
+    #[test]
+    fn loading_gives_the_digest_saving_gave() {
+        let dir = tempfile::tempdir().unwrap();
+        let (p, _) = saved(dir.path());
+        let (s, digest) = LearnerState::load_with_digest(&p).unwrap();
+        assert_eq!(digest, curio_core::sha256_hex(&std::fs::read(&p).unwrap()));
+        assert_eq!(s.save(&dir.path().join("again.json")).unwrap(), digest);
     }
 
     #[test]

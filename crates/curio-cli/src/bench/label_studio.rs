@@ -87,13 +87,14 @@ pub fn run(
         .insert("extractor".into(), "bench-cached bench".into());
     state.extra.insert("seed".into(), 0u64.into());
     state.extra.insert("round".into(), 400u64.into());
-    state.save(&state_path)?;
+    let digest = state.save(&state_path)?;
     let cache_dir = dir.join("cache");
     let cache = curio_features::ContentCache::new(&cache_dir, &net, "bench");
     let strategy = registry.query(&super::shipped_hybrid()?)?;
     let mut backend = Backend::start(
         &state_path,
         state.clone(),
+        &digest,
         strategy,
         Box::new(Cached(net.0.clone(), dim)),
         &cache_dir,

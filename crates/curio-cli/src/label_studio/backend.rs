@@ -103,10 +103,9 @@ pub fn ask_order(s: f64) -> f64 {
     }
 }
 
-/// The state's digest, as Label Studio's model version.
-fn version_of(path: &Path) -> Result<String> {
-    let bytes = std::fs::read(path).with_context(|| path.display().to_string())?;
-    Ok(curio_core::sha256_hex(&bytes)[..16].to_string())
+/// Label Studio's model version: the first 16 hex digits of the state file's sha256.
+fn version_of(digest: &str) -> String {
+    digest[..16.min(digest.len())].to_string()
 }
 
 fn sidecar(state: &Path) -> PathBuf {
@@ -133,11 +132,11 @@ impl Backend {
             .backbone(&section)
             .map_err(|e| cfg.origin.locate("[backbone]", e))?;
         let extractor = format!("{} {}", net.name(), net.fingerprint());
-        let state = if state_path.exists() {
-            let s = LearnerState::load(state_path)?;
+        let (state, digest) = if state_path.exists() {
+            let (s, digest) = LearnerState::load_with_digest(state_path)?;
             Session::check_learner(&s, cfg, state_path)?;
             Session::check_extractor(&s, &extractor, state_path)?;
-            s
+            (s, digest)
         } else {
             let written = serde_json::to_value(&cfg.learner)?;
             if cfg.calibrate.is_some() {
@@ -145,17 +144,22 @@ impl Backend {
                 curio_eval::calibrate(cfg, &prep)?;
             }
             let s = Session::new_state(cfg, written, registry, &extractor, seed)?;
-            s.save(state_path)?;
-            s
+            let digest = s.save(state_path)?;
+            (s, digest)
         };
-        Self::start(state_path, state, strategy, net, cache, store, registry)
+        Self::start(
+            state_path, state, &digest, strategy, net, cache, store, registry,
+        )
     }
 
-    /// The backend of `state` (already on disk at `state_path`), scoring with `strategy` and
-    /// extracting with `net` (features cached under `cache`).
+    /// The backend of `state` (already on disk at `state_path`, whose bytes have the sha256
+    /// `digest`), scoring with `strategy` and extracting with `net` (features cached under
+    /// `cache`).
+    #[allow(clippy::too_many_arguments)]
     pub fn start(
         state_path: &Path,
         state: LearnerState,
+        digest: &str,
         strategy: Box<dyn QueryStrategy>,
         net: Box<dyn FeatureExtractor>,
         cache: &Path,
@@ -192,7 +196,7 @@ impl Backend {
             TaskFile::default()
         };
         let cache = ContentCache::new(cache, net.as_ref(), &net.fingerprint());
-        let version = version_of(state_path)?;
+        let version = version_of(digest);
         Ok(Self {
             path: state_path.to_path_buf(),
             tasks_path,
@@ -460,7 +464,7 @@ impl Backend {
                 extra.insert("label_studio".into(), ledger_json);
             },
         )?;
-        self.version = digest[..16].to_string();
+        self.version = version_of(&digest);
         self.state = next;
         self.round = round;
         self.ledger = ledger;
