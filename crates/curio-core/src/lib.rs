@@ -18,6 +18,7 @@ mod params;
 pub mod prefault;
 mod rng;
 mod roles;
+mod stats;
 pub mod text;
 
 pub use apportion::apportion;
@@ -32,6 +33,7 @@ pub use roles::{
     ClassifierState, Clusterer, FeatureExtractor, LearnerView, Preprocessing, QueryStrategy,
     RehearsalGenerator, Selection, TrainingSet,
 };
+pub use stats::quantile;
 
 /// A class as the data set names it (a category index). The learner maps these to its own
 /// dense indices in the order classes were first learned.

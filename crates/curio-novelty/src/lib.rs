@@ -28,13 +28,14 @@ pub use model::{
     References, Score,
 };
 pub use strategy::{
-    candidate_scores, equal_error, learned_threshold, learned_threshold_weighted, quantile,
-    GateParams, GateRule, Hybrid, HybridParams, Novelty,
+    candidate_scores, equal_error, learned_threshold, learned_threshold_weighted, GateParams,
+    GateRule, Hybrid, HybridParams, Novelty,
 };
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use curio_core::quantile;
     use curio_core::{
         Candidate, Checked, ClassClusters, Cluster, ClusterMemory, LearnerView, QueryStrategy,
     };

@@ -1,5 +1,6 @@
 //! The `novelty` and `hybrid` query strategies and the self-calibrated gate.
 
+use curio_core::quantile;
 use curio_core::{
     check_range, top_k, Candidate, Checked, LearnerView, ParamError, QueryStrategy, Result,
     Selection,
@@ -207,18 +208,6 @@ pub fn learned_threshold_weighted(
         }
     }
     best.map_or(prior, |b| b.1)
-}
-
-/// The `q` quantile of `v` (linear interpolation between order statistics); `None` when empty.
-pub fn quantile(v: &[f64], q: f64) -> Option<f64> {
-    let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
-    if s.is_empty() {
-        return None;
-    }
-    s.sort_by(f64::total_cmp);
-    let pos = q.clamp(0.0, 1.0) * (s.len() - 1) as f64;
-    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-    Some(s[lo] + (s[hi] - s[lo]) * (pos - lo as f64))
 }
 
 /// The threshold `t` among the reference values that best balances the share of `known` above

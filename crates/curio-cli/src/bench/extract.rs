@@ -326,7 +326,7 @@ pub fn run(cache: &Path, root: &Path, against_pytorch: bool, against_ort: bool) 
             println!(
                 "  forward pass, {ROUNDS} paired rounds (the two sides timed in alternation): curio {} x ONNX Runtime, median {:.2}x (target >= 1.0)",
                 ratios.iter().map(|r| format!("{r:.2}")).collect::<Vec<_>>().join(" / "),
-                curio_novelty::quantile(&ratios, 0.5).unwrap_or(f64::NAN)
+                curio_core::quantile(&ratios, 0.5).unwrap_or(f64::NAN)
             );
         }
         let Some(env) = &env else { continue };
@@ -509,12 +509,12 @@ pub fn run_onnx(cache: &Path, root: &Path) -> Result<()> {
         println!(
             "    {ROUNDS} paired rounds: {} x ONNX Runtime, median {:.2}x (goal >= 0.8)",
             show(&vs_ort),
-            curio_novelty::quantile(&vs_ort, 0.5).unwrap_or(f64::NAN)
+            curio_core::quantile(&vs_ort, 0.5).unwrap_or(f64::NAN)
         );
         println!(
             "    {ROUNDS} paired rounds: {} x curio's built-in MobileNetV2, median {:.2}x",
             show(&vs_curio),
-            curio_novelty::quantile(&vs_curio, 0.5).unwrap_or(f64::NAN)
+            curio_core::quantile(&vs_curio, 0.5).unwrap_or(f64::NAN)
         );
     }
     let _ = std::fs::remove_dir_all(&tmp);
@@ -542,10 +542,7 @@ mod tests {
         let r = paired_rounds(ours, theirs).unwrap();
         assert_eq!(*log.borrow(), "ottoottoot");
         assert_eq!(r, vec![0.5, 1.0, 1.5, 2.0, 2.5]);
-        assert_eq!(curio_novelty::quantile(&r, 0.5), Some(1.5));
-        assert_eq!(
-            curio_novelty::quantile(&[3.0, 1.0, 2.0, 10.0], 0.5),
-            Some(2.5)
-        );
+        assert_eq!(curio_core::quantile(&r, 0.5), Some(1.5));
+        assert_eq!(curio_core::quantile(&[3.0, 1.0, 2.0, 10.0], 0.5), Some(2.5));
     }
 }
