@@ -432,21 +432,18 @@ impl<'a> Session<'a> {
         if pool.is_empty() {
             return Ok(None);
         }
-        let (drawn, cands) = curio_eval::draw_candidates(
+        let round = curio_eval::choose(
             prep,
             &pool,
             self.candidates,
+            1,
             &self.ids,
-            &mut seeded_rng(self.seed, POOL_STREAM + self.round),
-        );
-        let sel = curio_core::select_checked(
             self.strategy.as_ref(),
             &self.learner,
-            &cands,
-            1,
+            &mut seeded_rng(self.seed, POOL_STREAM + self.round),
             &mut seeded_rng(self.seed, ASK_STREAM + self.round),
         )?;
-        let i = drawn[sel.chosen[0]];
+        let (i, sel) = (round.chosen[0], round.selection);
         let guess = guess(
             &self.learner,
             &self.state.class_names,

@@ -14,6 +14,7 @@ mod prepare;
 mod protocol;
 pub mod report;
 mod resume;
+mod round;
 pub mod stats;
 mod summary;
 pub mod sweep;
@@ -32,6 +33,7 @@ pub use prepare::{
     CandidateIds, Extraction, PrepareOptions, Prepared,
 };
 pub use protocol::{run_protocol, IncrementRecord, RunRecord};
+pub use round::{choose, Round};
 pub use stats::{between, paired_t, Between, Comparison, PairedDifference};
 pub use summary::{strategy_label, summarise, Discovery, StrategySummary};
 

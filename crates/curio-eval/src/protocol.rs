@@ -8,7 +8,7 @@ use curio_learner::Labeled;
 use curio_registry::{LearnerConfig, Registry};
 use serde::{Deserialize, Serialize};
 
-use crate::{draw_candidates, CandidateIds, EvalError, Prepared, ProtocolConfig};
+use crate::{CandidateIds, EvalError, Prepared, ProtocolConfig};
 
 /// One increment of one run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -97,17 +97,22 @@ pub fn run_protocol(
         if pool.is_empty() {
             break;
         }
-        let (ids, mut cands) =
-            draw_candidates(prep, &pool, protocol.candidates, &opaque, &mut pool_rng);
-        if diagnostic {
-            for (c, &i) in cands.iter_mut().zip(&ids) {
-                c.label = Some(prep.labels[i]);
-            }
-        }
-        let sel =
-            curio_core::select_checked(strategy, &learner, &cands, protocol.ask, &mut ask_rng)
-                .map_err(learn_err)?;
-        let chosen: Vec<usize> = sel.chosen.iter().map(|&c| ids[c]).collect();
+        let crate::Round {
+            offered: ids,
+            chosen,
+            selection: sel,
+        } = crate::choose(
+            prep,
+            &pool,
+            protocol.candidates,
+            protocol.ask,
+            &opaque,
+            strategy,
+            &learner,
+            &mut pool_rng,
+            &mut ask_rng,
+        )
+        .map_err(learn_err)?;
         let novel_offered = ids.iter().any(|&i| is_new(&seen, i));
         let novel_asked = chosen.iter().filter(|&&i| is_new(&seen, i)).count();
         let batch: Vec<Labeled> = chosen

@@ -147,10 +147,11 @@ fn timed_increment(
 ) -> Result<Timed> {
     let mut start = Instant::now();
     let ids = curio_eval::CandidateIds::new(prep.instances.len(), 0);
-    let (drawn, cands) = curio_eval::draw_candidates(prep, pool, 5, &ids, rng);
-    let sel = strat.select(l, &cands, 1, rng)?;
+    // The choice's generator split from the benchmark's, as the protocol keeps its own.
+    let mut ask_rng = curio_core::seeded_rng(rand::RngCore::next_u64(rng), 3);
+    let round = curio_eval::choose(prep, pool, 5, 1, &ids, strat, l, rng, &mut ask_rng)?;
     let chosen = start.elapsed();
-    let i = drawn[sel.chosen[0]];
+    let i = round.chosen[0];
     if ahead {
         let answered = Instant::now();
         l.draw_ahead(prep.instances[i].nrows(), rng);
