@@ -2,7 +2,7 @@ use candle_core::{Device, Tensor};
 use candle_nn::{Linear, Module};
 use curio_core::{
     argmax_rows, check_positive, check_range, Checked, Classifier, ClassifierState, ClusterMemory,
-    CurioError, ParamError, Result, TrainingSet,
+    CurioError, FitInPlace, ParamError, Result, TrainingSet,
 };
 use ndarray::{Array2, ArrayView2};
 use rand::seq::SliceRandom;
@@ -413,25 +413,8 @@ impl Classifier for LinearHead {
         Ok(())
     }
 
-    /// The fused step on the learner's own buffer, grown to [`LinearHead::rows_capacity`]
-    /// ([`LinearHead::train_in_place`]): no copy of the rows, the same bits as `fit`.
-    fn fit_in_place(
-        &mut self,
-        data: &mut TrainingSet,
-        memory: &ClusterMemory,
-        rng: &mut dyn RngCore,
-    ) -> Result<()> {
-        let plain = data.x.is_standard_layout();
-        if self.params.step != HeadStep::Fused || data.x.nrows() == 0 || !plain {
-            return self.fit(data, memory, rng);
-        }
-        let layer = self.train_in_place(data, rng);
-        self.layer = Some(layer.map_err(tensor_err)?);
-        Ok(())
-    }
-
-    fn rows_capacity(&self, rows: usize, dim: usize) -> usize {
-        ROW_ALIGN + rows * fused::stride(dim)
+    fn in_place(&mut self) -> Option<&mut dyn FitInPlace> {
+        Some(self)
     }
 
     fn predict_proba(&self, x: ArrayView2<'_, f32>) -> Result<Array2<f32>> {
@@ -510,5 +493,28 @@ impl Classifier for LinearHead {
         }
         self.layer = Some(Linear::new(w, Some(b)));
         Ok(())
+    }
+}
+
+impl FitInPlace for LinearHead {
+    /// The fused step on the learner's own buffer, grown to [`FitInPlace::rows_capacity`]
+    /// ([`LinearHead::train_in_place`]): no copy of the rows, the same bits as `fit`.
+    fn fit_in_place(
+        &mut self,
+        data: &mut TrainingSet,
+        memory: &ClusterMemory,
+        rng: &mut dyn RngCore,
+    ) -> Result<()> {
+        let plain = data.x.is_standard_layout();
+        if self.params.step != HeadStep::Fused || data.x.nrows() == 0 || !plain {
+            return self.fit(data, memory, rng);
+        }
+        let layer = self.train_in_place(data, rng);
+        self.layer = Some(layer.map_err(tensor_err)?);
+        Ok(())
+    }
+
+    fn rows_capacity(&self, rows: usize, dim: usize) -> usize {
+        ROW_ALIGN + rows * fused::stride(dim)
     }
 }

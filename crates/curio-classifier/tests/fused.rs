@@ -4,7 +4,7 @@ use candle_core::{Device, Tensor};
 use curio_classifier::fused::{stride, Batch, Simd, SoftmaxSgd};
 use curio_classifier::ops::{matmul_nt, matmul_tn, softmax_grad, SgdStep};
 use curio_classifier::{LinearHead, LinearHeadParams, SgdMomentumConfig};
-use curio_core::{Checked, Classifier, ClusterMemory, TrainingSet};
+use curio_core::{Checked, Classifier, ClusterMemory, FitInPlace, TrainingSet};
 use ndarray::Array2;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

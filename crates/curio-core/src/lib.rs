@@ -30,8 +30,8 @@ pub use params::{check_finite, check_positive, check_range, Checked};
 pub use rng::{seeded_rng, CurioRng};
 pub use roles::{
     argmax_rows, random_selection, select_by_scores, select_checked, top_k, Candidate, Classifier,
-    ClassifierState, Clusterer, FeatureExtractor, LearnerView, Preprocessing, QueryStrategy,
-    RehearsalGenerator, Selection, TrainingSet,
+    ClassifierState, Clusterer, FeatureExtractor, FitInPlace, LearnerView, Preprocessing,
+    QueryStrategy, RehearsalGenerator, Selection, TrainingSet,
 };
 pub use stats::quantile;
 

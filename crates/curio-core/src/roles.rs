@@ -182,21 +182,10 @@ pub trait Classifier: Send + Sync + Debug {
         memory: &ClusterMemory,
         rng: &mut dyn RngCore,
     ) -> Result<()>;
-    /// [`Classifier::fit`] on rows it may rearrange in their own buffer instead of copying
-    /// them: the learner hands over its row buffer in `data.x` and takes back whatever
-    /// allocation `data.x` holds afterwards, to reuse next increment. By default, `fit`.
-    fn fit_in_place(
-        &mut self,
-        data: &mut TrainingSet,
-        memory: &ClusterMemory,
-        rng: &mut dyn RngCore,
-    ) -> Result<()> {
-        self.fit(data, memory, rng)
-    }
-    /// The buffer length [`Classifier::fit_in_place`] works in for `rows` rows of `dim`
-    /// values; the learner reserves it, so that the rows are never moved to grow it.
-    fn rows_capacity(&self, rows: usize, dim: usize) -> usize {
-        rows * dim
+    /// The classifier's in-place training, if it has one ([`FitInPlace`]): the learner then
+    /// trains it on its own row buffer instead of a copy. None by default.
+    fn in_place(&mut self) -> Option<&mut dyn FitInPlace> {
+        None
     }
     /// Class probabilities, one row per input row, one column per class of the last `fit`.
     fn predict_proba(&self, x: ArrayView2<'_, f32>) -> Result<Array2<f32>>;
@@ -209,6 +198,23 @@ pub trait Classifier: Send + Sync + Debug {
     fn state(&self) -> ClassifierState;
     /// Restore parameters saved by [`Classifier::state`].
     fn load_state(&mut self, state: &ClassifierState) -> Result<()>;
+}
+
+/// Training on rows the classifier may rearrange in their own buffer instead of copying them
+/// (the linear head's fused step): a performance hook for the learner's buffer reuse, kept out
+/// of [`Classifier`], which a new classifier implements without it.
+pub trait FitInPlace {
+    /// [`Classifier::fit`] on `data`, whose row buffer the learner hands over and takes back
+    /// (whatever allocation `data.x` holds afterwards) to reuse next increment.
+    fn fit_in_place(
+        &mut self,
+        data: &mut TrainingSet,
+        memory: &ClusterMemory,
+        rng: &mut dyn RngCore,
+    ) -> Result<()>;
+    /// The buffer length [`FitInPlace::fit_in_place`] works in for `rows` rows of `dim` values;
+    /// the learner reserves it, so that the rows are never moved to grow it.
+    fn rows_capacity(&self, rows: usize, dim: usize) -> usize;
 }
 
 /// What a query strategy may see of the learner.

@@ -281,7 +281,10 @@ impl Learner {
             n_classes: self.memory.n_classes(),
         };
         let clustered = std::time::Instant::now();
-        let fitted = self.classifier.fit_in_place(&mut data, &self.memory, rng);
+        let fitted = match self.classifier.in_place() {
+            Some(c) => c.fit_in_place(&mut data, &self.memory, rng),
+            None => self.classifier.fit(&data, &self.memory, rng),
+        };
         self.rows = data.x.into_raw_vec_and_offset().0;
         fitted?;
         self.times = IncrementTimes {
@@ -311,9 +314,11 @@ impl Learner {
             Some(b) => b.caps(&represented),
             None => represented.clone(),
         };
-        let capacity = self
-            .classifier
-            .rows_capacity(caps.iter().sum::<usize>() + new_rows, dim);
+        let rows_needed = caps.iter().sum::<usize>() + new_rows;
+        let capacity = match self.classifier.in_place() {
+            Some(c) => c.rows_capacity(rows_needed, dim),
+            None => rows_needed * dim,
+        };
         let had = rows.capacity();
         rows.reserve(capacity);
         // A buffer just allocated has its pages mapped on a second thread while the draws fill
