@@ -58,3 +58,47 @@ pub fn discovery_weights(memory: &ClusterMemory, answers: &[Answer]) -> Vec<f64>
         })
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use crate::fixtures::*;
+    use crate::*;
+
+    #[test]
+    fn the_discovery_prior_follows_the_classes_answered_once() {
+        // Class 0 answered at 1, 3 and 4 (twice in increment 4's clusters), class 1 at 2.
+        let mem = answered(&[&[1, 3, 4, 4], &[2]]);
+        assert_eq!(missing_mass(&mem, 1), 1.0, "nothing answered yet");
+        assert_eq!(missing_mass(&mem, 2), (1.0 + 1.0) / (1.0 + 1.0));
+        assert_eq!(missing_mass(&mem, 3), (2.0 + 1.0) / (2.0 + 1.0));
+        assert_eq!(missing_mass(&mem, 4), (1.0 + 1.0) / (3.0 + 1.0));
+        assert_eq!(missing_mass(&mem, u64::MAX), (1.0 + 1.0) / (4.0 + 1.0));
+        // Every class answered twice: new classes have grown rare.
+        let late = answered(&[&[1, 3, 5], &[2, 4, 6], &[7, 8]]);
+        assert_eq!(missing_mass(&late, u64::MAX), 1.0 / 9.0);
+        // A class missed early (a new one scored under the threshold at increment 2) and five
+        // known-class answers over it since: unweighted, the miss holds the threshold down at
+        // the prior; at today's odds it weighs 1/9 and the threshold rises past the firings.
+        let mut history = vec![answer(2, 0.9, true)];
+        for (t, s) in [(3, 1.1), (4, 1.2), (5, 1.3), (6, 1.4), (7, 1.5)] {
+            history.push(answer(t, s, false));
+        }
+        let w = discovery_weights(&late, &history);
+        assert_eq!(
+            w[0],
+            (1.0 / 9.0) / 1.0,
+            "the miss came when one class was known"
+        );
+        assert!(w[1..].iter().all(|&w| w >= 1.0), "{w:?}");
+        let plain = learned_threshold(1.0, &history, 6.0);
+        let weighted = learned_threshold_weighted(1.0, &history, &w, 6.0);
+        assert!(plain < 0.9 + 1e-9, "{plain}");
+        assert!(weighted >= 1.5, "none of the five would fire: {weighted}");
+        // With every weight 1 the weighted rule is the plain one, to the bit.
+        let ones = vec![1.0; history.len()];
+        assert_eq!(
+            learned_threshold_weighted(1.0, &history, &ones, 6.0).to_bits(),
+            plain.to_bits()
+        );
+    }
+}

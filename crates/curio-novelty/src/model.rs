@@ -1,106 +1,12 @@
-//! Novelty scores from cluster statistics (docs/strategies.md gives every formula).
+//! The novelty model: a cluster memory's statistics in a (whitened) space, and the novelty of
+//! a vector against it under one of four scores.
 
-use curio_core::{check_positive, check_range, Cluster, ClusterMemory, ParamError};
-use linfa_linalg::cholesky::CholeskyInplace;
-use linfa_linalg::triangular::{SolveTriangularInplace, UPLO};
+use curio_core::{Cluster, ClusterMemory};
 use ndarray::Array2;
-use serde::{Deserialize, Serialize};
 
-/// Which novelty score: higher means less like anything learned.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Score {
-    /// Squared Mahalanobis distance to the nearest class mean under one covariance shared by all
-    /// classes (Lee et al. 2018), divided by the dimension.
-    Mahalanobis,
-    /// The nearest class's Mahalanobis score minus that of one background Gaussian fitted to
-    /// everything learned (Ren et al. 2021).
-    RelativeMahalanobis,
-    /// Distance to the nearest cluster, divided by the spread (RMS radius) of that cluster's class;
-    /// minimised over classes.
-    NormalizedDistance,
-    /// Mean Euclidean distance to the `k` nearest cluster means.
-    KNearest,
-}
-
-/// Which shared covariance the Mahalanobis scores use.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Covariance {
-    /// Per-dimension variances only.
-    Diagonal,
-    /// The full matrix (within-cluster diagonal plus between-cluster scatter), shrunk towards a
-    /// multiple of the identity; costs a d x d Cholesky factorisation per query.
-    Full,
-    /// Per-dimension variances of each class's own spread, each pulled towards the shared
-    /// diagonal by `class_prior` pseudo-vectors (a Gaussian per class, scored with its log
-    /// determinant).
-    PerClass,
-}
-
-/// Parameters of a [`NoveltyModel`].
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct NoveltyParams {
-    /// The score.
-    pub score: Score,
-    /// Covariance of the Mahalanobis scores.
-    pub covariance: Covariance,
-    /// Shrinkage `a` of the covariance towards `mean variance x I`: `(1 - a) S + a s I`.
-    pub shrinkage: f64,
-    /// Scale every vector to unit length first (Mueller and Hein 2025, "Mahalanobis++").
-    pub normalize: bool,
-    /// Neighbours of the `k-nearest` score.
-    pub k: usize,
-    /// How a candidate's images make one score.
-    pub aggregate: Aggregate,
-    /// With `covariance = "per-class"`: how many vectors' worth of the shared variance each
-    /// class's own variance starts from.
-    pub class_prior: f64,
-}
-
-/// How the images of an instance make its novelty score.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Aggregate {
-    /// The score of the mean of its images' vectors.
-    MeanVector,
-    /// The smallest score of its images: an instance is only as novel as its most familiar view.
-    /// Past instances (gate references) take the smallest score of their clusters.
-    Min,
-}
-
-impl Default for NoveltyParams {
-    fn default() -> Self {
-        Self {
-            score: Score::Mahalanobis,
-            covariance: Covariance::Diagonal,
-            shrinkage: 0.1,
-            normalize: false,
-            k: 3,
-            aggregate: Aggregate::MeanVector,
-            class_prior: 10.0,
-        }
-    }
-}
-
-impl NoveltyParams {
-    /// The parameters if every field is in range (errors name the field as written).
-    pub fn validated(&self) -> Result<NoveltyParams, ParamError> {
-        check_range("novelty", "shrinkage", self.shrinkage, 0.0, 1.0)?;
-        check_positive("novelty", "k", self.k as f64)?;
-        check_positive("novelty", "class_prior", self.class_prior)?;
-        if self.covariance == Covariance::Full && self.shrinkage <= 0.0 {
-            return Err(ParamError::new(
-                "novelty",
-                "shrinkage",
-                self.shrinkage,
-                "a number in (0, 1] with covariance = \"full\" (the estimate is singular otherwise)",
-            ));
-        }
-        Ok(self.clone())
-    }
-}
+use crate::moments::moments_without;
+use crate::whiten::Whitening;
+use crate::{Covariance, NoveltyParams, Score};
 
 /// What to leave out of the memory when scoring (for self-calibration).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -113,198 +19,36 @@ pub enum Exclude<'a> {
     Class(usize),
 }
 
-/// Which units of the memory the gate's references are.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Reference {
-    /// Past instances: the clusters each increment's instance created (`Cluster::origin`),
-    /// scored by their count-weighted mean, like a candidate. Clusters without an origin are
-    /// used one by one.
-    Instances,
-    /// Single clusters.
-    Clusters,
-}
-
-/// `Σ_r f(x[r, k])` for every column k, the rows added in order (as a column's own sum adds
-/// them), but reading the matrix row by row.
-fn column_sums(x: &Array2<f64>, f: impl Fn(f64) -> f64) -> Vec<f64> {
-    let mut s = vec![0.0; x.ncols()];
-    for row in x.rows() {
-        s.iter_mut().zip(row).for_each(|(a, &v)| *a += f(v));
-    }
-    s
-}
-
-/// Maps vectors so that the (shrunk) Mahalanobis distance becomes a sum of squares.
-#[derive(Debug, Clone)]
-enum Whitening {
-    /// `z = x / σ` per dimension.
-    Diagonal(Vec<f64>),
-    /// Lower Cholesky factor `L` of the covariance: `z = L^-1 x`.
-    Full(Array2<f64>),
-    /// Diagonal plus low rank `Σ = D + c U Uᵀ` (fewer clusters than dimensions), by Woodbury:
-    /// `xᵀ Σ⁻¹ y = a(x)·a(y) − w(x)·w(y)` with `a = D^-1/2 x` and `w = G x`,
-    /// `G = L⁻¹ √c U D⁻¹`, `L Lᵀ = I + c Uᵀ D⁻¹ U`. `z = [a, w]`; the `w` part counts negatively.
-    LowRank { inv_sd: Vec<f64>, g: Array2<f64> },
-}
-
-impl Whitening {
-    /// The shrunk covariance `(1 - a) S / dof + a (tr S / (dof d)) I` of the scatter
-    /// `S = diag(m2) + Uᵀ U`, where the rows of `u` are `sqrt(n_c) (μ_c − centre)`: diagonal
-    /// only, or in full when `full`.
-    fn fit(m2: &[f64], u: &Array2<f64>, dof: f64, shrinkage: f64, full: bool) -> Self {
-        let d = m2.len();
-        let between = column_sums(u, |v| v * v);
-        if !full {
-            return Self::diagonal(m2, &between, dof, shrinkage);
-        }
-        let dof = dof.max(1.0);
-        let trace: f64 = m2.iter().zip(&between).map(|(a, b)| a + b).sum();
-        let target = shrinkage * (trace / dof / d as f64).max(1e-12);
-        let c = (1.0 - shrinkage) / dof;
-        let dvec: Vec<f64> = m2.iter().map(|m| (c * m + target).max(1e-12)).collect();
-        let diagonal = || Whitening::fit(m2, u, dof, shrinkage, false);
-        if u.nrows() < d {
-            let mut ud = u.clone();
-            for mut row in ud.rows_mut() {
-                row.iter_mut().zip(&dvec).for_each(|(v, s)| *v /= s);
-            }
-            let mut m = ud.dot(&u.t()) * c;
-            for i in 0..m.nrows() {
-                m[[i, i]] += 1.0;
-            }
-            let Ok(l) = m.cholesky_inplace().map(|l| l.to_owned()) else {
-                return diagonal();
-            };
-            let mut g = ud * c.sqrt();
-            if l.solve_triangular_inplace(&mut g, UPLO::Lower).is_err() {
-                return diagonal();
-            }
-            Whitening::LowRank {
-                inv_sd: dvec.iter().map(|v| 1.0 / v.sqrt()).collect(),
-                g,
-            }
-        } else {
-            let mut s = u.t().dot(u) * c;
-            for k in 0..d {
-                s[[k, k]] += dvec[k];
-            }
-            match s.cholesky_inplace() {
-                Ok(l) => Whitening::Full(l.to_owned()),
-                // Not positive definite in floating point: fall back to the diagonal.
-                Err(_) => diagonal(),
-            }
-        }
-    }
-
-    /// The diagonal whitening of the scatter `diag(m2) + diag(between)` (`between`: the column
-    /// sums of squares of the between-cluster rows `u` of [`Whitening::fit`]).
-    fn diagonal(m2: &[f64], between: &[f64], dof: f64, shrinkage: f64) -> Self {
-        let d = m2.len();
-        let dof = dof.max(1.0);
-        let trace: f64 = m2.iter().zip(between).map(|(a, b)| a + b).sum();
-        let target = shrinkage * (trace / dof / d as f64).max(1e-12);
-        let c = (1.0 - shrinkage) / dof;
-        Whitening::Diagonal(
-            (0..d)
-                .map(|k| 1.0 / (c * (m2[k] + between[k]) + target).max(1e-12).sqrt())
-                .collect(),
-        )
-    }
-
-    /// Whitened copies of the rows of `x` (n x d).
-    fn apply(&self, x: &Array2<f64>) -> Array2<f64> {
-        let scale = |w: &[f64]| {
-            let mut z = x.clone();
-            for mut row in z.rows_mut() {
-                row.iter_mut().zip(w).for_each(|(v, s)| *v *= s);
-            }
-            z
-        };
-        match self {
-            Whitening::Diagonal(w) => scale(w),
-            Whitening::Full(l) => {
-                let mut b = x.t().to_owned();
-                l.solve_triangular_inplace(&mut b, UPLO::Lower)
-                    .expect("a Cholesky factor is square and non-singular");
-                b.t().to_owned()
-            }
-            Whitening::LowRank { inv_sd, g } => {
-                let a = scale(inv_sd);
-                let w = x.dot(&g.t());
-                ndarray::concatenate(ndarray::Axis(1), &[a.view(), w.view()]).expect("same rows")
-            }
-        }
-    }
-
-    /// The squared Mahalanobis distance between two whitened vectors.
-    fn dist2<'a>(
-        &self,
-        a: impl IntoIterator<Item = &'a f64>,
-        b: impl IntoIterator<Item = f64>,
-    ) -> f64 {
-        let split = match self {
-            Whitening::LowRank { inv_sd, .. } => inv_sd.len(),
-            _ => usize::MAX,
-        };
-        let mut s = 0.0;
-        for (i, (x, y)) in a.into_iter().zip(b).enumerate() {
-            let d2 = (x - y) * (x - y);
-            s += if i < split { d2 } else { -d2 };
-        }
-        s.max(0.0)
-    }
-}
-
-/// The mean and scatter of a group of `n` values (mean `mean`, sum of squared deviations
-/// `scatter`) once the clusters `out` (count, mean, sum of squared deviations) are taken out.
-fn moments_without(
-    n: f64,
-    mean: f64,
-    scatter: f64,
-    out: impl Iterator<Item = (f64, f64, f64)>,
-) -> (f64, f64) {
-    // Sums of the values and of their squares, less the clusters', about the new mean.
-    let (mut left, mut sum, mut sq) = (n, n * mean, scatter + n * mean * mean);
-    for (nc, m, m2) in out {
-        left -= nc;
-        sum -= nc * m;
-        sq -= m2 + nc * m * m;
-    }
-    let m = sum / left;
-    (m, (sq - left * m * m).max(0.0))
-}
-
 /// A class's statistics in the model's space.
 #[derive(Debug, Clone)]
-struct ClassStat {
+pub(crate) struct ClassStat {
     /// Vectors represented.
-    n: f64,
+    pub(crate) n: f64,
     /// Row indices of its clusters in `NoveltyModel::means`.
-    clusters: std::ops::Range<usize>,
+    pub(crate) clusters: std::ops::Range<usize>,
     /// RMS distance of its vectors to its mean (the median over classes for a one-vector class).
-    radius: f64,
+    pub(crate) radius: f64,
 }
 
 /// A novelty scorer fitted to one cluster memory.
 #[derive(Debug, Clone)]
 pub struct NoveltyModel {
-    params: NoveltyParams,
-    dim: usize,
-    classes: Vec<ClassStat>,
-    counts: Vec<f64>,
+    pub(crate) params: NoveltyParams,
+    pub(crate) dim: usize,
+    pub(crate) classes: Vec<ClassStat>,
+    pub(crate) counts: Vec<f64>,
     /// Each cluster's `origin` (the increment that created it).
-    origins: Vec<Option<u64>>,
+    pub(crate) origins: Vec<Option<u64>>,
     /// Cluster means (one row per cluster, class order), in the model's space; no rows when no
     /// score reads them after the fit (the diagonal Mahalanobis scores).
-    means: Array2<f64>,
+    pub(crate) means: Array2<f64>,
     /// Whitened cluster and class means, and the whitening (Mahalanobis scores).
-    white: Option<(Whitening, Array2<f64>, Array2<f64>)>,
+    pub(crate) white: Option<(Whitening, Array2<f64>, Array2<f64>)>,
     /// Background Gaussian: whitening, whitened cluster means and the whitened global mean.
-    background: Option<(Whitening, Array2<f64>, Vec<f64>)>,
+    pub(crate) background: Option<(Whitening, Array2<f64>, Vec<f64>)>,
     /// `covariance = "per-class"`: in whitened space, each cluster's `M2`, and each class's
     /// scatter about its mean (clusters' `M2` plus their counts' deviations).
-    per_class: Option<(Array2<f64>, Array2<f64>)>,
+    pub(crate) per_class: Option<(Array2<f64>, Array2<f64>)>,
 }
 
 /// A vector prepared for scoring.
@@ -592,7 +336,7 @@ impl NoveltyModel {
     }
 
     /// The count-weighted mean of clusters `cs` (positions) of class `j`, as a point.
-    fn group_point(&self, j: usize, cs: &[usize]) -> Point {
+    pub(crate) fn group_point(&self, j: usize, cs: &[usize]) -> Point {
         let start = self.classes[j].clusters.start;
         let total: f64 = cs.iter().map(|&c| self.counts[start + c]).sum();
         let mix = |m: &Array2<f64>| -> Vec<f64> {
@@ -753,211 +497,171 @@ impl NoveltyModel {
             }
         }
     }
-
-    /// The reference units of class `j`: groups of cluster positions. With
-    /// [`Reference::Instances`], the clusters sharing an origin form one group (in order of
-    /// origin) and untagged clusters are groups of one; with [`Reference::Clusters`], every
-    /// cluster is a group.
-    fn units(&self, j: usize, by: Reference) -> Vec<Vec<usize>> {
-        let n = self.n_clusters(j);
-        let start = self.classes[j].clusters.start;
-        let mut groups: Vec<(Option<u64>, Vec<usize>)> = Vec::new();
-        for c in 0..n {
-            match (by, self.origins[start + c]) {
-                (Reference::Instances, Some(o)) => match groups.iter_mut().find(|g| g.0 == Some(o))
-                {
-                    Some(g) => g.1.push(c),
-                    None => groups.push((Some(o), vec![c])),
-                },
-                _ => groups.push((None, vec![c])),
-            }
-        }
-        groups.into_iter().map(|g| g.1).collect()
-    }
-
-    /// Scores of the learner's own memory that calibrate a gate without pool labels. `known`:
-    /// each unit (see [`Reference`]) of a class with at least two units, scored with that unit
-    /// left out. `unseen`: each unit scored with its whole class left out (needs two classes).
-    /// At most `max_per_class` units of each class are used (evenly spaced), to bound the cost.
-    pub fn references(&self, by: Reference, max_per_class: usize) -> References {
-        let mut known = Vec::new();
-        let mut unseen = Vec::new();
-        for j in 0..self.classes.len() {
-            let units = self.units(j, by);
-            let step = units.len().div_ceil(max_per_class.max(1)).max(1);
-            for g in units.iter().step_by(step) {
-                let unit = |ex: Exclude<'_>| match self.params.aggregate {
-                    Aggregate::MeanVector => self.score(&self.group_point(j, g), ex),
-                    Aggregate::Min => g
-                        .iter()
-                        .filter_map(|&c| self.score(&self.group_point(j, &[c]), ex))
-                        .reduce(f64::min),
-                };
-                if units.len() >= 2 {
-                    known.extend(unit(Exclude::Clusters(j, g)));
-                }
-                if self.classes.len() >= 2 {
-                    unseen.extend(unit(Exclude::Class(j)));
-                }
-            }
-        }
-        References { known, unseen }
-    }
-}
-
-/// One answer the learner received, as its memory records it: the instance learned at
-/// `increment`, its novelty then, and whether the person named a class not yet known.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Answer {
-    /// The increment (1-based) that learned the instance.
-    pub increment: u64,
-    /// Its novelty against the memory as it was before that increment, over the gate's
-    /// threshold then (the `scale` of [`answers`]): above 1 means that gate would have fired.
-    pub score: f64,
-    /// Its class had no cluster from an earlier increment: the answer was a new class.
-    pub new: bool,
-}
-
-/// The answers read back from `memory`, oldest first. An increment's instance is the clusters
-/// it created (`Cluster::origin`; one whose every view joined older clusters leaves no trace);
-/// it is scored, as a candidate would have been, by a model fitted to the clusters created
-/// before it (untagged clusters count as older), and divided by `scale` of that model (a gate's
-/// threshold then), so that answers from a small early memory and a large later one compare.
-/// Those clusters hold the points later instances added to them too, so the memory "before"
-/// is approximate. Increments whose model gives no scale are left out.
-///
-/// The cost is bounded two ways: only the latest `last` increments are read, and only as many
-/// of those, newest first, as fit `budget` clusters over all their models (at least one). The
-/// increments' models are fitted in parallel (rayon) and their answers kept in order, so the
-/// result does not depend on the threads.
-pub fn answers(
-    memory: &ClusterMemory,
-    params: &NoveltyParams,
-    scale: &(dyn Fn(&NoveltyModel) -> Option<f64> + Sync),
-    last: usize,
-    budget: usize,
-) -> Vec<Answer> {
-    let mut origins: Vec<u64> = memory
-        .iter_clusters()
-        .filter_map(|(_, c)| c.origin)
-        .collect();
-    origins.sort_unstable();
-    let untagged = memory.n_clusters() - origins.len();
-    let mut times = origins.clone();
-    times.dedup();
-    let mut times = times.split_off(times.len().saturating_sub(last));
-    // Newest first, while the models' clusters fit the budget.
-    let mut spent = 0;
-    let mut keep = 0;
-    for &t in times.iter().rev() {
-        spent += untagged + origins.partition_point(|&o| o < t);
-        if keep > 0 && spent > budget {
-            break;
-        }
-        keep += 1;
-    }
-    let times = times.split_off(times.len() - keep);
-    use rayon::prelude::*;
-    times
-        .par_iter()
-        .map(|&t| answers_of(memory, params, scale, t))
-        .collect::<Vec<_>>()
-        .concat()
-}
-
-/// The answers of increment `t` (see [`answers`]).
-fn answers_of(
-    memory: &ClusterMemory,
-    params: &NoveltyParams,
-    scale: &(dyn Fn(&NoveltyModel) -> Option<f64> + Sync),
-    t: u64,
-) -> Vec<Answer> {
-    let mut out = Vec::new();
-    // The clusters made before t (untagged ones count as older).
-    let before = |c: &Cluster| c.origin.is_none_or(|o| o < t);
-    let Some(model) = NoveltyModel::fit_where(memory, params, &before) else {
-        return out;
-    };
-    let Some(unit_scale) = scale(&model).filter(|s| *s > 0.0 && s.is_finite()) else {
-        return out;
-    };
-    for class in &memory.classes {
-        let unit: Vec<&Cluster> = class
-            .clusters
-            .iter()
-            .filter(|c| c.origin == Some(t))
-            .collect();
-        if unit.is_empty() {
-            continue;
-        }
-        let new = class
-            .clusters
-            .iter()
-            .all(|c| c.origin.is_some_and(|o| o >= t));
-        let score_of = |cs: &[&Cluster]| {
-            let n: f64 = cs.iter().map(|c| c.count as f64).sum();
-            let mean: Vec<f64> = (0..memory.dim)
-                .map(|k| cs.iter().map(|c| c.count as f64 * c.mean[k]).sum::<f64>() / n)
-                .collect();
-            model.score(&model.point(&mean), Exclude::Nothing)
-        };
-        let score = match params.aggregate {
-            Aggregate::MeanVector => score_of(&unit),
-            Aggregate::Min => unit.iter().filter_map(|c| score_of(&[c])).reduce(f64::min),
-        };
-        if let Some(score) = score {
-            out.push(Answer {
-                increment: t,
-                score: score / unit_scale,
-                new,
-            });
-        }
-    }
-    out
-}
-
-/// Novelty scores of the learner's own clusters, for calibrating a gate without pool labels.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct References {
-    /// Clusters scored with only themselves left out: what a new mode of a known class scores.
-    pub known: Vec<f64>,
-    /// Clusters scored with their whole class left out: what an unseen class scores.
-    pub unseen: Vec<f64>,
 }
 
 #[cfg(test)]
 mod tests {
-    use super::*;
+    use crate::fixtures::*;
+    use crate::*;
+    use curio_core::quantile;
+    use curio_core::{
+        Candidate, Checked, ClassClusters, Cluster, ClusterMemory, LearnerView, QueryStrategy,
+    };
 
-    /// Count, mean and sum of squared deviations of `v`.
-    fn moments(v: &[f64]) -> (f64, f64, f64) {
-        let n = v.len() as f64;
-        let m = v.iter().sum::<f64>() / n;
-        (n, m, v.iter().map(|x| (x - m) * (x - m)).sum())
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn a_per_class_spread_tells_a_look_alike_from_a_new_object_of_a_broad_class() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        // Class 0 varies along axis 1 only, class 1 along axis 0 only: the shared variance is
+        // broad on both axes.
+        let mem = memory_at(
+            &mut rng,
+            4,
+            &[
+                &[(0.0, 0.0), (0.0, 2.0), (0.0, 4.0)],
+                &[(6.0, 10.0), (8.0, 10.0), (10.0, 10.0)],
+            ],
+        );
+        // A new object of class 0, further along its own axis; and something beside class 0
+        // along the axis on which class 0 never varies.
+        let new_object = [0.0, 7.0, 0.0, BASE as f64];
+        let look_alike = [2.5, 2.0, 0.0, BASE as f64];
+        let scores = |covariance| {
+            let p = NoveltyParams {
+                covariance,
+                ..Default::default()
+            };
+            let m = NoveltyModel::fit(&mem, &p).unwrap();
+            let s = |x: &[f64]| m.score(&m.point(x), Exclude::Nothing).unwrap();
+            (s(&new_object), s(&look_alike))
+        };
+        let (object, alike) = scores(Covariance::Diagonal);
+        assert!(object > alike, "shared: {object} vs {alike}");
+        let (object, alike) = scores(Covariance::PerClass);
+        assert!(alike > object, "per class: {object} vs {alike}");
+        // With a prior of many vectors, the per-class score is the shared one.
+        let shared = NoveltyModel::fit(&mem, &NoveltyParams::default()).unwrap();
+        let p = NoveltyParams {
+            covariance: Covariance::PerClass,
+            class_prior: 1e12,
+            ..Default::default()
+        };
+        let per_class = NoveltyModel::fit(&mem, &p).unwrap();
+        for x in [new_object, look_alike] {
+            for ex in [Exclude::Nothing, Exclude::Clusters(0, &[1])] {
+                let a = shared.score(&shared.point(&x), ex).unwrap();
+                let b = per_class.score(&per_class.point(&x), ex).unwrap();
+                assert!((a - b).abs() < 1e-6 * a, "{ex:?}: {a} vs {b}");
+            }
+        }
     }
 
     #[test]
-    fn taking_clusters_out_leaves_the_moments_of_the_rest() {
-        let groups: [&[f64]; 4] = [
-            &[1.0, 2.5, 3.0],
-            &[7.0, 8.0],
-            &[-2.0, 0.5, 1.0, 4.0],
-            &[5.5],
+    fn a_far_candidate_is_judged_novel_by_every_score() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let view = View(memory(&mut rng, 6));
+        let near0 = instance(&mut rng, &[0.1, 0.8, 0.0, 0.0, 0.0, 0.0]);
+        let near1 = instance(&mut rng, &[4.0, 1.6, 0.0, 0.0, 0.0, 0.0]);
+        let far = instance(&mut rng, &[2.0, 0.0, 9.0, -6.0, 0.0, 0.0]);
+        let cands = [
+            Candidate::new(0, near0.view()),
+            Candidate::new(1, far.view()),
+            Candidate::new(2, near1.view()),
         ];
-        let all: Vec<f64> = groups.iter().flat_map(|g| g.iter().copied()).collect();
-        let (n, mean, scatter) = moments(&all);
-        for out in [vec![1], vec![0, 3], vec![2]] {
-            let rest: Vec<f64> = (0..4)
-                .filter(|g| !out.contains(g))
-                .flat_map(|g| groups[g].iter().copied())
-                .collect();
-            let (_, want_mean, want_scatter) = moments(&rest);
-            let (m, s) = moments_without(n, mean, scatter, out.iter().map(|&g| moments(groups[g])));
-            assert!((m - want_mean).abs() < 1e-12, "{out:?}: {m} vs {want_mean}");
+        for p in all_scores() {
+            let model = NoveltyModel::fit(view.memory(), &p).unwrap();
+            let s = candidate_scores(&model, &cands);
+            assert!(s[1] > s[0] && s[1] > s[2], "{p:?}: {s:?}");
+            let novelty = p.check().unwrap();
+            let sel = novelty.select(&view, &cands, 1, &mut rng).unwrap();
+            assert_eq!(sel.chosen, vec![1], "{p:?}");
+            // The gate, calibrated on the memory alone, fires for the far candidate only.
+            let refs = model.references(Reference::Clusters, 64);
+            assert_eq!(refs.known.len(), 6, "{p:?}");
+            assert_eq!(refs.unseen.len(), 6, "{p:?}");
+            let t = GateParams {
+                quantile: 1.0,
+                ..Default::default()
+            }
+            .threshold(&refs)
+            .unwrap();
+            assert!(s[1] > t && s[0] <= t && s[2] <= t, "{p:?}: {s:?} vs {t}");
+            // A class left out scores as more novel than a mode left out, on median.
             assert!(
-                (s - want_scatter).abs() < 1e-9,
-                "{out:?}: {s} vs {want_scatter}"
+                quantile(&refs.unseen, 0.5) > quantile(&refs.known, 0.5),
+                "{p:?}: {refs:?}"
             );
         }
+        // Instances: tag the clusters as if modes 0-1 came from one increment and mode 2 from
+        // another; each class then has two reference units, scored by their weighted means.
+        let mut mem = view.memory().clone();
+        for class in &mut mem.classes {
+            for (m, c) in class.clusters.iter_mut().enumerate() {
+                c.origin = Some(if m < 2 { 1 } else { 2 });
+            }
+        }
+        let model = NoveltyModel::fit(&mem, &NoveltyParams::default()).unwrap();
+        let refs = model.references(Reference::Instances, 64);
+        assert_eq!((refs.known.len(), refs.unseen.len()), (4, 4));
+        assert_eq!(model.references(Reference::Clusters, 64).known.len(), 6);
+        // Untagged clusters count one by one, and the cap bounds the units per class.
+        let plain = NoveltyModel::fit(view.memory(), &NoveltyParams::default()).unwrap();
+        assert_eq!(plain.references(Reference::Instances, 64).known.len(), 6);
+        assert_eq!(plain.references(Reference::Instances, 2).known.len(), 4);
+    }
+
+    #[test]
+    fn mahalanobis_matches_a_direct_computation() {
+        // One class, two clusters in 2-D: class mean, pooled variance and distance by hand.
+        let a = Cluster::from_stats(4, vec![0.0, 0.0], &[1.0, 4.0]);
+        let b = Cluster::from_stats(2, vec![3.0, 0.0], &[1.0, 2.0]);
+        let mem = ClusterMemory {
+            dim: 2,
+            classes: vec![ClassClusters {
+                label: 0,
+                clusters: vec![a, b],
+            }],
+        };
+        let p = NoveltyParams {
+            normalize: false,
+            shrinkage: 0.0,
+            ..Default::default()
+        };
+        let m = NoveltyModel::fit(&mem, &p).unwrap();
+        // mean = (4*0 + 2*3)/6 = 1; scatter x = 3*1 + 1*1 + 4*1 + 2*4 = 16, y = 3*4 + 1*2 = 14; dof 5.
+        let (vx, vy) = (16.0 / 5.0, 14.0 / 5.0);
+        let want = ((2.0f64 - 1.0).powi(2) / vx + 1.0 / vy) / 2.0;
+        let got = m.score(&m.point(&[2.0, 1.0]), Exclude::Nothing).unwrap();
+        assert!((got - want).abs() < 1e-12, "{got} vs {want}");
+        // Leaving cluster b out moves the class mean to a's: (3-0)^2/vx / 2.
+        let b_out = m
+            .score(&m.point(&[3.0, 0.0]), Exclude::Clusters(0, &[1]))
+            .unwrap();
+        assert!((b_out - 9.0 / vx / 2.0).abs() < 1e-12);
+        assert_eq!(m.score(&m.point(&[0.0, 0.0]), Exclude::Class(0)), None);
+        let bad = NoveltyParams {
+            covariance: Covariance::Full,
+            shrinkage: 0.0,
+            ..Default::default()
+        };
+        let e = bad.check().unwrap_err().to_string();
+        assert!(e.contains("shrinkage"), "{e}");
+        // Equal error: known {1, 2, 3, 10}, unseen {4, 5, 6, 0.5}: at t = 3 one known of four is
+        // above and one unseen of four is at or below.
+        assert_eq!(
+            equal_error(&[1.0, 2.0, 3.0, 10.0], &[4.0, 5.0, 6.0, 0.5]),
+            Some(3.0)
+        );
+        assert_eq!(equal_error(&[1.0], &[]), None);
+        let e = GateParams {
+            quantile: 1.5,
+            ..Default::default()
+        }
+        .check()
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("gate.quantile") && e.contains("1.5"), "{e}");
     }
 }
