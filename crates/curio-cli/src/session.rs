@@ -16,79 +16,11 @@ pub const POOL_STREAM: u64 = 100_000;
 /// ([`RoundDraws`]), as by the Python `Learner`.
 pub const ASK_STREAM: u64 = 200_000;
 
-/// A question: which instance, shown how, and what the learner thinks it is.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Question {
-    /// Its id: the round it belongs to (1-based). An answer must carry it.
-    pub id: u64,
-    /// The instance (an opaque index into the prepared data).
-    pub instance: usize,
-    /// Its images' sources.
-    pub images: Vec<String>,
-    /// The learner's own guess and its probability, once something is learned.
-    pub guess: Option<(String, f64)>,
-    /// Chosen at random: the strategy had no information yet.
-    pub fallback: bool,
-    /// Classes known when it was asked.
-    pub known: usize,
-}
+mod images;
+mod question;
 
-/// `n` and the noun, singular or plural: "1 class", "2 classes".
-pub fn count(n: usize, one: &str, many: &str) -> String {
-    format!("{n} {}", if n == 1 { one } else { many })
-}
-
-impl Question {
-    /// Why it was chosen at random, when it was.
-    pub fn random_reason(&self) -> Option<String> {
-        self.fallback.then(|| match self.known {
-            0 => "chosen at random: nothing learned yet".to_string(),
-            k => format!(
-                "chosen at random: with {} known, the strategy has nothing to go on yet",
-                count(k, "class", "classes")
-            ),
-        })
-    }
-
-    /// The learner's guess as the person is told it; `None` before anything is learned. With
-    /// one class known, its probability says nothing, so it is not given.
-    pub fn guess_text(&self) -> Option<String> {
-        let (name, p) = self.guess.as_ref()?;
-        Some(match self.known {
-            1 => format!("`{name}`, the only class I know so far"),
-            _ => format!("`{name}` ({:.0}%)", 100.0 * p),
-        })
-    }
-}
-
-impl Progress {
-    /// "2 classes, 5 clusters, 3 increments learned; test accuracy 61.0%".
-    pub fn summary(&self) -> String {
-        format!(
-            "{}, {}, {} learned{}",
-            count(self.classes, "class", "classes"),
-            count(self.clusters, "cluster", "clusters"),
-            count(self.increments, "increment", "increments"),
-            self.accuracy.map_or(String::new(), |a| format!(
-                "; test accuracy {:.1}%",
-                100.0 * a
-            ))
-        )
-    }
-}
-
-/// What the learner holds, for display.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Progress {
-    /// Classes learned.
-    pub classes: usize,
-    /// Clusters in memory.
-    pub clusters: usize,
-    /// Increments learned.
-    pub increments: usize,
-    /// Test accuracy, when the data set has a test split and something is learned.
-    pub accuracy: Option<f64>,
-}
+pub use images::QuestionImages;
+pub use question::{count, Progress, Question};
 
 /// Why an answer was not learned.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -96,45 +28,6 @@ pub enum Refused {
     /// It answers a question that is no longer open (answered already, or never asked).
     #[error("question {0} is not the open question (answered already?)")]
     NotOpen(u64),
-}
-
-/// The open question's images, readable while the learner draws ahead
-/// ([`Session::draw_ahead_while`]).
-pub struct Shown<'s> {
-    open: Option<&'s Question>,
-    idx: &'s curio_data::IdxCache,
-}
-
-impl Shown<'_> {
-    /// Image `k` of question `id` while it is the open one, as the person is shown it: encoded
-    /// bytes and a file extension, never a name (paths carry the class). Only files under
-    /// `root` are read (symlinks resolved); an IDX image (`file#index`) is decoded and given as
-    /// PNG.
-    pub fn open_image(&self, id: u64, k: usize, root: &Path) -> Option<(Vec<u8>, &'static str)> {
-        // A root that is not absolute (say empty, when it could not be resolved) would let
-        // `starts_with` accept every path.
-        if !root.is_absolute() {
-            return None;
-        }
-        let src = self.open.filter(|q| q.id == id)?.images.get(k)?;
-        let under = |p: &Path| {
-            let real = std::fs::canonicalize(p).ok()?;
-            (real.starts_with(root) && real.is_file()).then_some(real)
-        };
-        if let Some(real) = under(Path::new(src)) {
-            let ext = match real.extension().and_then(|e| e.to_str()) {
-                Some(e) if e.eq_ignore_ascii_case("png") => "png",
-                _ => "jpg",
-            };
-            return Some((std::fs::read(&real).ok()?, ext));
-        }
-        let (file, index) = src.rsplit_once('#')?;
-        let real = under(Path::new(file))?;
-        let img = self.idx.image(&real, index.parse().ok()?).ok()?;
-        let mut png = std::io::Cursor::new(Vec::new());
-        img.write_to(&mut png, image::ImageFormat::Png).ok()?;
-        Some((png.into_inner(), "png"))
-    }
 }
 
 /// The session.
@@ -152,7 +45,7 @@ pub struct Session<'a> {
     candidates: usize,
     /// The ids the strategy sees (fixed by the seed for the whole session).
     ids: curio_eval::CandidateIds,
-    /// IDX files read for [`Shown::open_image`].
+    /// IDX files read for [`QuestionImages::open_image`].
     idx: curio_data::IdxCache,
     /// The open question's pseudo-exemplars drawn ahead ([`Session::draw_ahead_while`]; only
     /// the open question is drawn for, and answering it takes them).
@@ -467,7 +360,11 @@ impl<'a> Session<'a> {
     /// [`Session::answer`] only clusters and trains, and the learned state is the same, bit for
     /// bit, as without the draws; a skip leaves them unused. When `id` is not the open
     /// question, only `meanwhile` runs.
-    pub fn draw_ahead_while<R>(&mut self, id: u64, meanwhile: impl FnOnce(&Shown<'_>) -> R) -> R {
+    pub fn draw_ahead_while<R>(
+        &mut self,
+        id: u64,
+        meanwhile: impl FnOnce(&QuestionImages<'_>) -> R,
+    ) -> R {
         let Some(q) = self.open.as_ref().filter(|q| q.id == id) else {
             return meanwhile(&self.shown());
         };
@@ -475,7 +372,7 @@ impl<'a> Session<'a> {
         let (seed, round) = (self.seed, self.round);
         let (learner, ahead) = (&mut self.learner, &mut self.ahead);
         // `self.shown()`, with the learner lent to the drawing thread.
-        let shown = Shown {
+        let shown = QuestionImages {
             open: self.open.as_ref(),
             idx: &self.idx,
         };
@@ -486,7 +383,7 @@ impl<'a> Session<'a> {
     }
 
     /// The open question, while its answer's pseudo-exemplars are not drawn yet.
-    pub fn to_draw(&self) -> Option<u64> {
+    pub fn awaiting_draws(&self) -> Option<u64> {
         self.open
             .as_ref()
             .filter(|_| !self.ahead.is_drawn())
@@ -570,15 +467,15 @@ impl<'a> Session<'a> {
         Ok(true)
     }
 
-    /// What the person is shown of the open question ([`Shown::open_image`]).
-    pub fn shown(&self) -> Shown<'_> {
-        Shown {
+    /// What the person is shown of the open question ([`QuestionImages::open_image`]).
+    pub fn shown(&self) -> QuestionImages<'_> {
+        QuestionImages {
             open: self.open.as_ref(),
             idx: &self.idx,
         }
     }
 
-    /// [`Shown::open_image`] of [`Session::shown`].
+    /// [`QuestionImages::open_image`] of [`Session::shown`].
     pub fn open_image(&self, id: u64, k: usize, root: &Path) -> Option<(Vec<u8>, &'static str)> {
         self.shown().open_image(id, k, root)
     }
@@ -778,48 +675,5 @@ kind = "random"
         let saved = LearnerState::load(&path).unwrap();
         assert_eq!(saved.class_names, vec!["cup".to_string()]);
         assert_eq!(saved.increments, 1);
-    }
-}
-
-#[cfg(test)]
-mod image_tests {
-    use super::*;
-
-    #[test]
-    fn only_images_under_the_root_are_shown() {
-        let dir = tempfile::tempdir().unwrap();
-        let root = dir.path().join("root");
-        std::fs::create_dir_all(&root).unwrap();
-        image::RgbImage::from_pixel(3, 3, image::Rgb([1, 2, 3]))
-            .save(root.join("in.png"))
-            .unwrap();
-        let outside = dir.path().join("outside.png");
-        std::fs::copy(root.join("in.png"), &outside).unwrap();
-        std::os::unix::fs::symlink(&outside, root.join("link.png")).unwrap();
-        let mut prep = tests::prepared();
-        let srcs: Vec<String> = ["in.png", "link.png", "../outside.png", "in.png#0"]
-            .iter()
-            .map(|f| root.join(f).display().to_string())
-            .collect();
-        prep.sources = vec![srcs; prep.instances.len()];
-        let mut cfg = curio_eval::EvalConfig::parse(tests::CONFIG, "t.toml".as_ref()).unwrap();
-        let registry = Registry::with_builtins();
-        let mut s =
-            Session::open(&mut cfg, &prep, &dir.path().join("s.json"), 1, &registry).unwrap();
-        assert!(s.open_image(1, 0, &root).is_none(), "no open question yet");
-        let id = s.question().unwrap().unwrap().id;
-        let root = std::fs::canonicalize(&root).unwrap();
-        let (bytes, ext) = s.open_image(id, 0, &root).unwrap();
-        assert_eq!(
-            (bytes, ext),
-            (std::fs::read(root.join("in.png")).unwrap(), "png")
-        );
-        for k in 1..5 {
-            assert!(s.open_image(id, k, &root).is_none(), "image {k}");
-        }
-        assert!(
-            s.open_image(id, 0, Path::new("")).is_none(),
-            "an empty root is no root"
-        );
     }
 }

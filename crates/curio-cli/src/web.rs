@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use serde_json::json;
 
-use crate::session::{Refused, Session, Shown};
+use crate::session::{QuestionImages, Refused, Session};
 use http::{Call, Method, Server};
 
 /// The page, with its script and style, shipped in the binary.
@@ -118,7 +118,7 @@ pub fn serve(session: &mut Session<'_>, opts: &WebOptions) -> Result<()> {
         // While the person looks at the question, its answer's pseudo-exemplars are drawn; the
         // page and the question's images are served meanwhile, and the next call that needs the
         // learner waits for the draws.
-        if let Some(id) = session.to_draw() {
+        if let Some(id) = session.awaiting_draws() {
             next = session.draw_ahead_while(id, |shown| {
                 calls
                     .by_ref()
@@ -141,7 +141,7 @@ enum Api {
 
 /// Answer what needs no learner: the page, a call without the token, an image of the open
 /// question, an unknown path. The authorised API calls are given back.
-fn serve_shown(req: Call, shown: &Shown<'_>, root: &Path, token: &str) -> Option<Api> {
+fn serve_shown(req: Call, shown: &QuestionImages<'_>, root: &Path, token: &str) -> Option<Api> {
     let url = req.url.clone();
     let path = url.split('?').next().unwrap_or("");
     let authorised = query_token(&url).is_some_and(|t| {

@@ -74,7 +74,7 @@ impl HybridParams {
             inner,
             rank,
             blend: self.rank_blend,
-            fired_only: self.rank_fired,
+            rank_fired: self.rank_fired,
             name,
             scale_memo: Default::default(),
         })
@@ -92,7 +92,7 @@ pub struct Hybrid {
     inner: Box<dyn QueryStrategy>,
     rank: Option<Box<dyn QueryStrategy>>,
     blend: bool,
-    fired_only: bool,
+    rank_fired: bool,
     name: String,
     /// The last [`Hybrid::learned_scale`], by the memory's [`content_hash`]: it depends on the
     /// memory alone and costs most of a choice, so questions about one learner state
@@ -212,7 +212,7 @@ impl QueryStrategy for Hybrid {
         };
         let first = match fired {
             0 => Vec::new(),
-            n if self.fired_only => {
+            n if self.rank_fired => {
                 let through = &order[..n];
                 self.ranked(learner, candidates, order.clone())?
                     .into_iter()

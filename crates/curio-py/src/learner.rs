@@ -15,7 +15,7 @@ use pyo3::types::PyDict;
 use crate::{config_text, matrix, py_err, registry};
 
 /// A learner Python owns.
-struct Owned {
+struct OwnedLearner {
     learner: curio_learner::Learner,
     config: LearnerConfig,
     names: Vec<String>,
@@ -45,7 +45,7 @@ impl Loan {
 }
 
 /// The evaluation's learner, lent to a Python strategy for one call.
-pub(crate) struct Lent {
+pub(crate) struct LentLearner {
     view: *const (dyn LearnerView + 'static),
     loan: Arc<Loan>,
 }
@@ -54,8 +54,8 @@ pub(crate) struct Lent {
 // lender ends the loan and waits for every `Reading` to drop before the borrowed learner can
 // change or be dropped (see `Learner::lend`). What the evaluation lends is a
 // `curio_learner::Learner`, whose components are all Send + Sync.
-unsafe impl Send for Lent {}
-unsafe impl Sync for Lent {}
+unsafe impl Send for LentLearner {}
+unsafe impl Sync for LentLearner {}
 
 /// The learner as strategies see it, readable for as long as this lives (from any thread,
 /// with or without the GIL: a loan cannot end while a `Reading` of it exists).
@@ -65,7 +65,7 @@ pub(crate) struct Reading<'a> {
 }
 
 // SAFETY: the views read here are `curio_learner::Learner`s, which are Sync; a lent one stays
-// valid while the `Reading` lives (see `Lent`).
+// valid while the `Reading` lives (see `LentLearner`).
 unsafe impl Send for Reading<'_> {}
 
 impl std::ops::Deref for Reading<'_> {
@@ -83,9 +83,10 @@ impl Drop for Reading<'_> {
     }
 }
 
-enum Inner {
-    Owned(Box<Owned>),
-    Lent(Lent),
+/// What a Python `Learner` holds: a learner of its own, or the evaluation's, lent for one call.
+enum Holding {
+    Owned(Box<OwnedLearner>),
+    Lent(LentLearner),
 }
 
 /// A continual learner (CBCL-PR): Agg-Var clusters per class, pseudo-rehearsal from their
@@ -102,7 +103,7 @@ enum Inner {
 /// give equal learners.
 #[pyclass(module = "curio")]
 pub struct Learner {
-    inner: Inner,
+    inner: Holding,
 }
 
 impl Learner {
@@ -122,7 +123,7 @@ impl Learner {
         let obj = Bound::new(
             py,
             Learner {
-                inner: Inner::Lent(Lent {
+                inner: Holding::Lent(LentLearner {
                     view,
                     loan: loan.clone(),
                 }),
@@ -136,11 +137,11 @@ impl Learner {
     /// The learner as strategies see it; a lent learner whose call has returned raises.
     pub(crate) fn view(&self) -> PyResult<Reading<'_>> {
         match &self.inner {
-            Inner::Owned(o) => Ok(Reading {
+            Holding::Owned(o) => Ok(Reading {
                 view: &o.learner,
                 loan: None,
             }),
-            Inner::Lent(l) => {
+            Holding::Lent(l) => {
                 // Counted first, then checked: `Loan::end` clears `alive` first, then waits for
                 // the count, so either this sees the loan ended or the lender sees this reader.
                 l.loan.readers.fetch_add(1, Ordering::SeqCst);
@@ -160,10 +161,10 @@ impl Learner {
         }
     }
 
-    fn owned(&mut self, what: &str) -> PyResult<&mut Owned> {
+    fn owned(&mut self, what: &str) -> PyResult<&mut OwnedLearner> {
         match &mut self.inner {
-            Inner::Owned(o) => Ok(o),
-            Inner::Lent(_) => Err(PyRuntimeError::new_err(format!(
+            Holding::Owned(o) => Ok(o),
+            Holding::Lent(_) => Err(PyRuntimeError::new_err(format!(
                 "{what}: this is the evaluation's learner, lent to a strategy read-only"
             ))),
         }
@@ -176,7 +177,7 @@ impl Learner {
         let view = self.view()?;
         let classes = &view.memory().classes;
         Ok(match &self.inner {
-            Inner::Owned(o) => classes
+            Holding::Owned(o) => classes
                 .iter()
                 .map(|c| {
                     o.names
@@ -185,7 +186,7 @@ impl Learner {
                         .unwrap_or_else(|| c.label.to_string())
                 })
                 .collect(),
-            Inner::Lent(_) => (0..classes.len()).map(|i| i.to_string()).collect(),
+            Holding::Lent(_) => (0..classes.len()).map(|i| i.to_string()).collect(),
         })
     }
 
@@ -312,7 +313,7 @@ impl Learner {
             .learner(&config)
             .map_err(|e| PyValueError::new_err(format!("[learner]: {e}")))?;
         Ok(Self {
-            inner: Inner::Owned(Box::new(Owned {
+            inner: Holding::Owned(Box::new(OwnedLearner {
                 learner,
                 config,
                 names: Vec::new(),
@@ -462,8 +463,8 @@ impl Learner {
     #[getter]
     fn increments(&self) -> PyResult<usize> {
         match &self.inner {
-            Inner::Owned(o) => Ok(o.learner.increments()),
-            Inner::Lent(_) => Err(PyRuntimeError::new_err(
+            Holding::Owned(o) => Ok(o.learner.increments()),
+            Holding::Lent(_) => Err(PyRuntimeError::new_err(
                 "increments: not known for a lent learner",
             )),
         }
@@ -530,7 +531,7 @@ impl Learner {
         let learner = state.restore(&registry(), &path).map_err(py_err)?;
         let get = |k: &str| state.extra.get(k).and_then(|v| v.as_u64());
         Ok(Self {
-            inner: Inner::Owned(Box::new(Owned {
+            inner: Holding::Owned(Box::new(OwnedLearner {
                 seed: get("seed").unwrap_or(0),
                 round: get("round").unwrap_or(state.increments as u64),
                 names: state.class_names.clone(),
@@ -544,13 +545,13 @@ impl Learner {
 
     fn __repr__(&self) -> String {
         match &self.inner {
-            Inner::Owned(o) => format!(
+            Holding::Owned(o) => format!(
                 "Learner({}, {} classes, {} increments)",
                 o.learner.describe(),
                 o.names.len(),
                 o.learner.increments()
             ),
-            Inner::Lent(_) => "Learner(lent by the evaluation)".into(),
+            Holding::Lent(_) => "Learner(lent by the evaluation)".into(),
         }
     }
 }
