@@ -10,13 +10,18 @@
 //! No image or raw feature of an old increment is kept: only cluster statistics.
 #![deny(missing_docs)]
 
+mod budget;
+mod undo;
+
+pub use budget::RehearsalBudget;
+use undo::Undo;
+
 use curio_core::{
     ClassClusters, Classifier, ClusterMemory, Clusterer, CurioError, Label, LearnerView,
     RehearsalGenerator, Result, TrainingSet,
 };
 use ndarray::{Array2, ArrayView2};
 use rand::RngCore;
-use serde::{Deserialize, Serialize};
 
 /// A labeled instance: all of its images' features and its class.
 #[derive(Debug, Clone, Copy)]
@@ -25,36 +30,6 @@ pub struct Labeled<'a> {
     pub features: ArrayView2<'a, f32>,
     /// The class the oracle gave.
     pub label: Label,
-}
-
-/// A cap on the pseudo-exemplars rehearsed per increment, so that an increment's cost stops
-/// growing with everything learned (beyond the paper, which rehearses one per image seen).
-/// In a config: `rehearsal_budget = { per_class = 500 }` or `{ total = 5000 }`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case", deny_unknown_fields)]
-pub enum RehearsalBudget {
-    /// At most this many per old class.
-    PerClass(usize),
-    /// At most this many over all old classes, shared in proportion to the images each
-    /// represents (at least one each while there are fewer classes than the budget).
-    Total(usize),
-}
-
-impl RehearsalBudget {
-    /// How many pseudo-exemplars each class gets, given how many images each represents.
-    pub fn caps(&self, represented: &[usize]) -> Vec<usize> {
-        match *self {
-            RehearsalBudget::PerClass(b) => represented.iter().map(|&n| n.min(b)).collect(),
-            RehearsalBudget::Total(t) => curio_core::apportion(represented, t),
-        }
-    }
-
-    /// The budget's size (for validation: it must be at least 1).
-    pub fn size(&self) -> usize {
-        match *self {
-            RehearsalBudget::PerClass(n) | RehearsalBudget::Total(n) => n,
-        }
-    }
 }
 
 /// The composed learner.
@@ -432,51 +407,6 @@ impl LearnerView for Learner {
 
     fn threshold(&self) -> Option<f64> {
         self.threshold
-    }
-}
-
-/// What an increment may change in the memory, saved before it starts: the classes it learns
-/// (a new one is removed again), or the whole memory when a cluster budget may reduce any class.
-enum Undo {
-    Whole(ClusterMemory),
-    Classes {
-        dim: usize,
-        len: usize,
-        saved: Vec<(usize, curio_core::ClassClusters)>,
-    },
-}
-
-impl Undo {
-    fn take(memory: &ClusterMemory, batch: &[Labeled<'_>], whole: bool) -> Self {
-        if whole {
-            return Undo::Whole(memory.clone());
-        }
-        let mut saved: Vec<(usize, curio_core::ClassClusters)> = Vec::new();
-        for b in batch {
-            if let Some(i) = memory.index_of(b.label) {
-                if saved.iter().all(|(j, _)| *j != i) {
-                    saved.push((i, memory.classes[i].clone()));
-                }
-            }
-        }
-        Undo::Classes {
-            dim: memory.dim,
-            len: memory.classes.len(),
-            saved,
-        }
-    }
-
-    fn apply(self, memory: &mut ClusterMemory) {
-        match self {
-            Undo::Whole(m) => *memory = m,
-            Undo::Classes { dim, len, saved } => {
-                memory.dim = dim;
-                memory.classes.truncate(len);
-                for (i, c) in saved {
-                    memory.classes[i] = c;
-                }
-            }
-        }
     }
 }
 
