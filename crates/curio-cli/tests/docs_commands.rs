@@ -364,20 +364,7 @@ fn every_documented_command_parses_and_those_that_can_run_here_run() {
     let work = dir.path().to_path_buf();
     // ETH-80, small: 3 classes x 2 objects, every view.
     let eth = work.join("eth80-128");
-    for c in ["apple", "cup", "horse"] {
-        let mut objects: Vec<PathBuf> = std::fs::read_dir(eth_all.join(c))
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .collect();
-        objects.sort();
-        for o in &objects[..2] {
-            let to = eth.join(c).join(o.file_name().unwrap());
-            std::fs::create_dir_all(&to).unwrap();
-            for f in curio_data::image_files(o).unwrap() {
-                std::fs::copy(&f, to.join(f.file_name().unwrap())).unwrap();
-            }
-        }
-    }
+    common::eth80_subset(&eth_all, &eth, &["apple", "cup", "horse"], 2);
     let place = Place { work, eth, mnist };
     let work = &place.work;
     for b in ["efficientnet-lite0", "mobilenet-v2"] {

@@ -76,24 +76,8 @@ fn a_saved_state_names_unseen_objects_and_says_how_novel_each_looks() {
     cache_with_weights(&dir.join("cache"), "mobilenet-v2");
     // Objects 1-3 of apple, car and cup are the data set the learner is asked about; object 4
     // of those and of two more classes is new to it.
-    let objects = |c: &str| {
-        let mut o: Vec<_> = std::fs::read_dir(eth.join(c))
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .collect();
-        o.sort();
-        o
-    };
     let root = dir.join("eth");
-    for c in LEARNED {
-        for o in &objects(c)[..3] {
-            let to = root.join(c).join(o.file_name().unwrap());
-            std::fs::create_dir_all(&to).unwrap();
-            for f in curio_data::image_files(o).unwrap() {
-                std::fs::copy(&f, to.join(f.file_name().unwrap())).unwrap();
-            }
-        }
-    }
+    common::eth80_subset(&eth, &root, &LEARNED, 3);
     let cfg = dir.join("predict.toml");
     std::fs::write(&cfg, config(&root)).unwrap();
     let state = dir.join("state.json");
@@ -110,7 +94,7 @@ fn a_saved_state_names_unseen_objects_and_says_how_novel_each_looks() {
     assert!(learned.len() >= 2, "{learned:?}");
 
     let unseen = |c: &str| -> Vec<std::path::PathBuf> {
-        let mut f = curio_data::image_files(&objects(c)[3]).unwrap();
+        let mut f = curio_data::image_files(&common::eth80_objects(&eth, c)[3]).unwrap();
         f.truncate(8);
         f
     };

@@ -69,6 +69,29 @@ pub fn small_eth80(eth: &Path, root: &Path) {
     }
 }
 
+/// The objects of ETH-80 class `class`, sorted by name.
+pub fn eth80_objects(eth: &Path, class: &str) -> Vec<PathBuf> {
+    let mut o: Vec<PathBuf> = std::fs::read_dir(eth.join(class))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    o.sort();
+    o
+}
+
+/// A copy under `root` of the first `n` objects (by name) of each of `classes`, every view.
+pub fn eth80_subset(eth: &Path, root: &Path, classes: &[&str], n: usize) {
+    for c in classes {
+        for o in &eth80_objects(eth, c)[..n] {
+            let to = root.join(c).join(o.file_name().unwrap());
+            std::fs::create_dir_all(&to).unwrap();
+            for f in curio_data::image_files(o).unwrap() {
+                std::fs::copy(&f, to.join(f.file_name().unwrap())).unwrap();
+            }
+        }
+    }
+}
+
 /// Run `cmd`, failing the test with its output when it fails; its stdout.
 pub fn run_ok(cmd: &mut Command, what: &str) -> String {
     let out = cmd
