@@ -245,7 +245,7 @@ pub struct SlurmArgs {
 /// `curio bench …`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct BenchArgs {
-    /// `learner`, `extract` or `protocol`.
+    /// `learner`, `extract`, `protocol` or `ask` (from an answer to the next question).
     pub what: String,
     /// Data set root for `extract` (ETH-80).
     #[arg(long, default_value = "../shared/data/eth80-128")]

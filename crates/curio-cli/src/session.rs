@@ -514,6 +514,11 @@ impl<'a> Session<'a> {
         })
     }
 
+    /// The learner state as last saved (or, before the first answer, as it will start).
+    pub(crate) fn state(&self) -> &LearnerState {
+        &self.state
+    }
+
     /// The state file.
     pub fn path(&self) -> &Path {
         &self.path

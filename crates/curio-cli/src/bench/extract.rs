@@ -376,7 +376,7 @@ pub fn run(cache: &Path, root: &Path, against_pytorch: bool, against_ort: bool) 
 }
 
 /// The CPU's model name, as /proc/cpuinfo gives it.
-fn cpu_name() -> String {
+pub(super) fn cpu_name() -> String {
     std::fs::read_to_string("/proc/cpuinfo")
         .ok()
         .and_then(|t| {

@@ -1,6 +1,7 @@
 //! `curio bench` (and `cargo xtask bench`) learner|extract|protocol`: figures printed, targets stated beside them.
 //! `protocol` ends with `curio label-studio`'s figures at increment 400 ([`label_studio`]).
 
+mod ask;
 mod extract;
 mod label_studio;
 
@@ -174,7 +175,9 @@ fn timed_increment(
     Ok(Timed { seconds, parts })
 }
 
-fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()> {
+/// The synthetic CORe50-size data of `bench protocol` and `bench ask`: 400 training instances
+/// of 300 frames, 45,000 test vectors, 512-d, 10 classes; and the test instances.
+fn core50_size() -> Result<(curio_eval::Prepared, Vec<Array2<f32>>)> {
     // CORe50's size: 400 training instances of 300 frames, 45,000 test vectors, 512-d, 10 classes.
     let (dim, per, classes) = (512usize, 300usize, 10usize);
     let mut rng = seeded_rng(7, 0);
@@ -203,6 +206,12 @@ fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()>
         n_classes: classes,
         features: None,
     };
+    Ok((prep, tests))
+}
+
+fn protocol_bench(step: &str, registry: &curio_registry::Registry) -> Result<()> {
+    let (prep, tests) = core50_size()?;
+    let dim = prep.instances[0].ncols();
     let (d, ratio) = curio_cluster::calibrate_threshold(
         &prep.instances[..10]
             .iter()
@@ -399,6 +408,7 @@ pub fn run(
             args.against_onnxruntime,
         ),
         "protocol" => protocol_bench(&args.head_step, registry),
-        other => bail!("unknown benchmark `{other}`; expected learner, extract or protocol"),
+        "ask" => ask::run(registry),
+        other => bail!("unknown benchmark `{other}`; expected learner, extract, protocol or ask"),
     }
 }
