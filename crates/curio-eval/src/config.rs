@@ -258,10 +258,14 @@ impl EvalConfig {
     }
 
     /// Build the learner and every strategy through `registry`, so that an unknown kind or a
-    /// bad parameter is reported before any data is loaded or feature extracted. The learner is
-    /// built with the thresholds as written, even where `[calibrate]` will replace them.
+    /// bad parameter (a built-in backbone's too) is reported before any data is loaded or feature
+    /// extracted. The learner is built with the thresholds as written, even where `[calibrate]`
+    /// will replace them.
     pub fn check_components(&self, registry: &Registry) -> Result<(), EvalError> {
         self.check_learner(registry)?;
+        registry
+            .check_backbone(&self.backbone)
+            .map_err(|e| self.origin.locate("[backbone]", e))?;
         let built = self.build_strategies(registry)?;
         self.baseline_of(&built).map(drop)
     }
@@ -486,6 +490,19 @@ pub fn backbone_section(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_bad_backbone_parameter_is_refused_with_the_components_before_any_weight_is_read() {
+        let text = include_str!("../../../configs/eth80.toml")
+            .replace("input_size = 128", "input_size = 8");
+        assert!(text.contains("input_size = 8"));
+        let cfg = EvalConfig::parse(&text, "e.toml".as_ref()).unwrap();
+        let e = cfg
+            .check_components(&Registry::with_builtins())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("e.toml") && e.contains("input_size"), "{e}");
+    }
 
     #[test]
     fn mutated_configs_are_errors_never_panics() {

@@ -31,13 +31,11 @@ impl Default for BackboneParams {
     }
 }
 
-pub(crate) fn build_backbone(c: &Component) -> Result<Box<dyn FeatureExtractor>, RegistryError> {
+/// A built-in network's parameters, checked (no weights are read): an error names the field.
+pub(crate) fn network_params(
+    c: &Component,
+) -> Result<(curio_backbone::BackboneKind, BackboneParams), RegistryError> {
     let role = role::BACKBONE;
-    let fail = |m: String| RegistryError::Build {
-        role,
-        kind: c.kind.clone(),
-        message: m,
-    };
     let p: BackboneParams = deserialize_params(role, c)?;
     if p.input_size < 32 {
         return Err(curio_core::ParamError::new(
@@ -62,7 +60,21 @@ pub(crate) fn build_backbone(c: &Component) -> Result<Box<dyn FeatureExtractor>,
             .into());
         }
     }
-    let kind = curio_backbone::BackboneKind::parse(&c.kind).map_err(|e| fail(e.to_string()))?;
+    let kind = curio_backbone::BackboneKind::parse(&c.kind).map_err(|e| RegistryError::Build {
+        role,
+        kind: c.kind.clone(),
+        message: e.to_string(),
+    })?;
+    Ok((kind, p))
+}
+
+pub(crate) fn build_backbone(c: &Component) -> Result<Box<dyn FeatureExtractor>, RegistryError> {
+    let fail = |m: String| RegistryError::Build {
+        role: role::BACKBONE,
+        kind: c.kind.clone(),
+        message: m,
+    };
+    let (kind, p) = network_params(c)?;
     let weights = match p.weights {
         Some(w) => w,
         None => {

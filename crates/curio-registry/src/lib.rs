@@ -16,7 +16,7 @@ mod state;
 pub use backbones::{BackboneParams, CONCAT, PRECOMPUTED};
 pub use component::{parse_params, role, Component, RegistryError};
 
-use backbones::{build_backbone, build_concat, build_onnx};
+use backbones::{build_backbone, build_concat, build_onnx, network_params};
 use component::deserialize_params;
 use queries::{gated_parts, NoParams, OracleGateParams, OracleNovelParams, SoftmaxParams};
 
@@ -284,6 +284,14 @@ impl Registry {
                 message: "precomputed features are read from a features file (`curio eval --features FILE`, or `file = ...` in [backbone]), not extracted from images".into(),
             }),
             _ => self.backbones.build(c),
+        }
+    }
+    /// Check a backbone section's parameters without building it (no weights read): those of
+    /// the built-in networks; other kinds are checked when built.
+    pub fn check_backbone(&self, c: &Component) -> Result<(), RegistryError> {
+        match c.kind.as_str() {
+            "efficientnet-lite0" | "mobilenet-v2" | "resnet18" => network_params(c).map(drop),
+            _ => Ok(()),
         }
     }
     /// Build a query strategy.
