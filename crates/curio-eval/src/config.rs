@@ -263,8 +263,12 @@ impl EvalConfig {
     /// will replace them.
     pub fn check_components(&self, registry: &Registry) -> Result<(), EvalError> {
         self.check_learner(registry)?;
+        // The section as the registry is given it (`batch_size` taken out, checked).
+        let (backbone, _) = self
+            .backbone_section(Path::new("."))
+            .map_err(|e| self.origin.locate("[backbone]", e))?;
         registry
-            .check_backbone(&self.backbone)
+            .check_backbone(&backbone)
             .map_err(|e| self.origin.locate("[backbone]", e))?;
         let built = self.build_strategies(registry)?;
         self.baseline_of(&built).map(drop)
@@ -502,6 +506,11 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("e.toml") && e.contains("input_size"), "{e}");
+        // `batch_size` is the evaluation's, not the network's: accepted.
+        let text = include_str!("../../../configs/eth80.toml")
+            .replace("input_size = 128", "input_size = 128\nbatch_size = 16");
+        let cfg = EvalConfig::parse(&text, "e.toml".as_ref()).unwrap();
+        cfg.check_components(&Registry::with_builtins()).unwrap();
     }
 
     #[test]
