@@ -1,4 +1,7 @@
 //! Tests that read `../shared` are marked ignored when it is absent and skipping is asked for.
+include!("../../crates/curio-testkit/src/skip_cfg.rs");
+
 fn main() {
-    curio_testkit::system::declare_skip_cfg();
+    let manifest = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    declare_skip_cfg(&manifest.join("../shared"));
 }

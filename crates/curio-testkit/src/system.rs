@@ -6,25 +6,13 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-/// Set to skip (not fail) the real-data tests when `../shared` or a file in it is absent.
-pub const SKIP_VAR: &str = "CURIO_SKIP_MISSING_DATA";
+// The skip rules, shared with the build scripts of curio-cli and curio-tests, which include
+// the file (a build dependency would change the command line's resolved features).
+include!("skip_cfg.rs");
 
 /// `../shared` beside the repository.
 pub fn shared_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared")
-}
-
-/// Whether [`SKIP_VAR`]'s value asks for skipping: `1`, `true` or `yes` do; unset, empty, `0`,
-/// `false` or `no` do not; anything else is an error naming the value.
-pub fn skip_requested(value: Option<&std::ffi::OsStr>) -> Result<bool, String> {
-    let Some(v) = value else { return Ok(false) };
-    match v.to_string_lossy().trim().to_ascii_lowercase().as_str() {
-        "1" | "true" | "yes" => Ok(true),
-        "" | "0" | "false" | "no" => Ok(false),
-        _ => Err(format!(
-            "{SKIP_VAR} = {v:?}: expected 1 (skip tests whose ../shared data is absent) or 0"
-        )),
-    }
 }
 
 /// A path under `../shared`. When it is absent the test fails saying what is missing, unless
@@ -201,27 +189,6 @@ impl Daemons {
 impl Drop for Daemons {
     fn drop(&mut self) {
         self.stop();
-    }
-}
-
-/// The cfg a build script sets ([`declare_skip_cfg`]) when `../shared` is absent and
-/// [`SKIP_VAR`] asks for skipping.
-pub const SHARED_ABSENT_CFG: &str = "curio_shared_absent";
-
-/// For the build script of a crate whose tests read `../shared`: declare the cfg
-/// [`SHARED_ABSENT_CFG`] and set it when `../shared` is absent and [`SKIP_VAR`] asks for
-/// skipping. Tests marked `#[cfg_attr(curio_shared_absent, ignore = "…")]` are then reported by
-/// the test harness as ignored: a skip shows as a skip, not as "ok". (Data missing only in part
-/// is still found at run time by [`shared`].)
-pub fn declare_skip_cfg() {
-    println!("cargo::rustc-check-cfg=cfg({SHARED_ABSENT_CFG})");
-    println!("cargo::rerun-if-env-changed={SKIP_VAR}");
-    let skip = skip_requested(std::env::var_os(SKIP_VAR).as_deref()).unwrap_or(false);
-    if skip && !shared_dir().exists() {
-        println!("cargo::rustc-cfg={SHARED_ABSENT_CFG}");
-        println!(
-            "cargo::warning=../shared is absent and {SKIP_VAR} is set: the tests that read it are ignored"
-        );
     }
 }
 
